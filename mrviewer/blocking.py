@@ -1,0 +1,273 @@
+"""Flat multi-resolution blocking: 16^3 blocks, a per-block resolution pyramid, block meta-data.
+
+The volume is cut into a flat grid of cubic blocks of ``block_size`` voxels per edge (16 by
+default, any power of two >= 2). Every block gets its own resolution pyramid by 2x2x2
+averaging, independently of its neighbours (flat blocking, no global octree): level ``l``
+holds ``(block_size >> l)^3`` samples, down to a single voxel (level ``log2(block_size)``).
+All levels above level 0 add about 14 % to the data.
+
+Meta-data per block (thesis section 3.2): minimum, maximum, mean and a 1024-bin *binary*
+histogram (bit ``k`` is set when the block has a value in bin ``k``), bit-packed with
+``numpy.packbits`` (bit order "big": bin 0 is the most significant bit of byte 0).
+
+Level 0 is not stored: it is the volume itself, gathered on demand by :func:`gather_level0`
+(the packing step needs it only for blocks that get level 0, at most the texture budget).
+
+Block order everywhere is ``b = (bz * nby + by) * nbx + bx``; a level array has shape
+``(n_blocks, s, s, s)`` indexed ``[block, z, y, x]``.
+
+Reference: Ljung, Lundstrom, Ynnerman (2004/2006); Towfeek (2007), chapter 3.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+import os
+
+import numpy as np
+
+from .transfer import bin_index
+
+#: Number of bins of the binary block histogram (thesis: 1024).
+N_BINS = 1024
+
+
+@dataclass
+class BlockPyramid:
+    """The TF-independent pre-processing result for one volume.
+
+    Attributes
+    ----------
+    block_size : int
+        Samples per block edge at level 0.
+    grid : (nbz, nby, nbx)
+        Number of blocks along z, y, x.
+    shape : (nz, ny, nx)
+        The volume's shape (before padding).
+    pad_value : float
+        Value of the padding voxels of edge blocks (the volume's minimum: invisible
+        under any TF that hides air; not 0, which is water in HU).
+    value_range : (vmin, vmax)
+        Range of the histogram bins (the volume's value range).
+    levels : dict[int, ndarray]
+        Level l >= 1 -> array (n_blocks, s, s, s), s = block_size >> l, in ``dtype``
+        (integer data: rounded means, exact to +-0.5).
+    bmin, bmax : ndarray (n_blocks,)
+        Block minimum and maximum (volume dtype).
+    bmean : ndarray (n_blocks,) float32
+        Block mean over its level-0 samples (padding included, as level ``n_levels-1``).
+    hist : ndarray (n_blocks, N_BINS // 8) uint8
+        Bit-packed binary histograms.
+    """
+
+    block_size: int
+    grid: tuple[int, int, int]
+    shape: tuple[int, int, int]
+    dtype: np.dtype
+    pad_value: float
+    value_range: tuple[float, float]
+    levels: dict[int, np.ndarray]
+    bmin: np.ndarray
+    bmax: np.ndarray
+    bmean: np.ndarray
+    hist: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def n_blocks(self) -> int:
+        return int(np.prod(self.grid))
+
+    @property
+    def n_levels(self) -> int:
+        """Levels 0 .. log2(block_size): 5 for 16^3 blocks (16, 8, 4, 2, 1)."""
+        return int(np.log2(self.block_size)) + 1
+
+    def level_edge(self, level: int) -> int:
+        return self.block_size >> level
+
+    def histogram_bits(self) -> np.ndarray:
+        """Unpacked binary histograms, (n_blocks, N_BINS) bool."""
+        return np.unpackbits(self.hist, axis=1).astype(bool)
+
+
+def block_grid(shape: tuple[int, int, int], block_size: int) -> tuple[int, int, int]:
+    """Number of blocks (nbz, nby, nbx) covering ``shape`` (edge blocks padded)."""
+    return tuple(-(-int(n) // block_size) for n in shape)
+
+
+def check_block_size(block_size: int) -> int:
+    bs = int(block_size)
+    if bs < 2 or bs > 256 or bs & (bs - 1):
+        raise ValueError(f"block size {block_size} must be a power of two between 2 and 256")
+    return bs
+
+
+def _level_dtype(dtype: np.dtype) -> np.dtype:
+    return np.dtype(dtype) if np.issubdtype(dtype, np.integer) else np.dtype(np.float32)
+
+
+def _accum_dtype(dtype: np.dtype) -> np.dtype:
+    return np.dtype(np.int64 if np.dtype(dtype).itemsize >= 4 else np.int32) \
+        if np.issubdtype(dtype, np.integer) else np.dtype(np.float64)
+
+
+def _slab_blocks(voxels: np.ndarray, bz: int, bs: int, grid, pad_value) -> np.ndarray:
+    """Blocks of block-row ``bz`` as a contiguous array (nby*nbx, bs, bs, bs), padded."""
+    nbz, nby, nbx = grid
+    nz, ny, nx = voxels.shape
+    z0 = bz * bs
+    src = voxels[z0:z0 + bs]
+    if src.shape == (bs, nby * bs, nbx * bs):
+        slab = src
+    else:
+        slab = np.full((bs, nby * bs, nbx * bs), pad_value, dtype=voxels.dtype)
+        slab[:src.shape[0], :ny, :nx] = src
+    # (bs, nby, bs, nbx, bs) -> (nby, nbx, bs, bs, bs)
+    return np.ascontiguousarray(slab.reshape(bs, nby, bs, nbx, bs).transpose(1, 3, 0, 2, 4)) \
+        .reshape(nby * nbx, bs, bs, bs)
+
+
+def _process_slab(voxels, bz, bs, grid, pad_value, vmin, vmax, n_levels, out):
+    """Pyramid levels, min/max/mean and binary histogram for one block row (in place into ``out``)."""
+    nbz, nby, nbx = grid
+    nrow = nby * nbx
+    b0 = bz * nrow
+    blocks = _slab_blocks(voxels, bz, bs, grid, pad_value)
+    flat = blocks.reshape(nrow, -1)
+    out["bmin"][b0:b0 + nrow] = flat.min(axis=1)
+    out["bmax"][b0:b0 + nrow] = flat.max(axis=1)
+
+    # Binary histogram (thesis 3.2): one bit per (block, bin) that occurs.
+    bins = bin_index(flat, vmin, vmax, N_BINS).astype(np.int32, copy=False)
+    bins += (np.arange(nrow, dtype=np.int32) * N_BINS)[:, None]
+    present = np.zeros(nrow * N_BINS, dtype=bool)
+    present[bins.ravel()] = True
+    out["hist"][b0:b0 + nrow] = np.packbits(present.reshape(nrow, N_BINS), axis=1)
+
+    # Pyramid by 2x2x2 averaging: exact sums, then mean = sum / 8^l (rounded for integers).
+    acc = blocks.astype(_accum_dtype(blocks.dtype))
+    integer = np.issubdtype(blocks.dtype, np.integer)
+    s = bs
+    for level in range(1, n_levels):
+        s //= 2
+        acc = acc.reshape(nrow, s, 2, s, 2, s, 2).sum(axis=(2, 4, 6))
+        mean = acc / float(8 ** level)
+        dst = out["levels"][level]
+        dst[b0:b0 + nrow] = np.rint(mean) if integer else mean
+    out["bmean"][b0:b0 + nrow] = (acc.reshape(nrow) / float(8 ** (n_levels - 1))).astype(np.float32)
+
+
+def build_pyramid(voxels: np.ndarray, block_size: int = 16, *, workers: int | None = None,
+                  progress=None) -> BlockPyramid:
+    """Cut ``voxels`` into blocks and compute every block's pyramid and meta-data.
+
+    Parameters
+    ----------
+    voxels : ndarray (nz, ny, nx)
+        The volume in its own unit (HU for CT).
+    block_size : int
+        Block edge in voxels, a power of two (default 16).
+    workers : int, optional
+        Threads working on block rows in parallel (numpy releases the GIL); default: CPU count.
+    progress : callable, optional
+        Called with the number of block rows finished (for a progress bar).
+
+    Notes
+    -----
+    Works one block row (``block_size`` slices) at a time, so the temporary memory is a few
+    slabs, not a copy of the volume; no float64 copy of the volume is made.
+    """
+    bs = check_block_size(block_size)
+    if voxels.ndim != 3:
+        raise ValueError("voxels must be a 3-D array [z, y, x]")
+    grid = block_grid(voxels.shape, bs)
+    nb = int(np.prod(grid))
+    n_levels = int(np.log2(bs)) + 1
+    vmin, vmax = float(voxels.min()), float(voxels.max())
+    pad_value = voxels.dtype.type(vmin) if np.issubdtype(voxels.dtype, np.integer) else vmin
+    ldt = _level_dtype(voxels.dtype)
+    out = {
+        "bmin": np.empty(nb, voxels.dtype),
+        "bmax": np.empty(nb, voxels.dtype),
+        "bmean": np.empty(nb, np.float32),
+        "hist": np.empty((nb, N_BINS // 8), np.uint8),
+        "levels": {l: np.empty((nb,) + (bs >> l,) * 3, ldt) for l in range(1, n_levels)},
+    }
+    workers = workers or min(os.cpu_count() or 1, 8)
+
+    def run(bz):
+        _process_slab(voxels, bz, bs, grid, pad_value, vmin, vmax, n_levels, out)
+        if progress is not None:
+            progress(1)
+
+    if workers > 1 and grid[0] > 1:
+        with ThreadPoolExecutor(workers) as ex:
+            list(ex.map(run, range(grid[0])))
+    else:
+        for bz in range(grid[0]):
+            run(bz)
+    return BlockPyramid(block_size=bs, grid=grid, shape=tuple(voxels.shape), dtype=ldt,
+                        pad_value=float(pad_value), value_range=(vmin, vmax), levels=out["levels"],
+                        bmin=out["bmin"], bmax=out["bmax"], bmean=out["bmean"], hist=out["hist"])
+
+
+def block_coords(block_ids: np.ndarray, grid) -> np.ndarray:
+    """Block ids -> (k, 3) block coordinates (bx, by, bz)."""
+    nbz, nby, nbx = grid
+    b = np.asarray(block_ids, dtype=np.int64)
+    return np.stack([b % nbx, (b // nbx) % nby, b // (nbx * nby)], axis=1)
+
+
+def gather_level0(voxels: np.ndarray, block_ids: np.ndarray, block_size: int, pad_value) -> np.ndarray:
+    """Level-0 samples of the given blocks, (k, bs, bs, bs), padded beyond the volume's edge."""
+    bs = block_size
+    grid = block_grid(voxels.shape, bs)
+    c = block_coords(block_ids, grid)
+    r = np.arange(bs)
+    nz, ny, nx = voxels.shape
+    zi = c[:, 2, None] * bs + r
+    yi = c[:, 1, None] * bs + r
+    xi = c[:, 0, None] * bs + r
+    out = voxels[np.minimum(zi, nz - 1)[:, :, None, None],
+                 np.minimum(yi, ny - 1)[:, None, :, None],
+                 np.minimum(xi, nx - 1)[:, None, None, :]]
+    outside = (zi >= nz)[:, :, None, None] | (yi >= ny)[:, None, :, None] | (xi >= nx)[:, None, None, :]
+    if outside.any():
+        out[np.broadcast_to(outside, out.shape)] = pad_value
+    return out
+
+
+def downsample_volume(voxels: np.ndarray, level: int, block_size: int = 16) -> np.ndarray:
+    """The whole volume averaged down ``level`` times (2x2x2 means of level-0 voxels, padded).
+
+    The reference for "II with every block at one common level l equals full on the volume
+    averaged down to level l" (thesis eq. 4.6): each output voxel is the mean of a
+    (2^l)^3 cell of the padded volume, rounded like the pyramid for integer data.
+    """
+    f = 1 << level
+    grid = block_grid(voxels.shape, block_size)
+    pshape = tuple(g * block_size for g in grid)
+    pad = np.full(pshape, voxels.min(), dtype=voxels.dtype)
+    pad[:voxels.shape[0], :voxels.shape[1], :voxels.shape[2]] = voxels
+    acc = pad.astype(_accum_dtype(voxels.dtype))
+    m = acc.reshape(pshape[0] // f, f, pshape[1] // f, f, pshape[2] // f, f).sum(axis=(1, 3, 5)) / float(f ** 3)
+    if np.issubdtype(voxels.dtype, np.integer):
+        return np.rint(m).astype(voxels.dtype)
+    return m.astype(np.float32)
+
+
+def block_min_max(voxels: np.ndarray, block_size: int = 16):
+    """Per-block minimum, maximum and mean (padding included) without the pyramid: (bmin, bmax, bmean)."""
+    bs = check_block_size(block_size)
+    grid = block_grid(voxels.shape, bs)
+    pad = voxels.min()
+    nrow = grid[1] * grid[2]
+    nb = int(np.prod(grid))
+    bmin, bmax = np.empty(nb, voxels.dtype), np.empty(nb, voxels.dtype)
+    bmean = np.empty(nb, np.float32)
+    for bz in range(grid[0]):  # one block row (bs slices) at a time: bounded temporaries
+        flat = _slab_blocks(voxels, bz, bs, grid, pad).reshape(nrow, -1)
+        sl = slice(bz * nrow, (bz + 1) * nrow)
+        bmin[sl], bmax[sl] = flat.min(axis=1), flat.max(axis=1)
+        bmean[sl] = flat.mean(axis=1, dtype=np.float64)
+    return bmin, bmax, bmean

@@ -1,0 +1,173 @@
+"""Level-of-detail selection under a texture budget (thesis section 3.3).
+
+Given a transfer function (TF), every block is either *invisible* (no value in its
+[min, max] has opacity > 0: it takes no texture memory) or gets a level ``l`` in
+``0 .. log2(block_size)`` (``(block_size >> l)^3`` samples).
+
+Significance of a block (Towfeek 2007, after Ljung et al.): the number of bins its
+binary histogram shares with the TF's non-zero-opacity bins. Blocks start at level 0;
+while the packed blocks exceed the budget, the least significant blocks are lowered one
+level, least significant first, round after round, until they fit. So more shared bins
+mean higher resolution, and a budget larger than needed keeps every visible block at
+level 0. A budget too small even for every block at 1^3 keeps them all at 1^3 and warns.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .blocking import N_BINS, BlockPyramid
+
+INVISIBLE = -1
+
+
+@dataclass
+class LodReport:
+    """What the thesis reports per volume and TF (Table 5.2 block counts, reduction)."""
+
+    block_size: int
+    counts: list[int]            # blocks per level: B0, B1, ... (B0 = full resolution)
+    invisible: int
+    n_blocks: int
+    full_voxels: int             # voxels of the volume at full resolution
+    packed_voxels: int           # voxels of the packed blocks
+    atlas_shape: tuple[int, int, int]   # (x, y, z) texels
+    bytes_per_voxel: int
+    budget_mb: float
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def reduction(self) -> float:
+        """Data reduction ratio: full-resolution voxels / packed voxels."""
+        return self.full_voxels / max(self.packed_voxels, 1)
+
+    @property
+    def atlas_mb(self) -> float:
+        return float(np.prod(self.atlas_shape)) * self.bytes_per_voxel / 2 ** 20
+
+    @property
+    def atlas_use(self) -> float:
+        """Share of the atlas texels holding block data (the rest is unused padding)."""
+        return self.packed_voxels / max(float(np.prod(self.atlas_shape)), 1.0)
+
+    def level_table(self) -> str:
+        names = [f"B{l}({self.block_size >> l}^3)" for l in range(len(self.counts))]
+        head = "  ".join(f"{n:>10s}" for n in names) + f"  {'invisible':>10s}"
+        row = "  ".join(f"{c:>10d}" for c in self.counts) + f"  {self.invisible:>10d}"
+        return head + "\n" + row
+
+    def summary(self) -> str:
+        x, y, z = self.atlas_shape
+        return (f"blocks {self.n_blocks} ({self.block_size}^3), visible {self.n_blocks - self.invisible}, "
+                f"invisible {self.invisible}; reduction {self.reduction:.1f}:1; "
+                f"atlas {x}x{y}x{z} = {self.atlas_mb:.1f} MB of {self.budget_mb:g} MB budget "
+                f"({100 * self.atlas_use:.0f} % used)")
+
+
+def block_significance(pyramid: BlockPyramid, tf) -> np.ndarray:
+    """Shared bins between each block's binary histogram and the TF's opaque bins, (n_blocks,) int."""
+    vmin, vmax = pyramid.value_range
+    tf_bits = np.packbits(tf.opaque_bins(vmin, vmax, N_BINS))
+    shared = np.bitwise_and(pyramid.hist, tf_bits[None, :])
+    popcount = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1)
+    return popcount[shared].sum(axis=1)
+
+
+def block_visibility(pyramid: BlockPyramid, tf) -> np.ndarray:
+    """True for blocks with some value in [min, max] of opacity > 0."""
+    return np.asarray(tf.visible(pyramid.bmin, pyramid.bmax), dtype=bool)
+
+
+def level_voxels(levels: np.ndarray, block_size: int) -> np.ndarray:
+    """Samples per block at the given levels (0 for invisible blocks)."""
+    lv = np.asarray(levels)
+    edge = np.where(lv >= 0, block_size >> np.maximum(lv, 0), 0).astype(np.int64)
+    return edge ** 3
+
+
+def fit_levels(levels: np.ndarray, order: np.ndarray, budget_voxels: int, block_size: int,
+               max_level: int) -> np.ndarray:
+    """Lower blocks one level at a time, in ``order`` (least significant first), until they fit.
+
+    Vectorized per round: the cumulative saving of lowering the candidates in order tells how
+    many must go down this round; at most ``max_level`` rounds.
+    """
+    levels = levels.copy()
+    for _ in range(max_level):
+        total = int(level_voxels(levels, block_size).sum())
+        if total <= budget_voxels:
+            break
+        cand = order[(levels[order] >= 0) & (levels[order] < max_level)]
+        if cand.size == 0:
+            break
+        lv = levels[cand]
+        saving = (block_size >> lv).astype(np.int64) ** 3 - (block_size >> (lv + 1)).astype(np.int64) ** 3
+        k = int(np.searchsorted(np.cumsum(saving), total - budget_voxels)) + 1
+        levels[cand[:k]] += 1
+    return levels
+
+
+def select_lod(pyramid: BlockPyramid, tf, budget_mb: float = 32.0, *, bytes_per_voxel: int = 2,
+               max_texture: int = 2048, force_level: int | None = None) -> tuple[np.ndarray, LodReport]:
+    """Choose a level per block (``INVISIBLE`` = -1) so the packed atlas fits ``budget_mb``.
+
+    Parameters
+    ----------
+    pyramid : BlockPyramid
+    tf : TransferFunction
+    budget_mb : float
+        Texture budget in MiB of atlas voxel data (default 32: a 256^3 16-bit texture).
+    bytes_per_voxel : int
+        Atlas texel size (2 for 16-bit, 1 for 8-bit data).
+    max_texture : int
+        GL_MAX_3D_TEXTURE_SIZE; the atlas must fit it on every axis.
+    force_level : int, optional
+        Put every visible block at this level, ignoring the budget (tests, the eq. 4.6 check).
+    """
+    from .packing import atlas_dims  # local import: packing imports this module
+
+    bs = pyramid.block_size
+    max_level = pyramid.n_levels - 1
+    visible = block_visibility(pyramid, tf)
+    levels = np.where(visible, 0, INVISIBLE).astype(np.int8)
+    warnings: list[str] = []
+    budget_mb = float(budget_mb)
+    cap_voxels = (max_texture // bs) ** 3 * bs ** 3
+    budget_voxels = int(min(budget_mb * 2 ** 20 / bytes_per_voxel, cap_voxels))
+    if budget_mb * 2 ** 20 / bytes_per_voxel > cap_voxels:
+        warnings.append(f"budget capped to {cap_voxels * bytes_per_voxel / 2**20:.0f} MB: "
+                        f"the GPU's 3-D textures are at most {max_texture}^3")
+
+    if force_level is not None:
+        if not 0 <= force_level <= max_level:
+            raise ValueError(f"force_level must be in 0..{max_level}")
+        levels[visible] = force_level
+    else:
+        sig = block_significance(pyramid, tf)
+        vis_ids = np.flatnonzero(visible)
+        order = vis_ids[np.argsort(sig[vis_ids], kind="stable")]
+        target = budget_voxels
+        for _ in range(8):
+            levels_try = fit_levels(np.where(visible, 0, INVISIBLE).astype(np.int8), order, target, bs, max_level)
+            packed = int(level_voxels(levels_try, bs).sum())
+            shape = atlas_dims(packed, bs, max_texture)
+            atlas_vox = int(np.prod(shape))
+            levels = levels_try
+            if atlas_vox <= budget_voxels or packed <= int(visible.sum()):
+                break
+            target -= atlas_vox - budget_voxels  # the atlas's rounding overshot: aim lower
+        packed = int(level_voxels(levels, bs).sum())
+        if packed > budget_voxels or int(np.prod(atlas_dims(packed, bs, max_texture))) > budget_voxels:
+            warnings.append(
+                f"budget {budget_mb:g} MB is too small even with every visible block at 1^3 "
+                f"({packed * bytes_per_voxel / 2**20:.2f} MB needed): rendering at the lowest level, over budget")
+
+    packed = int(level_voxels(levels, bs).sum())
+    shape = atlas_dims(packed, bs, max_texture)
+    counts = [int(np.count_nonzero(levels == l)) for l in range(max_level + 1)]
+    report = LodReport(block_size=bs, counts=counts, invisible=int(np.count_nonzero(levels < 0)),
+                       n_blocks=pyramid.n_blocks, full_voxels=int(np.prod(pyramid.shape)),
+                       packed_voxels=packed, atlas_shape=shape, bytes_per_voxel=bytes_per_voxel,
+                       budget_mb=budget_mb, warnings=warnings)
+    return levels, report

@@ -1,0 +1,156 @@
+"""Packing: the chosen blocks, at their levels, into one 3-D atlas texture plus an index.
+
+Adaptive texture maps (Kraus & Ertl 2002), as in Towfeek (2007) section 3.4. The atlas
+is a grid of *slots* of ``block_size^3`` texels. Blocks are placed largest first, one after
+the other; a block of edge ``s`` takes the next free cell of a slot subdivided into
+``(block_size / s)^3`` cells in Morton (z-order) order. Because the sizes are powers of two
+and go largest first, every cell boundary falls on a multiple of the current block's size:
+the packing wastes nothing but the unused tail of the last slot and of the atlas grid.
+Fully vectorized: offsets by cumulative sum, positions by Morton decoding.
+
+The index has one entry per block: atlas origin (x, y, z) in texels, the level
+(``INDEX_INVISIBLE`` for invisible blocks) and, in :attr:`Atlas.means`, the block mean
+(used for invisible and 1^3 blocks).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .blocking import BlockPyramid, block_coords, gather_level0
+from .lod import LodReport
+
+#: Level value stored in the index texture for invisible blocks.
+INDEX_INVISIBLE = 0xFFFF
+
+
+@dataclass
+class Atlas:
+    """Packed multi-resolution texture data.
+
+    Attributes
+    ----------
+    data : ndarray (Z, Y, X)
+        Atlas texels, in the pyramid's dtype (16-bit normalized when uploaded).
+    index : ndarray (nbz, nby, nbx, 4) uint16
+        Per block: atlas origin x, y, z (texels) and level (INDEX_INVISIBLE if invisible).
+    means : ndarray (nbz, nby, nbx) float32
+        Block means, in the volume's unit.
+    levels : ndarray (n_blocks,) int8
+        Level per block, -1 for invisible.
+    """
+
+    data: np.ndarray
+    index: np.ndarray
+    means: np.ndarray
+    levels: np.ndarray
+    block_size: int
+    grid: tuple[int, int, int]
+    report: LodReport
+
+    @property
+    def shape_xyz(self) -> tuple[int, int, int]:
+        z, y, x = self.data.shape
+        return x, y, z
+
+
+def atlas_dims(packed_voxels: int, block_size: int, max_texture: int = 2048) -> tuple[int, int, int]:
+    """Atlas size (x, y, z) in texels: the smallest grid of slots holding ``packed_voxels``.
+
+    Each axis is a multiple of ``block_size`` and at most ``max_texture``; among grids of equal
+    size the most cubic one is taken.
+    """
+    bs = block_size
+    n = max(1, -(-int(packed_voxels) // bs ** 3))
+    m = max_texture // bs
+    if n > m ** 3:
+        raise ValueError(f"{packed_voxels} voxels do not fit a {max_texture}^3 atlas")
+    g = np.arange(1, m + 1, dtype=np.int64)
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    gz = -(-n // (gx * gy))
+    ok = gz <= m
+    prod = np.where(ok, gx * gy * np.maximum(gz, 1), np.iinfo(np.int64).max)
+    spread = np.maximum(np.maximum(gx, gy), gz) - np.minimum(np.minimum(gx, gy), gz)
+    key = prod * (4 * m) + spread  # smallest product, then most cubic
+    i = np.unravel_index(int(np.argmin(key)), key.shape)
+    return int(gx[i]) * bs, int(gy[i]) * bs, int(max(gz[i], 1)) * bs
+
+
+def _morton_decode(code: np.ndarray, bits: int) -> np.ndarray:
+    """Morton code -> (k, 3) cell coordinates (x, y, z), ``bits`` bits per axis."""
+    out = np.zeros((code.size, 3), dtype=np.int64)
+    for b in range(bits):
+        for axis in range(3):
+            out[:, axis] |= ((code >> (3 * b + axis)) & 1) << b
+    return out
+
+
+def block_placement(levels: np.ndarray, block_size: int, atlas_shape: tuple[int, int, int]):
+    """Atlas origins (n_blocks, 3) (x, y, z) of every visible block; -1 rows for invisible ones."""
+    bs = block_size
+    lv = np.asarray(levels)
+    vis = np.flatnonzero(lv >= 0)
+    order = vis[np.argsort(lv[vis], kind="stable")]       # largest (level 0) first
+    edge = (bs >> lv[order].astype(np.int64))
+    size = edge ** 3
+    offset = np.concatenate([[0], np.cumsum(size)[:-1]]).astype(np.int64)
+    slot = offset // bs ** 3
+    gx, gy = atlas_shape[0] // bs, atlas_shape[1] // bs
+    slot_xyz = np.stack([slot % gx, (slot // gx) % gy, slot // (gx * gy)], axis=1)
+    cell = (offset % bs ** 3) // size
+    origin = np.full((lv.size, 3), -1, dtype=np.int64)
+    pos = slot_xyz * bs
+    for level in np.unique(lv[order]):
+        sel = lv[order] == level
+        bits = int(level)  # (bs / edge) = 2^level cells per axis
+        pos[sel] += _morton_decode(cell[sel], bits) * (bs >> int(level))
+    origin[order] = pos
+    return origin
+
+
+def pack(voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray, report: LodReport,
+         *, chunk_blocks: int = 2048) -> Atlas:
+    """Build the atlas and index for the chosen ``levels`` (see :func:`mrviewer.lod.select_lod`)."""
+    bs = pyramid.block_size
+    shape_xyz = report.atlas_shape
+    data = np.full(shape_xyz[::-1], pyramid.pad_value, dtype=pyramid.dtype)
+    origin = block_placement(levels, bs, shape_xyz)
+    lv = np.asarray(levels)
+    for level in range(pyramid.n_levels):
+        ids = np.flatnonzero(lv == level)
+        if ids.size == 0:
+            continue
+        s = bs >> level
+        Z, Y, X = data.shape
+        a6 = data.reshape(Z // s, s, Y // s, s, X // s, s)
+        for c0 in range(0, ids.size, chunk_blocks):
+            chunk = ids[c0:c0 + chunk_blocks]
+            if level == 0:
+                src = gather_level0(voxels, chunk, bs, pyramid.pad_value)
+            else:
+                src = pyramid.levels[level][chunk]
+            o = origin[chunk] // s
+            a6[o[:, 2], :, o[:, 1], :, o[:, 0], :] = src
+    nbz, nby, nbx = pyramid.grid
+    index = np.zeros((pyramid.n_blocks, 4), dtype=np.uint16)
+    vis = lv >= 0
+    index[vis, :3] = origin[vis]
+    index[:, 3] = np.where(vis, lv, INDEX_INVISIBLE)
+    return Atlas(data=data, index=index.reshape(nbz, nby, nbx, 4),
+                 means=pyramid.bmean.reshape(nbz, nby, nbx).copy(), levels=lv.astype(np.int8),
+                 block_size=bs, grid=pyramid.grid, report=report)
+
+
+def unpack(atlas: Atlas, block_ids: np.ndarray) -> list[np.ndarray]:
+    """Read blocks back out of the atlas through the index (for tests and tools)."""
+    flat = atlas.index.reshape(-1, 4)
+    out = []
+    for b in np.asarray(block_ids).ravel():
+        ox, oy, oz, level = (int(v) for v in flat[b])
+        if level == INDEX_INVISIBLE:
+            out.append(None)
+            continue
+        s = atlas.block_size >> level
+        out.append(atlas.data[oz:oz + s, oy:oy + s, ox:ox + s])
+    return out

@@ -1,0 +1,72 @@
+"""The pre-processing pipeline end to end: Volume + TF + budget -> pyramid, LOD, atlas.
+
+Thesis Table 5.1 timings are measured here: ``metadata`` (blocking, pyramid, block
+statistics, histograms, or the cache load), ``pack`` (LOD selection and packing).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import sys
+import time
+
+import numpy as np
+
+from . import cache as _cache
+from .blocking import BlockPyramid, build_pyramid
+from .lod import LodReport, select_lod
+from .packing import Atlas, pack
+
+
+@dataclass
+class Preprocessed:
+    pyramid: BlockPyramid
+    atlas: Atlas
+    report: LodReport
+    timings: dict = field(default_factory=dict)
+    cache_hit: bool = False
+    cache_path: str | None = None
+
+
+def bytes_per_voxel(dtype) -> int:
+    """Atlas texel size: 8-bit data keeps 8-bit texels, everything else 16-bit normalized."""
+    return 1 if np.dtype(dtype).itemsize == 1 and np.issubdtype(dtype, np.integer) else 2
+
+
+def load_or_build_pyramid(volume, block_size: int = 16, *, use_cache: bool = True, progress: bool = True):
+    """The volume's BlockPyramid from the fingerprint cache, or built (and cached). Returns (pyramid, hit, path)."""
+    key = None
+    if use_cache:
+        key = _cache.fingerprint(volume.voxels, volume.spacing, volume.affine, block_size)
+        pyr = _cache.load(key)
+        if pyr is not None:
+            return pyr, True, str(_cache.entry_path(key))
+    from tqdm import tqdm
+    nbz = -(-volume.voxels.shape[0] // block_size)
+    with tqdm(total=nbz, desc="blocking + pyramid", unit="block row", file=sys.stderr,
+              disable=None if progress else True, leave=False) as bar:
+        pyr = build_pyramid(volume.voxels, block_size, progress=bar.update)
+    path = None
+    if use_cache:
+        try:
+            path = str(_cache.save(pyr, key))
+        except OSError as exc:
+            print(f"mrviewer: could not write the cache in {_cache.cache_dir()} ({exc}); "
+                  "set MRVIEWER_CACHE to a writable folder or use --no-cache", file=sys.stderr)
+    return pyr, False, path
+
+
+def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use_cache: bool = True,
+               max_texture: int = 2048, force_level: int | None = None, progress: bool = True,
+               pyramid: BlockPyramid | None = None) -> Preprocessed:
+    """Run blocking/pyramid (or the cache), LOD selection under ``budget_mb`` and packing."""
+    t0 = time.perf_counter()
+    hit, path = False, None
+    if pyramid is None:
+        pyramid, hit, path = load_or_build_pyramid(volume, block_size, use_cache=use_cache, progress=progress)
+    t1 = time.perf_counter()
+    levels, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
+                                max_texture=max_texture, force_level=force_level)
+    atlas = pack(volume.voxels, pyramid, levels, report)
+    t2 = time.perf_counter()
+    return Preprocessed(pyramid=pyramid, atlas=atlas, report=report, cache_hit=hit, cache_path=path,
+                        timings={"metadata": t1 - t0, "pack": t2 - t1})
