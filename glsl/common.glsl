@@ -1,0 +1,24 @@
+// Shared uniforms and block addressing.
+// Coordinates: p in [0,1]^3 is the volume's texture coordinate (x, y, z); v = p * u_dims is the
+// continuous voxel coordinate (voxel centres at i + 0.5); q = v / u_block_size is in block units.
+uniform vec3 u_dims;          // volume size in voxels (x, y, z)
+uniform ivec3 u_grid;         // blocks per axis (x, y, z)
+uniform float u_block_size;   // samples per block edge at level 0
+uniform usampler3D u_index;   // per block: atlas origin xyz (texels), level (65535 = invisible)
+uniform sampler3D u_means;    // per block: mean value, normalized like the volume texture
+uniform float u_value_scale;  // texel value -> normalized value u in [0, 1] over [vmin, vmax]
+
+const uint LEVEL_INVISIBLE = 65535u;
+
+// Voxel coordinate of p, clamped to the voxel-centre range (the same clamp-to-edge for every mode).
+vec3 voxel_coord(vec3 p) {
+    return clamp(p * u_dims, vec3(0.5), u_dims - vec3(0.5));
+}
+
+ivec3 block_of(vec3 q) {
+    return clamp(ivec3(floor(q)), ivec3(0), u_grid - ivec3(1));
+}
+
+uvec4 block_entry(ivec3 b) {
+    return texelFetch(u_index, b, 0);
+}

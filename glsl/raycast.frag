@@ -1,0 +1,18 @@
+#version 330 core
+// GLSL 3.3 ray caster (one full-screen pass). SAMPLING_FILE is set by mrviewer.shaders.
+#include "common.glsl"
+#include SAMPLING_FILE
+#include "transfer.glsl"
+#include "shading.glsl"
+#include "ray_setup.glsl"
+#include "composite.glsl"
+
+uniform vec4 u_background;
+in vec2 v_ndc;
+out vec4 frag_color;
+
+void main() {
+    vec4 acc = composite(make_ray(v_ndc));
+    frag_color = vec4(acc.rgb + (1.0 - acc.a) * u_background.rgb * u_background.a,
+                      acc.a + (1.0 - acc.a) * u_background.a);
+}

@@ -1,0 +1,33 @@
+// Nearest Block sampling (thesis eq. 3.2, 4.2-4.4): one trilinear fetch inside the sample's
+// own block, its local coordinate clamped to the block's sample boundary [delta, 1 - delta],
+// delta = 1 / (2 s) for a block of s samples per edge, so the fetch never reads a neighbour.
+uniform sampler3D u_atlas;
+uniform vec3 u_atlas_inv;     // 1 / atlas size in texels (x, y, z)
+
+// Samples per edge of a block entry (level l: block_size >> l).
+float block_samples(uvec4 e) {
+    return u_block_size / float(1u << min(e.w, 15u));
+}
+
+// Sample boundary delta of a block in block-local units; invisible blocks count as level 0.
+float block_delta(uvec4 e) {
+    return e.w == LEVEL_INVISIBLE ? 0.5 / u_block_size : 0.5 / block_samples(e);
+}
+
+// NB sample of block b (entry e) at block-local coordinate `local`.
+float nb_block_sample(ivec3 b, uvec4 e, vec3 local) {
+    if (e.w == LEVEL_INVISIBLE)
+        return texelFetch(u_means, b, 0).r;            // invisible: the block mean, no atlas fetch
+    float s = block_samples(e);
+    float d = 0.5 / s;
+    vec3 l = clamp(local, vec3(d), vec3(1.0 - d));
+    return texture(u_atlas, (vec3(e.xyz) + l * s) * u_atlas_inv).r;
+}
+
+#ifndef SAMPLING_II
+float sample_value(vec3 p) {
+    vec3 q = voxel_coord(p) / u_block_size;
+    ivec3 b = block_of(q);
+    return nb_block_sample(b, block_entry(b), q - vec3(b));
+}
+#endif

@@ -1,0 +1,32 @@
+// Gradient by central differences through the active sampling mode (sample_value), and
+// Blinn-Phong shading with a headlight (light = view direction, two-sided).
+uniform bool u_shading;
+uniform vec4 u_material;           // ambient, diffuse, specular, specular power
+uniform mat3 u_normal_matrix;      // texture-space gradient -> world (patient mm) gradient
+uniform vec3 u_texel;              // one voxel in texture coordinates (1 / dims)
+
+vec3 gradient_world(vec3 p) {
+    vec3 g = vec3(
+        sample_value(p + vec3(u_texel.x, 0.0, 0.0)) - sample_value(p - vec3(u_texel.x, 0.0, 0.0)),
+        sample_value(p + vec3(0.0, u_texel.y, 0.0)) - sample_value(p - vec3(0.0, u_texel.y, 0.0)),
+        sample_value(p + vec3(0.0, 0.0, u_texel.z)) - sample_value(p - vec3(0.0, 0.0, u_texel.z)));
+    return u_normal_matrix * (g / (2.0 * u_texel));
+}
+
+// Gradients weaker than this (normalized value per mm, ~0.5 HU/mm on a CT range) have no
+// reliable direction: there the sample fades to unlit (ambient + diffuse), continuously.
+const float GRADIENT_FLOOR = 1e-4;
+
+vec3 shade(vec3 color, vec3 p, vec3 view_dir_world) {
+    if (!u_shading) return color;
+    vec3 g = gradient_world(p) * u_value_scale;
+    float len = length(g);
+    vec3 unlit = color * (u_material.x + u_material.y);
+    if (len < GRADIENT_FLOOR) return unlit;
+    vec3 n = g / len;
+    vec3 l = -view_dir_world;                      // headlight: light comes from the eye
+    float ndl = abs(dot(n, l));                    // two-sided
+    float spec = pow(ndl, u_material.w);           // Blinn-Phong: h = l for a headlight
+    vec3 lit = color * (u_material.x + u_material.y * ndl) + vec3(u_material.z * spec);
+    return clamp(mix(unlit, lit, clamp(len / GRADIENT_FLOOR - 1.0, 0.0, 1.0)), 0.0, 1.0);
+}

@@ -1,0 +1,264 @@
+"""GL render objects: the textures a ray caster samples.
+
+* :class:`VolumeRenderObject` -- a Volume, a TransferFunction and a camera; the volume as
+  one single-resolution 3-D texture (the traditional pipeline, the reference ``full`` mode).
+* :class:`MultiResolutionObject` -- adds the pre-processing pipeline and the texture manager:
+  the packed atlas and the index texture, re-packed when the TF or the budget changes (the
+  cached pyramid is reused).
+
+Both own their GL textures and free them in :meth:`release` (also usable as context managers).
+Texel encoding: integer data is stored as ``v - vmin`` in 16-bit (8-bit for uint8) normalized
+texels when the range fits, otherwise rescaled; ``u_value_scale`` turns a fetched texel into
+the normalized value ``u = (v - vmin) / (vmax - vmin)`` that indexes the TF table.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .blocking import block_grid, block_min_max
+from .camera import Camera, model_matrix
+from .errors import InputError
+from .packing import INDEX_INVISIBLE
+from .pipeline import preprocess
+
+LUT_SIZE = 4096
+
+
+def texel_encoding(dtype, vmin: float, vmax: float):
+    """(moderngl dtype, numpy storage dtype, max texel integer, exact) for the value range."""
+    span = vmax - vmin
+    if np.issubdtype(dtype, np.integer) and np.dtype(dtype).itemsize == 1 and span <= 255:
+        return "f1", np.uint8, 255, True
+    if np.issubdtype(dtype, np.integer) and span <= 65535:
+        return "nu2", np.uint16, 65535, True
+    return "nu2", np.uint16, 65535, False
+
+
+def encode(values: np.ndarray, vmin: float, vmax: float, enc) -> np.ndarray:
+    """Volume values -> texel integers (exact ``v - vmin`` when the encoding is exact)."""
+    _, store, top, exact = enc
+    if exact:
+        return (values.astype(np.int32) - int(vmin)).astype(store)
+    span = max(vmax - vmin, 1e-30)
+    return np.rint((values.astype(np.float32) - np.float32(vmin)) * np.float32(top / span)).clip(0, top).astype(store)
+
+
+def value_scale(vmin: float, vmax: float, enc) -> float:
+    """Factor from a fetched normalized texel to u in [0, 1] over [vmin, vmax]."""
+    _, _, top, exact = enc
+    return top / max(vmax - vmin, 1e-30) if exact else 1.0
+
+
+class VolumeRenderObject:
+    """A volume with its TF and camera, as one single-resolution 3-D texture.
+
+    Parameters
+    ----------
+    ctx : moderngl.Context
+    volume : Volume
+    tf : TransferFunction
+    camera : Camera, optional
+    block_size : int
+        Block edge of the empty-space-skipping grid (same blocks as the multi-resolution path).
+    """
+
+    mode_default = "full"
+
+    def __init__(self, ctx, volume, tf, camera: Camera | None = None, *, block_size: int = 16,
+                 block_stats=None):
+        self.ctx = ctx
+        self.volume = volume
+        self.tf = tf
+        self.camera = camera or Camera()
+        self.block_size = block_size
+        self.vmin, self.vmax = volume.value_range
+        self.encoding = texel_encoding(volume.voxels.dtype, self.vmin, self.vmax)
+        self.value_scale = value_scale(self.vmin, self.vmax, self.encoding)
+        self.grid = block_grid(volume.voxels.shape, block_size)      # (nbz, nby, nbx)
+        self.max_texture = int(ctx.info.get("GL_MAX_3D_TEXTURE_SIZE", 2048))
+        self._stats = block_stats
+        self._full = None
+        self._lut = None
+        self._occupancy = None
+        self._means = None
+        self._upload_tf()
+
+    # -- geometry ---------------------------------------------------------------------------
+    @property
+    def dims(self) -> tuple[int, int, int]:
+        return self.volume.shape_xyz
+
+    @property
+    def model(self) -> np.ndarray:
+        return model_matrix(self.dims, self.volume.affine)
+
+    # -- textures ---------------------------------------------------------------------------
+    def _texture3d(self, arr_zyx: np.ndarray, components: int, dtype: str, linear: bool):
+        z, y, x = arr_zyx.shape[:3]
+        tex = self.ctx.texture3d((x, y, z), components, np.ascontiguousarray(arr_zyx).tobytes(), dtype=dtype)
+        import moderngl
+        tex.filter = (moderngl.LINEAR, moderngl.LINEAR) if linear else (moderngl.NEAREST, moderngl.NEAREST)
+        tex.repeat_x = tex.repeat_y = tex.repeat_z = False
+        return tex
+
+    def _encode_means(self, means: np.ndarray) -> np.ndarray:
+        _, _, top, exact = self.encoding
+        if exact:
+            return ((means.astype(np.float64) - self.vmin) / top).astype(np.float32)
+        return ((means.astype(np.float64) - self.vmin) / max(self.vmax - self.vmin, 1e-30)).astype(np.float32)
+
+    def full_texture(self):
+        """The whole volume as one 3-D texture (uploaded on first use)."""
+        if self._full is None:
+            if max(self.dims) > self.max_texture:
+                raise InputError(f"{self.volume.source}: {self.dims} exceeds this GPU's 3-D texture limit "
+                                 f"({self.max_texture}); use --mode nb or --mode ii")
+            data = encode(self.volume.voxels, self.vmin, self.vmax, self.encoding)
+            self._full = self._texture3d(data, 1, self.encoding[0], linear=True)
+        return self._full
+
+    def _upload_tf(self) -> None:
+        import moderngl
+        lut = np.ascontiguousarray(self.tf.lut(self.vmin, self.vmax, LUT_SIZE), dtype=np.float32)
+        if self._lut is None:
+            self._lut = self.ctx.texture((LUT_SIZE, 1), 4, lut.tobytes(), dtype="f4")
+            self._lut.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            self._lut.repeat_x = self._lut.repeat_y = False
+        else:
+            self._lut.write(lut.tobytes())
+        self._upload_index()
+
+    def _upload_index(self) -> None:
+        """Occupancy index (level 0 or invisible per block) for empty-space skipping."""
+        if self._stats is None:
+            self._stats = block_min_max(self.volume.voxels, self.block_size)
+        bmin, bmax, bmean = self._stats
+        vis = np.asarray(self.tf.visible(bmin, bmax), dtype=bool)
+        index = np.zeros((vis.size, 4), np.uint16)
+        index[:, 3] = np.where(vis, 0, INDEX_INVISIBLE)
+        self._set_index(index.reshape(*self.grid, 4), bmean.reshape(self.grid))
+
+    def _set_index(self, index: np.ndarray, means: np.ndarray) -> None:
+        for t in (self._occupancy, self._means):
+            if t is not None:
+                t.release()
+        self._occupancy = self._texture3d(index, 4, "u2", linear=False)
+        self._means = self._texture3d(self._encode_means(means), 1, "f4", linear=False)
+
+    def set_transfer_function(self, tf) -> None:
+        self.tf = tf
+        self._upload_tf()
+
+    def sampler_textures(self, mode: str) -> dict:
+        if mode != "full":
+            raise ValueError(f"{type(self).__name__} has only the 'full' mode; use MultiResolutionObject for {mode}")
+        return {"u_volume": self.full_texture()}
+
+    def bind(self, mode: str) -> dict:
+        """Bind textures to units; returns the uniform values the ray caster must set."""
+        units = {"u_index": self._occupancy, "u_means": self._means, "u_tf": self._lut}
+        units.update(self.sampler_textures(mode))
+        values = {}
+        for unit, (name, tex) in enumerate(units.items()):
+            tex.use(location=unit)
+            values[name] = unit
+        nbz, nby, nbx = self.grid
+        values.update(u_dims=tuple(float(d) for d in self.dims), u_grid=(nbx, nby, nbz),
+                      u_block_size=float(self.block_size), u_value_scale=float(self.value_scale))
+        return values
+
+    def release(self) -> None:
+        for name in ("_full", "_lut", "_occupancy", "_means"):
+            t = getattr(self, name, None)
+            if t is not None:
+                t.release()
+                setattr(self, name, None)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+class MultiResolutionObject(VolumeRenderObject):
+    """The multi-resolution volume: pre-processing + atlas and index textures.
+
+    Parameters
+    ----------
+    budget_mb : float
+        Texture budget in MB of atlas voxel data (default 32).
+    force_level : int, optional
+        Every visible block at this level (tests; eq. 4.6 checks).
+    use_cache : bool
+        Use the fingerprint cache for the pyramid.
+    """
+
+    mode_default = "ii"
+
+    def __init__(self, ctx, volume, tf, camera: Camera | None = None, *, budget_mb: float = 32.0,
+                 block_size: int = 16, use_cache: bool = True, force_level: int | None = None,
+                 progress: bool = True):
+        self.budget_mb = budget_mb
+        self.force_level = force_level
+        self.use_cache = use_cache
+        self.progress = progress
+        self.pre = None
+        self._atlas = None
+        self.ctx = ctx
+        self.volume = volume
+        self.block_size = block_size
+        self.tf = tf
+        self.max_texture = int(ctx.info.get("GL_MAX_3D_TEXTURE_SIZE", 2048))
+        self._repack()
+        p = self.pre.pyramid
+        super().__init__(ctx, volume, tf, camera, block_size=block_size, block_stats=(p.bmin, p.bmax, p.bmean))
+
+    @property
+    def report(self):
+        return self.pre.report
+
+    def _repack(self) -> None:
+        self.pre = preprocess(self.volume, self.tf, self.budget_mb, block_size=self.block_size,
+                              use_cache=self.use_cache, max_texture=self.max_texture,
+                              force_level=self.force_level, progress=self.progress,
+                              pyramid=self.pre.pyramid if self.pre is not None else None)
+
+    def _upload_index(self) -> None:
+        if self.pre is None or self.pre.report is None:
+            return
+        atlas = self.pre.atlas
+        if self._atlas is not None:
+            self._atlas.release()
+        self._atlas = self._texture3d(encode(atlas.data, self.vmin, self.vmax, self.encoding), 1,
+                                      self.encoding[0], linear=True)
+        self._set_index(atlas.index, atlas.means)
+
+    def set_transfer_function(self, tf) -> None:
+        self.tf = tf
+        self._repack()
+        self._upload_tf()
+
+    def set_budget(self, budget_mb: float) -> None:
+        self.budget_mb = budget_mb
+        self._repack()
+        self._upload_index()
+
+    def sampler_textures(self, mode: str) -> dict:
+        if mode == "full":
+            return {"u_volume": self.full_texture()}
+        if mode in ("nb", "ii"):
+            return {"u_atlas": self._atlas}
+        raise ValueError(f"unknown mode {mode!r}")
+
+    def bind(self, mode: str) -> dict:
+        values = super().bind(mode)
+        x, y, z = self.pre.atlas.shape_xyz
+        values["u_atlas_inv"] = (1.0 / x, 1.0 / y, 1.0 / z)
+        return values
+
+    def release(self) -> None:
+        if self._atlas is not None:
+            self._atlas.release()
+            self._atlas = None
+        super().release()
