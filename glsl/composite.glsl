@@ -1,9 +1,10 @@
 // Front-to-back compositing (thesis eq. 2.5-2.6) of samples on the lattice t = t_near + k dt:
 //     C += (1 - A) a c,   A += (1 - A) a
 // Two nested loops bounded by 255 with a conditional break (as the HLSL SM3 original), early
-// ray termination at A >= u_max_alpha, empty-space skipping: a sample inside an invisible block
-// jumps past the block's interior (the block shrunk by half a voxel, where no sampling mode
-// can produce a non-zero opacity) to the next lattice point.
+// ray termination at A >= u_max_alpha, empty-space skipping: a sample inside the interior of an
+// invisible block (the block shrunk by half a voxel, where no sampling mode can produce a
+// non-zero opacity) jumps to the first lattice point past that interior. Samples in the
+// half-voxel shell at the faces are taken as usual: there they mix in the neighbour's voxels.
 uniform float u_step;          // step length dt in mm
 uniform float u_max_alpha;     // early ray termination threshold (0.99)
 uniform bool u_skip_empty;
@@ -24,10 +25,10 @@ vec4 composite(Ray r) {
             if (u_skip_empty) {
                 vec3 v = voxel_coord(p);
                 ivec3 b = block_of(v / u_block_size);
-                if (block_entry(b).w == LEVEL_INVISIBLE) {
-                    vec3 lo = (vec3(b) * u_block_size + half_voxel) / u_dims;
-                    vec3 hi = (vec3(b + 1) * u_block_size - half_voxel) / u_dims;
-                    vec2 tb = intersect_box(r.o_tex, r.d_tex, lo, hi);
+                vec3 vlo = vec3(b) * u_block_size + half_voxel;
+                vec3 vhi = vec3(b + 1) * u_block_size - half_voxel;
+                if (block_entry(b).w == LEVEL_INVISIBLE && all(greaterThanEqual(v, vlo)) && all(lessThanEqual(v, vhi))) {
+                    vec2 tb = intersect_box(r.o_tex, r.d_tex, vlo / u_dims, vhi / u_dims);
                     if (tb.y > t) k = max(k, floor((tb.y - tt.x) / u_step) + 1.0);
                     continue;
                 }

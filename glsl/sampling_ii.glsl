@@ -20,35 +20,41 @@ float sample_value(vec3 p) {
     if (all(greaterThanEqual(local, vec3(d))) && all(lessThanEqual(local, vec3(1.0 - d))))
         return nb_block_sample(b, e, local);              // fast path: one fetch
 
-    ivec3 c = ivec3(floor(q - 0.5));                      // lower corner of the 2x2x2 neighbourhood
+    // Lower corner of the 2x2x2 neighbourhood, the own block's corner in it, and the axes on
+    // which the sample lies in the shell. On the other axes the neighbours' weights are exactly
+    // 0 (e_ij clamps to 0 or 1), so only the 2, 4 or 8 corners that match the own block there
+    // are fetched and weighted.
+    ivec3 c = ivec3(floor(q - 0.5));
+    ivec3 own = b - c;
+    bvec3 shell = bvec3(local.x < d || local.x > 1.0 - d,
+                        local.y < d || local.y > 1.0 - d,
+                        local.z < d || local.z > 1.0 - d);
     vec3 rho = q - vec3(c) - 1.0;                         // position past the shared faces
     float phi[8];
     float dl[8];
+    bool used[8];
     for (int i = 0; i < 8; ++i) {
         ivec3 o = ivec3(i & 1, (i >> 1) & 1, (i >> 2) & 1);
+        used[i] = (shell.x || o.x == own.x) && (shell.y || o.y == own.y) && (shell.z || o.z == own.z);
+        phi[i] = 0.0;
+        dl[i] = 1.0;
+        if (!used[i]) continue;
         ivec3 bb = clamp(c + o, ivec3(0), u_grid - ivec3(1));
         uvec4 ee = block_entry(bb);
         dl[i] = block_delta(ee);
         phi[i] = nb_block_sample(bb, ee, q - vec3(bb));
     }
-    // Edge weights (weight of the upper block): x edges between i and i+1, y between i and i+2,
-    // z between i and i+4.
-    float ex[4], ey[4], ez[4];
-    for (int k = 0; k < 4; ++k) {
-        int ix = 2 * k;                                   // (0, y, z) with y = k & 1, z = k >> 1
-        ex[k] = clamp((rho.x + dl[ix]) / (dl[ix] + dl[ix + 1]), 0.0, 1.0);
-        int iy = (k & 1) + 4 * (k >> 1);                  // (x, 0, z) with x = k & 1, z = k >> 1
-        ey[k] = clamp((rho.y + dl[iy]) / (dl[iy] + dl[iy + 2]), 0.0, 1.0);
-        int iz = k;                                       // (x, y, 0) with x = k & 1, y = k >> 1
-        ez[k] = clamp((rho.z + dl[iz]) / (dl[iz] + dl[iz + 4]), 0.0, 1.0);
-    }
     float num = 0.0, den = 0.0;
     for (int i = 0; i < 8; ++i) {
-        int a = i & 1, bq = (i >> 1) & 1, cz = (i >> 2) & 1;
-        float wx = ex[bq + 2 * cz];  wx = a  == 1 ? wx : 1.0 - wx;
-        float wy = ey[a + 2 * cz];   wy = bq == 1 ? wy : 1.0 - wy;
-        float wz = ez[a + 2 * bq];   wz = cz == 1 ? wz : 1.0 - wz;
-        float w = wx * wy * wz;                           // eq. 3.5
+        if (!used[i]) continue;
+        float w = 1.0;                                    // eq. 3.5: product of edge weights
+        for (int k = 0; k < 3; ++k) {
+            if (!shell[k]) continue;
+            int bit = 1 << k;
+            int lo = i & ~bit, hi = i | bit;              // the edge along axis k through corner i
+            float e = clamp((rho[k] + dl[lo]) / (dl[lo] + dl[hi]), 0.0, 1.0);   // eq. 4.5
+            w *= (i & bit) != 0 ? e : 1.0 - e;
+        }
         num += w * phi[i];
         den += w;
     }

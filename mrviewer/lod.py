@@ -147,9 +147,14 @@ def select_lod(pyramid: BlockPyramid, tf, budget_mb: float = 32.0, *, bytes_per_
         sig = block_significance(pyramid, tf)
         vis_ids = np.flatnonzero(visible)
         order = vis_ids[np.argsort(sig[vis_ids], kind="stable")]
+        base = np.where(visible, 0, INVISIBLE).astype(np.int8)
+
+        def atlas_voxels(lv):
+            return int(np.prod(atlas_dims(int(level_voxels(lv, bs).sum()), bs, max_texture)))
+
         target = budget_voxels
         for _ in range(8):
-            levels_try = fit_levels(np.where(visible, 0, INVISIBLE).astype(np.int8), order, target, bs, max_level)
+            levels_try = fit_levels(base, order, target, bs, max_level)
             packed = int(level_voxels(levels_try, bs).sum())
             shape = atlas_dims(packed, bs, max_texture)
             atlas_vox = int(np.prod(shape))
@@ -157,11 +162,27 @@ def select_lod(pyramid: BlockPyramid, tf, budget_mb: float = 32.0, *, bytes_per_
             if atlas_vox <= budget_voxels or packed <= int(visible.sum()):
                 break
             target -= atlas_vox - budget_voxels  # the atlas's rounding overshot: aim lower
-        packed = int(level_voxels(levels, bs).sum())
-        if packed > budget_voxels or int(np.prod(atlas_dims(packed, bs, max_texture))) > budget_voxels:
-            warnings.append(
-                f"budget {budget_mb:g} MB is too small even with every visible block at 1^3 "
-                f"({packed * bytes_per_voxel / 2**20:.2f} MB needed): rendering at the lowest level, over budget")
+        if atlas_voxels(levels) > budget_voxels:
+            # Still over: either the budget is below the atlas's minimum even with every visible
+            # block at 1^3 (keep them all at 1^3 and warn), or the atlas's rounding kept
+            # overshooting: bisect the largest target whose atlas fits.
+            lowest = np.where(visible, max_level, INVISIBLE).astype(np.int8)
+            if atlas_voxels(lowest) > budget_voxels:
+                levels = lowest
+                warnings.append(
+                    f"budget {budget_mb:g} MB is too small even with every visible block at 1^3 "
+                    f"({atlas_voxels(lowest) * bytes_per_voxel / 2**20:.3f} MB needed: "
+                    f"{int(visible.sum())} blocks in an atlas of {bs}^3-texel slots): "
+                    "rendering at the lowest level, over budget")
+            else:
+                lo, hi, levels = 0, budget_voxels, lowest  # fit(0) = lowest fits, fit(budget) did not
+                while hi - lo > 1:
+                    mid = (lo + hi) // 2
+                    levels_try = fit_levels(base, order, mid, bs, max_level)
+                    if atlas_voxels(levels_try) <= budget_voxels:
+                        lo, levels = mid, levels_try
+                    else:
+                        hi = mid
 
     packed = int(level_voxels(levels, bs).sum())
     shape = atlas_dims(packed, bs, max_texture)
@@ -171,3 +192,23 @@ def select_lod(pyramid: BlockPyramid, tf, budget_mb: float = 32.0, *, bytes_per_
                        packed_voxels=packed, atlas_shape=shape, bytes_per_voxel=bytes_per_voxel,
                        budget_mb=budget_mb, warnings=warnings)
     return levels, report
+
+
+def relevel(pyramid: BlockPyramid, selected: np.ndarray, levels: np.ndarray, report: LodReport,
+            max_texture: int = 2048, include_invisible: bool = False) -> tuple[np.ndarray, LodReport]:
+    """Replace the levels of the visible blocks by ``levels`` (ignores the budget); a new report.
+
+    With ``include_invisible`` the invisible blocks are packed too (at ``levels``): then no
+    block falls back to its mean, which the eq. 4.6 identity tests need.
+    """
+    from dataclasses import replace
+    from .packing import atlas_dims
+
+    lv = np.asarray(levels, dtype=np.int64).ravel()
+    if lv.size != pyramid.n_blocks or lv.min() < 0 or lv.max() >= pyramid.n_levels:
+        raise ValueError(f"levels must be {pyramid.n_blocks} values in 0..{pyramid.n_levels - 1}")
+    out = np.where((selected >= 0) | include_invisible, lv, INVISIBLE).astype(np.int8)
+    packed = int(level_voxels(out, pyramid.block_size).sum())
+    counts = [int(np.count_nonzero(out == l)) for l in range(pyramid.n_levels)]
+    return out, replace(report, counts=counts, packed_voxels=packed,
+                        atlas_shape=atlas_dims(packed, pyramid.block_size, max_texture), warnings=[])

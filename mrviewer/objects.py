@@ -60,18 +60,25 @@ class VolumeRenderObject:
     camera : Camera, optional
     block_size : int
         Block edge of the empty-space-skipping grid (same blocks as the multi-resolution path).
+    value_range : (vmin, vmax), optional
+        Range the texels and the TF table are normalized over (default: the volume's); must
+        contain the volume's values.
     """
 
     mode_default = "full"
 
     def __init__(self, ctx, volume, tf, camera: Camera | None = None, *, block_size: int = 16,
-                 block_stats=None):
+                 block_stats=None, value_range=None):
         self.ctx = ctx
         self.volume = volume
         self.tf = tf
         self.camera = camera or Camera()
         self.block_size = block_size
         self.vmin, self.vmax = volume.value_range
+        if value_range is not None:
+            if value_range[0] > self.vmin or value_range[1] < self.vmax:
+                raise ValueError(f"value_range {value_range} does not contain the volume's {volume.value_range}")
+            self.vmin, self.vmax = float(value_range[0]), float(value_range[1])
         self.encoding = texel_encoding(volume.voxels.dtype, self.vmin, self.vmax)
         self.value_scale = value_scale(self.vmin, self.vmax, self.encoding)
         self.grid = block_grid(volume.voxels.shape, block_size)      # (nbz, nby, nbx)
@@ -190,6 +197,10 @@ class MultiResolutionObject(VolumeRenderObject):
         Texture budget in MB of atlas voxel data (default 32).
     force_level : int, optional
         Every visible block at this level (tests; eq. 4.6 checks).
+    levels : int or ndarray (n_blocks,), optional
+        Explicit level per block for the visible blocks (tests, experiments).
+    pack_invisible : bool
+        With ``levels``: pack the invisible blocks too (no mean fall-back; eq. 4.6 tests).
     use_cache : bool
         Use the fingerprint cache for the pyramid.
     """
@@ -198,9 +209,11 @@ class MultiResolutionObject(VolumeRenderObject):
 
     def __init__(self, ctx, volume, tf, camera: Camera | None = None, *, budget_mb: float = 32.0,
                  block_size: int = 16, use_cache: bool = True, force_level: int | None = None,
-                 progress: bool = True):
+                 levels=None, pack_invisible: bool = False, progress: bool = True):
         self.budget_mb = budget_mb
         self.force_level = force_level
+        self.levels_override = levels
+        self.pack_invisible = pack_invisible
         self.use_cache = use_cache
         self.progress = progress
         self.pre = None
@@ -221,7 +234,8 @@ class MultiResolutionObject(VolumeRenderObject):
     def _repack(self) -> None:
         self.pre = preprocess(self.volume, self.tf, self.budget_mb, block_size=self.block_size,
                               use_cache=self.use_cache, max_texture=self.max_texture,
-                              force_level=self.force_level, progress=self.progress,
+                              force_level=self.force_level, levels=self.levels_override,
+                              pack_invisible=self.pack_invisible, progress=self.progress,
                               pyramid=self.pre.pyramid if self.pre is not None else None)
 
     def _upload_index(self) -> None:

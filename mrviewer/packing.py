@@ -70,9 +70,11 @@ def atlas_dims(packed_voxels: int, block_size: int, max_texture: int = 2048) -> 
     gx, gy = np.meshgrid(g, g, indexing="ij")
     gz = -(-n // (gx * gy))
     ok = gz <= m
-    prod = np.where(ok, gx * gy * np.maximum(gz, 1), np.iinfo(np.int64).max)
+    prod = gx * gy * np.maximum(gz, 1)
     spread = np.maximum(np.maximum(gx, gy), gz) - np.minimum(np.minimum(gx, gy), gz)
-    key = prod * (4 * m) + spread  # smallest product, then most cubic
+    # smallest product, then most cubic; grids with gz > m excluded (a sentinel that cannot
+    # overflow: prod * 4m + spread < 2^63 for m <= 2^12)
+    key = np.where(ok, prod * (4 * m) + spread, np.iinfo(np.int64).max)
     i = np.unravel_index(int(np.argmin(key)), key.shape)
     return int(gx[i]) * bs, int(gy[i]) * bs, int(max(gz[i], 1)) * bs
 

@@ -57,16 +57,26 @@ def load_or_build_pyramid(volume, block_size: int = 16, *, use_cache: bool = Tru
 
 def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use_cache: bool = True,
                max_texture: int = 2048, force_level: int | None = None, progress: bool = True,
-               pyramid: BlockPyramid | None = None) -> Preprocessed:
-    """Run blocking/pyramid (or the cache), LOD selection under ``budget_mb`` and packing."""
+               pyramid: BlockPyramid | None = None, levels=None, pack_invisible: bool = False) -> Preprocessed:
+    """Run blocking/pyramid (or the cache), LOD selection under ``budget_mb`` and packing.
+
+    ``levels`` (n_blocks,) overrides the LOD selection for visible blocks (tests, experiments):
+    invisible blocks stay invisible, visible ones take the given level; with ``pack_invisible``
+    every block is packed at the given level (an int sets one level for all).
+    """
     t0 = time.perf_counter()
     hit, path = False, None
     if pyramid is None:
         pyramid, hit, path = load_or_build_pyramid(volume, block_size, use_cache=use_cache, progress=progress)
     t1 = time.perf_counter()
-    levels, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
+    levels_sel, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
                                 max_texture=max_texture, force_level=force_level)
-    atlas = pack(volume.voxels, pyramid, levels, report)
+    if levels is not None:
+        from .lod import relevel
+        if np.ndim(levels) == 0:
+            levels = np.full(pyramid.n_blocks, int(levels))
+        levels_sel, report = relevel(pyramid, levels_sel, levels, report, max_texture, pack_invisible)
+    atlas = pack(volume.voxels, pyramid, levels_sel, report)
     t2 = time.perf_counter()
     return Preprocessed(pyramid=pyramid, atlas=atlas, report=report, cache_hit=hit, cache_path=path,
                         timings={"metadata": t1 - t0, "pack": t2 - t1})

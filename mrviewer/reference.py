@@ -1,0 +1,234 @@
+"""A small, independent numpy ray caster: the ground truth for the GL ``full`` mode.
+
+No GL, no textures, no lookup table: everything in float64 from the definitions.
+
+* Camera and geometry from :mod:`mrviewer.camera` (``model_matrix``, ``Camera.matrices``): one
+  ray per pixel centre, NDC ``x = (i + 0.5) / W * 2 - 1`` (and ``y`` likewise from the bottom
+  row), from the near plane (NDC z = -1) toward the far plane (z = +1). The ray parameter ``t``
+  is in millimetres along the normalized world (patient mm) ray; in texture space the ray is
+  ``p(t) = o_tex + t * d_tex`` with ``d_tex`` the world direction mapped by the inverse model
+  matrix (so anisotropic spacing is in ``d_tex``, not in ``t``).
+* Ray-box intersection with the texture-space unit box (slab test, ``t_near`` clamped to 0).
+* Samples on the lattice ``t = t_near + k * dt``, ``k = 0, 1, ...`` while ``t <= t_far``,
+  ``dt = step * min(spacing)`` mm.
+* Value at ``p``: trilinear interpolation of the voxels at the continuous voxel coordinate
+  ``v = clamp(p * dims, 0.5, dims - 0.5)`` (voxel centres at ``i + 0.5``), written out here
+  (8 gathers and lerps), in the volume's unit (HU for CT).
+* Colour and opacity from :meth:`TransferFunction.evaluate` (the exact piecewise-linear TF;
+  ``tf_source="lut"`` instead interpolates the same 4096-texel table as the GL side, linearly
+  between texel centres with edge clamping, for measuring how much the table contributes).
+* Opacity per ``tf.unit_distance_mm``, corrected per step by eq. 3.1:
+  ``a = 1 - (1 - a) ** (dt / unit_distance_mm)``.
+* Front-to-back compositing ``C += (1 - A) a c``, ``A += (1 - A) a`` (eq. 2.5-2.6), early ray
+  termination when ``A >= max_alpha`` (tested before each sample), then over the background:
+  ``rgb + (1 - A) * bg.rgb * bg.a``, alpha ``A + (1 - A) * bg.a``.
+* Optional shading (``shading=True``): central differences of the interpolated normalized value
+  one voxel apart along each texture axis, Blinn-Phong with a headlight as ``glsl/shading.glsl``.
+
+All rays march in lockstep over ``k`` (a Python loop over steps, vectorized over the rays that
+are still active). Meant for tiny volumes and viewports (tests), not for speed.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .camera import Camera, model_matrix
+
+__all__ = ["render_reference", "trilinear", "make_rays", "intersect_unit_box"]
+
+#: Gradients weaker than this (normalized value per mm) are unlit (as glsl/shading.glsl).
+GRADIENT_FLOOR = 1e-4
+
+
+def make_rays(model: np.ndarray, camera: Camera, width: int, height: int):
+    """Rays through the pixel centres, bottom row first: (o_tex, d_tex, d_world), each (H*W, 3).
+
+    Row ``j`` of the result (index ``j * width + i``) is the pixel at column ``i``, row ``j``
+    counted from the bottom of the image (GL's window convention).
+    """
+    view, proj, _ = camera.matrices(model, width, height)
+    world_from_clip = np.linalg.inv(proj @ view)
+    tex_from_world = np.linalg.inv(model)
+    x = (np.arange(width) + 0.5) / width * 2.0 - 1.0
+    y = (np.arange(height) + 0.5) / height * 2.0 - 1.0
+    xx, yy = np.meshgrid(x, y)                      # (H, W), row 0 = bottom
+    n = xx.size
+    near = np.stack([xx.ravel(), yy.ravel(), -np.ones(n), np.ones(n)], axis=1) @ world_from_clip.T
+    far = np.stack([xx.ravel(), yy.ravel(), np.ones(n), np.ones(n)], axis=1) @ world_from_clip.T
+    o = near[:, :3] / near[:, 3:]
+    d = far[:, :3] / far[:, 3:] - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o_tex = o @ tex_from_world[:3, :3].T + tex_from_world[:3, 3]
+    d_tex = d @ tex_from_world[:3, :3].T
+    return o_tex, d_tex, d
+
+
+def intersect_unit_box(o: np.ndarray, d: np.ndarray):
+    """Slab test of rays ``o + t d`` against [0, 1]^3: (t_near, t_far), t_near clamped to >= 0.
+
+    A ray misses where ``t_near > t_far``. Axis-parallel components are handled exactly (the
+    slab is then all of t or none of it).
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        t0 = (0.0 - o) * inv
+        t1 = (1.0 - o) * inv
+    tmin = np.minimum(t0, t1)
+    tmax = np.maximum(t0, t1)
+    par = d == 0.0                                  # parallel to a slab: inside it or never
+    inside = (o >= 0.0) & (o <= 1.0)
+    tmin = np.where(par, np.where(inside, -np.inf, np.inf), tmin)
+    tmax = np.where(par, np.where(inside, np.inf, -np.inf), tmax)
+    t_near = np.maximum(tmin.max(axis=1), 0.0)
+    t_far = tmax.min(axis=1)
+    return t_near, t_far
+
+
+def trilinear(voxels_zyx: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Trilinear value of ``voxels_zyx`` ([z, y, x]) at texture coordinates ``p`` (N, 3: x, y, z).
+
+    The continuous voxel coordinate ``v = p * dims`` is clamped to [0.5, dims - 0.5] (voxel
+    centres at ``i + 0.5``, clamp to edge), then interpolated between the 8 nearest centres.
+    """
+    vox = voxels_zyx
+    dims = np.array(vox.shape[::-1], dtype=np.float64)           # (nx, ny, nz)
+    v = np.clip(p * dims, 0.5, dims - 0.5) - 0.5                # index space, centres at integers
+    i0 = np.floor(v).astype(np.int64)
+    i0 = np.minimum(i0, np.maximum(dims.astype(np.int64) - 2, 0))
+    w = v - i0                                                   # in [0, 1]
+    i1 = np.minimum(i0 + 1, dims.astype(np.int64) - 1)
+    x0, y0, z0 = i0.T
+    x1, y1, z1 = i1.T
+    wx, wy, wz = w.T
+
+    def g(z, y, x):
+        return vox[z, y, x].astype(np.float64)
+
+    c00 = g(z0, y0, x0) * (1 - wx) + g(z0, y0, x1) * wx
+    c10 = g(z0, y1, x0) * (1 - wx) + g(z0, y1, x1) * wx
+    c01 = g(z1, y0, x0) * (1 - wx) + g(z1, y0, x1) * wx
+    c11 = g(z1, y1, x0) * (1 - wx) + g(z1, y1, x1) * wx
+    c0 = c00 * (1 - wy) + c10 * wy
+    c1 = c01 * (1 - wy) + c11 * wy
+    return c0 * (1 - wz) + c1 * wz
+
+
+def _lut_lookup(table: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """GL_LINEAR + CLAMP_TO_EDGE lookup of a 1-D table at normalized coordinates ``u``."""
+    size = table.shape[0]
+    s = np.clip(u * size - 0.5, 0.0, size - 1.0)
+    i0 = np.minimum(np.floor(s).astype(np.int64), size - 2) if size > 1 else np.zeros(s.shape, np.int64)
+    f = (s - i0)[:, None]
+    i1 = np.minimum(i0 + 1, size - 1)
+    return table[i0].astype(np.float64) * (1 - f) + table[i1].astype(np.float64) * f
+
+
+def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), step: float = 0.5,
+                     background=(0.0, 0.0, 0.0, 1.0), max_alpha: float = 0.99, *,
+                     shading: bool = False, tf_source: str = "exact", lut_size: int = 4096,
+                     return_steps: bool = False):
+    """Ray cast ``volume`` with ``tf`` like the GL ``full`` mode; (H, W, 4) float32 RGBA, top row first.
+
+    Parameters
+    ----------
+    volume : Volume
+    tf : TransferFunction
+    camera : Camera (default ``Camera()``)
+    size : (W, H) in pixels
+    step : float
+        Step length in voxels of the smallest spacing (``dt = step * min(spacing)`` mm).
+    background : RGBA
+    max_alpha : float
+        Early ray termination threshold.
+    shading : bool
+        Blinn-Phong headlight shading as glsl/shading.glsl (only where ``tf.shade``).
+    tf_source : "exact" | "lut"
+        ``exact``: ``tf.evaluate`` on the interpolated value (default); ``lut``: the baked
+        ``tf.lut(vmin, vmax, lut_size)`` with linear interpolation between texel centres.
+    return_steps : bool
+        Also return the number of lattice samples each ray took, (H, W) int.
+    """
+    camera = camera or Camera()
+    w, h = int(size[0]), int(size[1])
+    if tf_source not in ("exact", "lut"):
+        raise ValueError("tf_source must be 'exact' or 'lut'")
+    vox = np.asarray(volume.voxels)
+    dims = volume.shape_xyz
+    model = model_matrix(dims, volume.affine)
+    o_tex, d_tex, d_world = make_rays(model, camera, w, h)
+    t_near, t_far = intersect_unit_box(o_tex, d_tex)
+
+    dt = float(step) * float(min(volume.spacing))
+    if dt <= 0:
+        raise ValueError("step must be > 0")
+    exponent = dt / float(tf.unit_distance_mm)
+    vmin, vmax = volume.value_range
+    span = max(vmax - vmin, 1e-30)
+    table = tf.lut(vmin, vmax, lut_size) if tf_source == "lut" else None
+    do_shade = bool(shading and tf.shade)
+    texel = 1.0 / np.array(dims, dtype=np.float64)
+    normal_matrix = np.linalg.inv(model[:3, :3]).T
+    material = (tf.ambient, tf.diffuse, tf.specular, tf.specular_power)
+
+    def value_u(p):
+        return (trilinear(vox, p) - vmin) / span
+
+    n = o_tex.shape[0]
+    rgb = np.zeros((n, 3))
+    alpha = np.zeros(n)
+    steps = np.zeros(n, dtype=np.int64)
+    active = np.flatnonzero(t_near <= t_far)
+    k = 0
+    while active.size:
+        t = t_near[active] + k * dt
+        keep = (t <= t_far[active]) & (alpha[active] < max_alpha)
+        active, t = active[keep], t[keep]
+        if not active.size:
+            break
+        steps[active] += 1
+        p = o_tex[active] + t[:, None] * d_tex[active]
+        value = trilinear(vox, p)
+        if table is None:
+            c = tf.evaluate(value).astype(np.float64)
+        else:
+            c = _lut_lookup(table, (value - vmin) / span)
+        a = np.clip(c[:, 3], 0.0, 1.0)
+        a = 1.0 - np.power(1.0 - a, exponent)                    # eq. 3.1
+        col = c[:, :3]
+        if do_shade:
+            col = _shade(col, p, d_world[active], value_u, texel, normal_matrix, material)
+        one_minus = 1.0 - alpha[active]
+        rgb[active] += (one_minus * a)[:, None] * col
+        alpha[active] += one_minus * a
+        k += 1
+
+    bg = np.asarray(background, dtype=np.float64)
+    out = np.empty((n, 4))
+    out[:, :3] = rgb + (1.0 - alpha)[:, None] * bg[:3] * bg[3]
+    out[:, 3] = alpha + (1.0 - alpha) * bg[3]
+    img = out.reshape(h, w, 4)[::-1].astype(np.float32)
+    img = np.ascontiguousarray(img)
+    if return_steps:
+        return img, np.ascontiguousarray(steps.reshape(h, w)[::-1])
+    return img
+
+
+def _shade(color, p, view_dir, value_u, texel, normal_matrix, material):
+    """Blinn-Phong headlight, two-sided, as glsl/shading.glsl (gradient of the normalized value)."""
+    g = np.empty_like(p)
+    for axis in range(3):
+        e = np.zeros(3)
+        e[axis] = texel[axis]
+        g[:, axis] = (value_u(p + e) - value_u(p - e)) / (2.0 * texel[axis])
+    g = g @ normal_matrix.T
+    ln = np.linalg.norm(g, axis=1)
+    amb, dif, spe, power = material
+    unlit = color * (amb + dif)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nrm = g / ln[:, None]
+    ndl = np.abs(np.sum(nrm * -view_dir, axis=1))
+    spec = np.power(ndl, power)
+    lit = color * (amb + dif * ndl)[:, None] + (spe * spec)[:, None]
+    m = np.clip(ln / GRADIENT_FLOOR - 1.0, 0.0, 1.0)[:, None]
+    out = np.clip(unlit + (lit - unlit) * m, 0.0, 1.0)
+    return np.where((ln < GRADIENT_FLOOR)[:, None], unlit, out)
