@@ -145,9 +145,9 @@ def cmd_snapshot(args) -> int:
     out = Path(args.output)
     if out.suffix.lower() not in FORMATS:
         raise InputError(f"{out}: unsupported image type '{out.suffix}'; use .png or .exr")
+    ctx = create_context(430 if args.backend == "compute" else 330)   # fail fast without GL
     vol = _read(args)
     tf = _tf(args, vol)
-    ctx = create_context(430 if args.backend == "compute" else 330)
     camera = Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom)
     t0 = time.perf_counter()
     if args.mode == "full":
