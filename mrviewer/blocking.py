@@ -127,6 +127,29 @@ def _slab_blocks(voxels: np.ndarray, bz: int, bs: int, grid, pad_value) -> np.nd
         .reshape(nby * nbx, bs, bs, bs)
 
 
+#: Samples per inner chunk of a block row (128 blocks of 16^3): keeps the int32 temporaries of the
+#: histogram and the pyramid cache-sized (2 MiB) instead of four times the slab.
+_CHUNK_SAMPLES = 1 << 19
+
+
+def _block_bins(flat: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
+    """:func:`bin_index` of block samples as int32, with a fused path for <= 16-bit integers.
+
+    ``vmin``/``vmax`` are the volume's own range (every sample, padding included, lies in it),
+    so bin_index's exact integer mapping ``(v - vmin) * N_BINS // (vmax - vmin)`` needs no clip;
+    ``(vmax - vmin) * N_BINS < 2^31`` for 16-bit data, so int32 is exact. Same result, fewer passes.
+    """
+    dt = flat.dtype
+    if dt.kind in "iu" and dt.itemsize <= 2 and vmax > vmin:
+        lo, rng = int(vmin), int(vmax) - int(vmin)
+        x = np.subtract(flat, lo, dtype=np.int32)
+        x *= N_BINS
+        x //= rng
+        np.minimum(x, N_BINS - 1, out=x)
+        return x
+    return bin_index(flat, vmin, vmax, N_BINS).astype(np.int32, copy=False)
+
+
 def _process_slab(voxels, bz, bs, grid, pad_value, vmin, vmax, n_levels, out):
     """Pyramid levels, min/max/mean and binary histogram for one block row (in place into ``out``)."""
     nbz, nby, nbx = grid
@@ -136,25 +159,29 @@ def _process_slab(voxels, bz, bs, grid, pad_value, vmin, vmax, n_levels, out):
     flat = blocks.reshape(nrow, -1)
     out["bmin"][b0:b0 + nrow] = flat.min(axis=1)
     out["bmax"][b0:b0 + nrow] = flat.max(axis=1)
-
-    # Binary histogram (thesis 3.2): one bit per (block, bin) that occurs.
-    bins = bin_index(flat, vmin, vmax, N_BINS).astype(np.int32, copy=False)
-    bins += (np.arange(nrow, dtype=np.int32) * N_BINS)[:, None]
-    present = np.zeros(nrow * N_BINS, dtype=bool)
-    present[bins.ravel()] = True
-    out["hist"][b0:b0 + nrow] = np.packbits(present.reshape(nrow, N_BINS), axis=1)
-
-    # Pyramid by 2x2x2 averaging: exact sums, then mean = sum / 8^l (rounded for integers).
-    acc = blocks.astype(_accum_dtype(blocks.dtype))
+    adt = _accum_dtype(blocks.dtype)
     integer = np.issubdtype(blocks.dtype, np.integer)
-    s = bs
-    for level in range(1, n_levels):
-        s //= 2
-        acc = acc.reshape(nrow, s, 2, s, 2, s, 2).sum(axis=(2, 4, 6))
-        mean = acc / float(8 ** level)
-        dst = out["levels"][level]
-        dst[b0:b0 + nrow] = np.rint(mean) if integer else mean
-    out["bmean"][b0:b0 + nrow] = (acc.reshape(nrow) / float(8 ** (n_levels - 1))).astype(np.float32)
+    step = max(1, _CHUNK_SAMPLES // bs ** 3)
+    for c0 in range(0, nrow, step):  # a few chunks of many blocks each (vectorized over blocks)
+        c1 = min(c0 + step, nrow)
+        k = c1 - c0
+        # Binary histogram (thesis 3.2): one bit per (block, bin) that occurs.
+        bins = _block_bins(flat[c0:c1], vmin, vmax)
+        bins += (np.arange(k, dtype=np.int32) * N_BINS)[:, None]
+        present = np.zeros(k * N_BINS, dtype=bool)
+        present[bins.ravel()] = True
+        out["hist"][b0 + c0:b0 + c1] = np.packbits(present.reshape(k, N_BINS), axis=1)
+
+        # Pyramid by 2x2x2 averaging: exact sums, then mean = sum / 8^l (rounded for integers).
+        # Pairwise strided adds along z, y, x (several times faster than a multi-axis .sum).
+        acc = blocks[c0:c1]
+        for level in range(1, n_levels):
+            acc = np.add(acc[:, 0::2], acc[:, 1::2], dtype=adt)
+            acc = acc[:, :, 0::2] + acc[:, :, 1::2]
+            acc = acc[..., 0::2] + acc[..., 1::2]
+            mean = acc / float(8 ** level)
+            out["levels"][level][b0 + c0:b0 + c1] = np.rint(mean) if integer else mean
+        out["bmean"][b0 + c0:b0 + c1] = (acc.reshape(k) / float(8 ** (n_levels - 1))).astype(np.float32)
 
 
 def build_pyramid(voxels: np.ndarray, block_size: int = 16, *, workers: int | None = None,

@@ -56,10 +56,11 @@ class Atlas:
 
 
 def atlas_dims(packed_voxels: int, block_size: int, max_texture: int = 2048) -> tuple[int, int, int]:
-    """Atlas size (x, y, z) in texels: the smallest grid of slots holding ``packed_voxels``.
+    """Atlas size (x, y, z) in texels: a near-smallest, near-cubic grid of slots holding ``packed_voxels``.
 
-    Each axis is a multiple of ``block_size`` and at most ``max_texture``; among grids of equal
-    size the most cubic one is taken.
+    Each axis is a multiple of ``block_size`` and at most ``max_texture``. Among the grids within
+    3 % of the smallest one the most cubic is taken (a prime slot count would otherwise give a
+    1 x k x n sliver).
     """
     bs = block_size
     n = max(1, -(-int(packed_voxels) // bs ** 3))
@@ -72,9 +73,11 @@ def atlas_dims(packed_voxels: int, block_size: int, max_texture: int = 2048) -> 
     ok = gz <= m
     prod = gx * gy * np.maximum(gz, 1)
     spread = np.maximum(np.maximum(gx, gy), gz) - np.minimum(np.minimum(gx, gy), gz)
-    # smallest product, then most cubic; grids with gz > m excluded (a sentinel that cannot
-    # overflow: prod * 4m + spread < 2^63 for m <= 2^12)
-    key = np.where(ok, prod * (4 * m) + spread, np.iinfo(np.int64).max)
+    # grids with gz > m excluded; within 3 % of the smallest grid: most cubic, then smallest
+    # (a sentinel that cannot overflow: prod < 2^36 and spread < 2^12 for m <= 2^12)
+    best = int(prod[ok].min())
+    near = ok & (prod <= max(best, int(best * 1.03)))
+    key = np.where(near, spread * (2 ** 40) + prod, np.iinfo(np.int64).max)
     i = np.unravel_index(int(np.argmin(key)), key.shape)
     return int(gx[i]) * bs, int(gy[i]) * bs, int(max(gz[i], 1)) * bs
 

@@ -111,10 +111,12 @@ class RayCaster:
         return vals
 
     def render(self, obj, camera: Camera | None = None, size=(512, 512), settings: RenderSettings | None = None,
-               **overrides) -> np.ndarray:
+               *, readback: bool = True, **overrides):
         """Render ``obj`` and return an (H, W, 4) float32 RGBA image, top row first.
 
         Keyword overrides are RenderSettings fields (mode, step, shading, background, ...).
+        ``readback=False`` leaves the image on the GPU and returns None (frame timing);
+        :attr:`last_seconds` is the GPU time of the frame up to ``glFinish``.
         """
         settings = settings or RenderSettings()
         if overrides:
@@ -140,6 +142,8 @@ class RayCaster:
             self._vao[settings.mode].render(mode=self.ctx.TRIANGLES, vertices=3)
         self.ctx.finish()
         self.last_seconds = time.perf_counter() - t0
+        if not readback:
+            return None
         img = np.frombuffer(tex.read(), dtype=np.float32).reshape(h, w, 4)
         return np.ascontiguousarray(img[::-1])
 

@@ -1,0 +1,63 @@
+"""Residual of the eq. 4.6 identity (II with every block at level 0 vs full) on this machine's GL.
+
+On llvmpipe the texture filter works in float and the residual is ~1e-6; a GPU's texture unit
+interpolates with few-bit fixed-point weights, which this measures. Also checks that the compute
+backend gives the fragment backend's image. Prints and writes JSON.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mrviewer.camera import Camera  # noqa: E402
+from mrviewer.context import create_context, gl_info  # noqa: E402
+from mrviewer.objects import MultiResolutionObject, VolumeRenderObject  # noqa: E402
+from mrviewer.raycast import RayCaster  # noqa: E402
+from mrviewer.reading import read_volume, sample_path  # noqa: E402
+from mrviewer.transfer import load_preset  # noqa: E402
+
+
+def main(out=None) -> dict:
+    ctx = create_context(330)
+    vol = read_volume(sample_path())
+    res = {"gl": gl_info(ctx), "cases": []}
+    for preset in ("CT-Bone", "skin"):
+        tf = load_preset(preset)
+        full = VolumeRenderObject(ctx, vol, tf)
+        multi = MultiResolutionObject(ctx, vol, tf, levels=0, pack_invisible=True, use_cache=False, progress=False)
+        backends = ["fragment"] + (["compute"] if ctx.version_code >= 430 else [])
+        imgs = {}
+        for backend in backends:
+            rc = RayCaster(ctx, backend=backend)
+            for shading in (False, True):
+                for cam in (Camera(), Camera(azimuth=35, elevation=20, zoom=1.4)):
+                    a = rc.render(full, cam, (256, 256), mode="full", shading=shading, skip_empty=False)
+                    b = rc.render(multi, cam, (256, 256), mode="ii", shading=shading, skip_empty=False)
+                    d = np.abs(a - b)[..., :3]
+                    imgs[(backend, shading, cam.azimuth)] = a
+                    case = {"preset": preset, "backend": backend, "shading": shading, "azimuth": cam.azimuth,
+                            "max": float(d.max()), "mean": float(d.mean()),
+                            "share_over_1_255": float(np.mean(d.max(axis=2) > 1 / 255))}
+                    res["cases"].append(case)
+                    print(json.dumps(case))
+            rc.release()
+        if "compute" in backends:
+            dd = max(float(np.abs(imgs[("fragment", s, az)] - imgs[("compute", s, az)]).max())
+                     for s in (False, True) for az in (0.0, 35.0))
+            res.setdefault("fragment_vs_compute_max", {})[preset] = dd
+            print(f"{preset}: fragment vs compute max difference {dd:.2e}")
+        full.release()
+        multi.release()
+    if out:
+        Path(out).write_text(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else None)

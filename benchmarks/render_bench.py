@@ -1,0 +1,153 @@
+"""Rendering speed: fps of nb, ii and full at 512^2 and 1024^2, 0.5-voxel steps, 32 MB budget.
+
+Thesis Table 5.2 conditions: shading on, the volume filling the viewport (zoom 1.3), a rotating
+camera (azimuth steps over the frames), first frame (program compile + texture upload) timed
+separately. Both backends: the GLSL 3.3 fragment pass and the same GLSL as a 4.3 compute shader.
+
+    python benchmarks/render_bench.py                       # the two real CTs, 512 and 1024
+    python benchmarks/render_bench.py --quick               # tiny synthetic volume (CI smoke test)
+    python benchmarks/render_bench.py --data-dir .devdata   # volumes packed by transport.py
+
+Writes a JSON file (machine, GL strings, package versions, every figure) to benchmarks/results/.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import platform
+import socket
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mrviewer.camera import Camera  # noqa: E402
+from mrviewer.context import create_context, gl_info  # noqa: E402
+from mrviewer.objects import MultiResolutionObject  # noqa: E402
+from mrviewer.raycast import RayCaster  # noqa: E402
+from mrviewer.transfer import load_preset  # noqa: E402
+from mrviewer.volume import Volume  # noqa: E402
+
+SERIES = {"chest": "lidc-idri-0001_chest_ct", "head": "cptac-gbm_c3n-01192_head_ct"}
+
+
+def machine() -> dict:
+    cpu = ""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import moderngl
+    return {"host": socket.gethostname(), "platform": platform.platform(), "cpu": cpu, "cores": os.cpu_count(),
+            "python": platform.python_version(), "numpy": np.__version__, "moderngl": moderngl.__version__}
+
+
+def synthetic(n: int = 48) -> Volume:
+    z, y, x = np.mgrid[:n, :n, :n].astype(np.float32)
+    r = np.sqrt((x - n / 2) ** 2 + (y - n / 2) ** 2 + (z - n / 2) ** 2)
+    vox = np.where(r < n * 0.4, 40, -1000) + np.where(np.abs(r - n * 0.3) < 2, 900, 0)
+    return Volume(vox.astype(np.int16), (1.0, 1.0, 1.0), np.eye(4), "CT", "HU", "synthetic sphere")
+
+
+def load(name: str, data_dir: Path | None) -> Volume:
+    if data_dir is not None and (data_dir / f"{name}.vol").exists():
+        from transport import unpack_volume
+        return unpack_volume(data_dir / f"{name}.vol")
+    from mrviewer.reading import read_volume
+    return read_volume(ROOT.parent / "shared" / "data" / SERIES.get(name, name))
+
+
+def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset) -> list[dict]:
+    tf = load_preset(preset)
+    t0 = time.perf_counter()
+    obj = MultiResolutionObject(ctx, vol, tf, budget_mb=budget, use_cache=False, progress=False)
+    ctx.finish()
+    t_pre = time.perf_counter() - t0
+    r = obj.report
+    rows = []
+    try:
+        for backend in backends:
+            rc = RayCaster(ctx, backend=backend)
+            try:
+                for size in sizes:
+                    for mode in modes:
+                        t1 = time.perf_counter()
+                        rc.render(obj, Camera(azimuth=0, elevation=10, zoom=1.3), (size, size), mode=mode,
+                                  readback=False)
+                        first = time.perf_counter() - t1
+                        times = []
+                        for i in range(frames):
+                            cam = Camera(azimuth=(i + 1) * 360.0 / frames, elevation=10, zoom=1.3)
+                            rc.render(obj, cam, (size, size), mode=mode, readback=False)
+                            times.append(rc.last_seconds)
+                        row = {"volume": name, "dims": list(vol.shape_xyz), "backend": backend, "size": size,
+                               "mode": mode, "frames": frames, "fps": frames / sum(times),
+                               "median_ms": 1000 * float(np.median(times)), "first_frame_s": first,
+                               "budget_mb": budget, "preset": preset, "B": r.counts, "invisible": r.invisible,
+                               "reduction": r.reduction, "atlas_mb": r.atlas_mb, "preprocess_upload_s": t_pre}
+                        rows.append(row)
+                        print(f"{name:6s} {backend:8s} {size:5d}^2 {mode:4s} {row['fps']:8.2f} fps "
+                              f"(median {row['median_ms']:8.2f} ms, first frame {first:6.2f} s)", flush=True)
+            finally:
+                rc.release()
+    finally:
+        obj.release()
+    return rows
+
+
+def run(quick: bool = False, volumes=("chest", "head"), sizes=(512, 1024), modes=("nb", "ii", "full"),
+        backends=("fragment", "compute"), frames: int = 12, budget: float = 32.0, preset: str = "CT-Bone",
+        data_dir: Path | None = None, out: Path | None = None, ctx=None) -> dict:
+    own_ctx = ctx is None
+    ctx = ctx or create_context(330)
+    if ctx.version_code < 430:
+        backends = tuple(b for b in backends if b != "compute")
+    result = {"date": _dt.datetime.now().isoformat(timespec="seconds"), "machine": machine(), "gl": gl_info(ctx),
+              "step_voxels": 0.5, "shading": True, "rows": []}
+    print(f"GL: {result['gl']['GL_RENDERER']} ({result['gl']['GL_VERSION']})", flush=True)
+    if quick:
+        result["rows"] += bench_volume(ctx, synthetic(), "synthetic48", (64,), modes, backends, 3, 1.0, preset)
+    else:
+        for name in volumes:
+            vol = load(name, data_dir)
+            result["rows"] += bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset)
+    if own_ctx:
+        ctx.release()
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=1))
+        print(f"wrote {out}")
+    return result
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--volumes", nargs="+", default=["chest", "head"])
+    p.add_argument("--sizes", nargs="+", type=int, default=[512, 1024])
+    p.add_argument("--modes", nargs="+", default=["nb", "ii", "full"])
+    p.add_argument("--backends", nargs="+", default=["fragment", "compute"])
+    p.add_argument("--frames", type=int, default=12)
+    p.add_argument("--budget", type=float, default=32.0)
+    p.add_argument("--preset", default="CT-Bone")
+    p.add_argument("--data-dir", type=Path, default=None)
+    p.add_argument("--out", type=Path, default=None)
+    a = p.parse_args(argv)
+    out = a.out or ROOT / "benchmarks" / "results" / (
+        f"render-{socket.gethostname()}-{_dt.date.today().isoformat()}{'-quick' if a.quick else ''}.json")
+    run(a.quick, a.volumes, a.sizes, a.modes, a.backends, a.frames, a.budget, a.preset, a.data_dir, out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    sys.exit(main())
