@@ -145,17 +145,3 @@ def pack(voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray, report: 
     return Atlas(data=data, index=index.reshape(nbz, nby, nbx, 4),
                  means=pyramid.bmean.reshape(nbz, nby, nbx).copy(), levels=lv.astype(np.int8),
                  block_size=bs, grid=pyramid.grid, report=report)
-
-
-def unpack(atlas: Atlas, block_ids: np.ndarray) -> list[np.ndarray]:
-    """Read blocks back out of the atlas through the index (for tests and tools)."""
-    flat = atlas.index.reshape(-1, 4)
-    out = []
-    for b in np.asarray(block_ids).ravel():
-        ox, oy, oz, level = (int(v) for v in flat[b])
-        if level == INDEX_INVISIBLE:
-            out.append(None)
-            continue
-        s = atlas.block_size >> level
-        out.append(atlas.data[oz:oz + s, oy:oy + s, ox:ox + s])
-    return out
