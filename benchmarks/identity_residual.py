@@ -54,6 +54,17 @@ def main(out=None) -> dict:
             print(f"{preset}: fragment vs compute max difference {dd:.2e}")
         full.release()
         multi.release()
+    # II corner variants (sparse vs dense) on random mixed levels 0..4, shaded and unshaded.
+    from mrviewer.blocking import block_grid
+    nb = int(np.prod(block_grid(vol.voxels.shape, 16)))
+    mixed = MultiResolutionObject(ctx, vol, load_preset("CT-Bone"), levels=np.random.default_rng(3).integers(0, 5, nb),
+                                  use_cache=False, progress=False)
+    rcs = {c: RayCaster(ctx, ii_corners=c) for c in ("sparse", "dense")}
+    for shading in (False, True):
+        a, b = (rcs[c].render(mixed, Camera(azimuth=30), (128, 128), mode="ii", shading=shading) for c in rcs)
+        d = float(np.abs(a - b).max())
+        res.setdefault("ii_sparse_vs_dense_max", {})["shaded" if shading else "unshaded"] = d
+        print(f"II sparse vs dense corners, random mixed levels, shading {shading}: max difference {d:.2e}")
     if out:
         Path(out).write_text(json.dumps(res, indent=1))
     return res

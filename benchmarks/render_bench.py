@@ -66,7 +66,15 @@ def load(name: str, data_dir: Path | None) -> Volume:
     return read_volume(ROOT.parent / "shared" / "data" / SERIES.get(name, name))
 
 
-def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset) -> list[dict]:
+def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset, shading=True, *,
+                 deadline: float | None = None, skip: dict | None = None) -> list[dict]:
+    """Rows of fps per backend, size and mode for one volume.
+
+    ``skip``: mode -> reason, recorded instead of measured (e.g. ``full`` of a volume too big for
+    the machine); ``deadline``: a ``time.monotonic()`` after which the remaining cases are
+    recorded as skipped ("time budget") instead of measured.
+    """
+    skip = dict(skip or {})
     tf = load_preset(preset)
     t0 = time.perf_counter()
     obj = MultiResolutionObject(ctx, vol, tf, budget_mb=budget, use_cache=False, progress=False)
@@ -80,22 +88,35 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset)
             try:
                 for size in sizes:
                     for mode in modes:
+                        why = skip.get(mode)
+                        if why is None and deadline is not None and time.monotonic() > deadline:
+                            why = "time budget"
+                        if why is not None:
+                            rows.append({"volume": name, "dims": list(vol.shape_xyz), "backend": backend,
+                                         "size": size, "shading": shading, "mode": mode, "skipped": why,
+                                         "budget_mb": budget, "preset": preset, "B": r.counts,
+                                         "invisible": r.invisible, "reduction": r.reduction,
+                                         "atlas_mb": r.atlas_mb, "preprocess_upload_s": t_pre})
+                            print(f"{name:6s} {backend:8s} {size:5d}^2 {mode:4s} skipped: {why}", flush=True)
+                            continue
                         t1 = time.perf_counter()
                         rc.render(obj, Camera(azimuth=0, elevation=10, zoom=1.3), (size, size), mode=mode,
-                                  readback=False)
+                                  shading=shading, readback=False)
                         first = time.perf_counter() - t1
                         times = []
                         for i in range(frames):
                             cam = Camera(azimuth=(i + 1) * 360.0 / frames, elevation=10, zoom=1.3)
-                            rc.render(obj, cam, (size, size), mode=mode, readback=False)
+                            rc.render(obj, cam, (size, size), mode=mode, shading=shading, readback=False)
                             times.append(rc.last_seconds)
                         row = {"volume": name, "dims": list(vol.shape_xyz), "backend": backend, "size": size,
+                               "shading": shading,
                                "mode": mode, "frames": frames, "fps": frames / sum(times),
                                "median_ms": 1000 * float(np.median(times)), "first_frame_s": first,
                                "budget_mb": budget, "preset": preset, "B": r.counts, "invisible": r.invisible,
                                "reduction": r.reduction, "atlas_mb": r.atlas_mb, "preprocess_upload_s": t_pre}
                         rows.append(row)
-                        print(f"{name:6s} {backend:8s} {size:5d}^2 {mode:4s} {row['fps']:8.2f} fps "
+                        print(f"{name:6s} {backend:8s} {size:5d}^2 {mode:4s} {'shaded' if shading else 'unshaded'} "
+                              f"{row['fps']:8.2f} fps "
                               f"(median {row['median_ms']:8.2f} ms, first frame {first:6.2f} s)", flush=True)
             finally:
                 rc.release()
@@ -106,20 +127,25 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset)
 
 def run(quick: bool = False, volumes=("chest", "head"), sizes=(512, 1024), modes=("nb", "ii", "full"),
         backends=("fragment", "compute"), frames: int = 12, budget: float = 32.0, preset: str = "CT-Bone",
-        data_dir: Path | None = None, out: Path | None = None, ctx=None) -> dict:
+        data_dir: Path | None = None, out: Path | None = None, ctx=None, shading=(True,)) -> dict:
     own_ctx = ctx is None
-    ctx = ctx or create_context(330)
+    if ctx is None:
+        try:
+            ctx = create_context(430)      # the compute backend needs 4.3; NVIDIA gives 3.3 when asked for 3.3
+        except Exception:
+            ctx = create_context(330)
     if ctx.version_code < 430:
         backends = tuple(b for b in backends if b != "compute")
     result = {"date": _dt.datetime.now().isoformat(timespec="seconds"), "machine": machine(), "gl": gl_info(ctx),
-              "step_voxels": 0.5, "shading": True, "rows": []}
+              "step_voxels": 0.5, "rows": []}
     print(f"GL: {result['gl']['GL_RENDERER']} ({result['gl']['GL_VERSION']})", flush=True)
     if quick:
         result["rows"] += bench_volume(ctx, synthetic(), "synthetic48", (64,), modes, backends, 3, 1.0, preset)
     else:
         for name in volumes:
             vol = load(name, data_dir)
-            result["rows"] += bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset)
+            for sh in shading:
+                result["rows"] += bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset, sh)
     if own_ctx:
         ctx.release()
     if out is not None:
@@ -140,11 +166,13 @@ def main(argv=None) -> int:
     p.add_argument("--budget", type=float, default=32.0)
     p.add_argument("--preset", default="CT-Bone")
     p.add_argument("--data-dir", type=Path, default=None)
+    p.add_argument("--shading", nargs="+", default=["on"], choices=["on", "off"])
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
     out = a.out or ROOT / "benchmarks" / "results" / (
         f"render-{socket.gethostname()}-{_dt.date.today().isoformat()}{'-quick' if a.quick else ''}.json")
-    run(a.quick, a.volumes, a.sizes, a.modes, a.backends, a.frames, a.budget, a.preset, a.data_dir, out)
+    run(a.quick, a.volumes, a.sizes, a.modes, a.backends, a.frames, a.budget, a.preset, a.data_dir, out,
+        shading=tuple(v == "on" for v in a.shading))
     return 0
 
 

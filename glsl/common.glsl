@@ -4,11 +4,11 @@
 uniform vec3 u_dims;          // volume size in voxels (x, y, z)
 uniform ivec3 u_grid;         // blocks per axis (x, y, z)
 uniform float u_block_size;   // samples per block edge at level 0
-uniform usampler3D u_index;   // per block: atlas origin xyz (texels), level (65535 = invisible)
+uniform usampler3D u_index;   // per block: atlas origin xyz (texels), level | reach << 8 (level 255 = invisible)
 uniform sampler3D u_means;    // per block: mean value, normalized like the volume texture
 uniform float u_value_scale;  // texel value -> normalized value u in [0, 1] over [vmin, vmax]
 
-const uint LEVEL_INVISIBLE = 65535u;
+const uint LEVEL_INVISIBLE = 255u;
 
 // Voxel coordinate of p, clamped to the voxel-centre range (the same clamp-to-edge for every mode).
 vec3 voxel_coord(vec3 p) {
@@ -22,3 +22,9 @@ ivec3 block_of(vec3 q) {
 uvec4 block_entry(ivec3 b) {
     return texelFetch(u_index, b, 0);
 }
+
+// Level of an index entry (low byte of .w); LEVEL_INVISIBLE for invisible blocks.
+uint entry_level(uvec4 e) { return e.w & 255u; }
+bool entry_invisible(uvec4 e) { return (e.w & 255u) == LEVEL_INVISIBLE; }
+// Reach (high byte): the coarsest visible level among the block's 3x3x3 neighbours.
+uint entry_reach(uvec4 e) { return e.w >> 8; }

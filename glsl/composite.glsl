@@ -27,7 +27,7 @@ vec4 composite(Ray r) {
                 ivec3 b = block_of(v / u_block_size);
                 vec3 vlo = vec3(b) * u_block_size + half_voxel;
                 vec3 vhi = vec3(b + 1) * u_block_size - half_voxel;
-                if (block_entry(b).w == LEVEL_INVISIBLE && all(greaterThanEqual(v, vlo)) && all(lessThanEqual(v, vhi))) {
+                if (entry_invisible(block_entry(b)) && all(greaterThanEqual(v, vlo)) && all(lessThanEqual(v, vhi))) {
                     vec2 tb = intersect_box(r.o_tex, r.d_tex, vlo / u_dims, vhi / u_dims);
                     if (tb.y > t) k = max(k, floor((tb.y - tt.x) / u_step) + 1.0);
                     continue;

@@ -22,24 +22,61 @@ float sample_value(vec3 p) {
     ivec3 b = block_of(q);
     uvec4 e = block_entry(b);
     vec3 local = q - vec3(b);
-    float d = block_delta(e);
+    // Fast path: one fetch when the sample is at least D from the block's faces, D the largest
+    // sample-boundary delta in the 3x3x3 neighbourhood (the index's reach). There every other
+    // block's weight is exactly 0: each of them has, on some axis, an edge factor that eq. 4.5
+    // clamps to 0, since |rho| >= D >= both deltas of that edge. Using only the own delta here
+    // would break continuity next to coarser neighbours (their deltas reach further).
+    float d = max(block_delta(e), 0.5 * float(1u << min(entry_reach(e), 15u)) / u_block_size);
     if (all(greaterThanEqual(local, vec3(d))) && all(lessThanEqual(local, vec3(1.0 - d))))
-        return nb_block_sample(b, e, local);              // fast path: one fetch
+        return nb_block_sample(b, e, local);
 
-    // Lower corner of the 2x2x2 neighbourhood, the own block's corner in it, and the axes on
-    // which the sample lies in the shell. On the other axes the neighbours' weights are exactly
-    // 0 (e_ij clamps to 0 or 1), so only the 2, 4 or 8 corners that match the own block there
-    // are fetched and weighted.
-    ivec3 c = ivec3(floor(q - 0.5));
+    ivec3 c = ivec3(floor(q - 0.5));                      // lower corner of the 2x2x2 neighbourhood
+    vec3 rho = q - vec3(c) - 1.0;                         // position past the shared faces
+    float d0 = 0.5 / u_block_size;
+    float phi[8];
+    float dl[8];
+    bool empty[8];
+    float num = 0.0, den = 0.0;
+#ifdef II_DENSE
+    // All eight corners, without branches: the eight index fetches, then the eight value
+    // fetches, are independent and overlap on a GPU (SIMT lanes in a warp would otherwise
+    // serialize on diverging corner sets). Weights on axes where the sample is inside the own
+    // block's boundary come out exactly 0 or 1 (eq. 4.5 clamps).
+    uvec4 ee[8];
+    ivec3 bb[8];
+    for (int i = 0; i < 8; ++i) {
+        bb[i] = clamp(c + ivec3(i & 1, (i >> 1) & 1, (i >> 2) & 1), ivec3(0), u_grid - ivec3(1));
+        ee[i] = block_entry(bb[i]);
+    }
+    for (int i = 0; i < 8; ++i) {
+        dl[i] = block_delta(ee[i]);
+        empty[i] = entry_invisible(ee[i]);
+        phi[i] = nb_block_sample_select(bb[i], ee[i], q - vec3(bb[i]));
+    }
+    for (int i = 0; i < 8; ++i) {
+        float w = 1.0;                                    // eq. 3.5: product of edge weights
+        for (int k = 0; k < 3; ++k) {
+            int bit = 1 << k;
+            int lo = i & ~bit, hi = i | bit;              // the edge along axis k through corner i
+            bool inv = empty[lo] || empty[hi];            // see the note on invisible blocks
+            float dlo = inv ? d0 : dl[lo], dhi = inv ? d0 : dl[hi];
+            float e = clamp((rho[k] + dlo) / (dlo + dhi), 0.0, 1.0);   // eq. 4.5
+            w *= (i & bit) != 0 ? e : 1.0 - e;
+        }
+        num += w * phi[i];
+        den += w;
+    }
+#else
+    // Sparse corners (for SIMD CPUs such as llvmpipe): on the axes where the sample is at least
+    // D from the block's faces (see the fast path) every corner that differs from the own block
+    // there has weight exactly 0, so only the 2, 4 or 8 corners that match the own block on
+    // those axes are fetched and weighted; the result equals the dense formula.
     ivec3 own = b - c;
     bvec3 shell = bvec3(local.x < d || local.x > 1.0 - d,
                         local.y < d || local.y > 1.0 - d,
                         local.z < d || local.z > 1.0 - d);
-    vec3 rho = q - vec3(c) - 1.0;                         // position past the shared faces
-    float phi[8];
-    float dl[8];
     bool used[8];
-    bool empty[8];
     for (int i = 0; i < 8; ++i) {
         ivec3 o = ivec3(i & 1, (i >> 1) & 1, (i >> 2) & 1);
         used[i] = (shell.x || o.x == own.x) && (shell.y || o.y == own.y) && (shell.z || o.z == own.z);
@@ -50,11 +87,9 @@ float sample_value(vec3 p) {
         ivec3 bb = clamp(c + o, ivec3(0), u_grid - ivec3(1));
         uvec4 ee = block_entry(bb);
         dl[i] = block_delta(ee);
-        empty[i] = ee.w == LEVEL_INVISIBLE;
+        empty[i] = entry_invisible(ee);
         phi[i] = nb_block_sample(bb, ee, q - vec3(bb));
     }
-    float d0 = 0.5 / u_block_size;
-    float num = 0.0, den = 0.0;
     for (int i = 0; i < 8; ++i) {
         if (!used[i]) continue;
         float w = 1.0;                                    // eq. 3.5: product of edge weights
@@ -62,13 +97,14 @@ float sample_value(vec3 p) {
             if (!shell[k]) continue;
             int bit = 1 << k;
             int lo = i & ~bit, hi = i | bit;              // the edge along axis k through corner i
-            float dlo = dl[lo], dhi = dl[hi];
-            if (empty[lo] || empty[hi]) { dlo = d0; dhi = d0; }   // see the note on invisible blocks
+            bool inv = empty[lo] || empty[hi];            // see the note on invisible blocks
+            float dlo = inv ? d0 : dl[lo], dhi = inv ? d0 : dl[hi];
             float e = clamp((rho[k] + dlo) / (dlo + dhi), 0.0, 1.0);   // eq. 4.5
             w *= (i & bit) != 0 ? e : 1.0 - e;
         }
         num += w * phi[i];
         den += w;
     }
+#endif
     return num / max(den, 1e-20);                         // eq. 3.6
 }

@@ -6,22 +6,32 @@ uniform vec3 u_atlas_inv;     // 1 / atlas size in texels (x, y, z)
 
 // Samples per edge of a block entry (level l: block_size >> l).
 float block_samples(uvec4 e) {
-    return u_block_size / float(1u << min(e.w, 15u));
+    return u_block_size / float(1u << min(entry_level(e), 15u));
 }
 
 // Sample boundary delta of a block in block-local units; invisible blocks count as level 0.
 float block_delta(uvec4 e) {
-    return e.w == LEVEL_INVISIBLE ? 0.5 / u_block_size : 0.5 / block_samples(e);
+    return entry_invisible(e) ? 0.5 / u_block_size : 0.5 / block_samples(e);
 }
 
 // NB sample of block b (entry e) at block-local coordinate `local`.
 float nb_block_sample(ivec3 b, uvec4 e, vec3 local) {
-    if (e.w == LEVEL_INVISIBLE)
+    if (entry_invisible(e))
         return texelFetch(u_means, b, 0).r;            // invisible: the block mean, no atlas fetch
     float s = block_samples(e);
     float d = 0.5 / s;
     vec3 l = clamp(local, vec3(d), vec3(1.0 - d));
     return texture(u_atlas, (vec3(e.xyz) + l * s) * u_atlas_inv).r;
+}
+
+// The same without a branch (both fetches, then a select): for SIMT GPUs in dense II.
+float nb_block_sample_select(ivec3 b, uvec4 e, vec3 local) {
+    float s = max(block_samples(e), 1.0);         // invisible entries: keep the clamp well-defined
+    float d = 0.5 / s;
+    vec3 l = clamp(local, vec3(d), vec3(1.0 - d));
+    float a = texture(u_atlas, (vec3(e.xyz) + l * s) * u_atlas_inv).r;
+    float m = texelFetch(u_means, b, 0).r;
+    return entry_invisible(e) ? m : a;
 }
 
 #ifndef SAMPLING_II

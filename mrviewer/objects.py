@@ -156,6 +156,18 @@ class VolumeRenderObject:
         self.tf = tf
         self._upload_tf()
 
+    def preview_transfer_function(self, tf) -> None:
+        """Render with ``tf`` at once, uploading only its lookup table (no re-packing).
+
+        Block visibility, levels and empty-space skipping stay those of the last
+        :meth:`set_transfer_function` until it is called again: blocks that ``tf`` makes visible
+        show as their mean meanwhile. The viewer uses this while a TF control point is dragged
+        on a volume whose re-packing is too slow to run on every mouse move.
+        """
+        self.tf = tf
+        lut = np.ascontiguousarray(tf.lut(self.vmin, self.vmax, LUT_SIZE), dtype=np.float32)
+        self._lut.write(lut.tobytes())
+
     def sampler_textures(self, mode: str) -> dict:
         if mode != "full":
             raise ValueError(f"{type(self).__name__} has only the 'full' mode; use MultiResolutionObject for {mode}")

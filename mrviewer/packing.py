@@ -8,9 +8,12 @@ and go largest first, every cell boundary falls on a multiple of the current blo
 the packing wastes nothing but the unused tail of the last slot and of the atlas grid.
 Fully vectorized: offsets by cumulative sum, positions by Morton decoding.
 
-The index has one entry per block: atlas origin (x, y, z) in texels, the level
-(``INDEX_INVISIBLE`` for invisible blocks) and, in :attr:`Atlas.means`, the block mean
-(used for invisible and 1^3 blocks).
+The index has one entry per block: atlas origin (x, y, z) in texels and a fourth word whose
+low byte is the level (``INDEX_INVISIBLE`` for invisible blocks) and whose high byte is the
+*reach*: the coarsest level among the visible blocks of the 3x3x3 neighbourhood. Interblock
+interpolation needs it to know where a sample is far enough from every neighbour's sample
+boundary for the one-fetch fast path to be exact. :attr:`Atlas.means` holds the block means
+(used for invisible blocks).
 """
 from __future__ import annotations
 
@@ -21,8 +24,34 @@ import numpy as np
 from .blocking import BlockPyramid, block_coords, gather_level0
 from .lod import LodReport
 
-#: Level value stored in the index texture for invisible blocks.
-INDEX_INVISIBLE = 0xFFFF
+#: Level code (low byte of the index's fourth word) of invisible blocks.
+INDEX_INVISIBLE = 0xFF
+
+
+def index_levels(index: np.ndarray) -> np.ndarray:
+    """The level codes (low byte) of index entries; INDEX_INVISIBLE for invisible blocks."""
+    return np.asarray(index)[..., 3] & 0xFF
+
+
+def index_reach(index: np.ndarray) -> np.ndarray:
+    """The reach (high byte): coarsest visible level in each block's 3x3x3 neighbourhood."""
+    return np.asarray(index)[..., 3] >> 8
+
+
+def neighbourhood_max_level(levels_grid: np.ndarray) -> np.ndarray:
+    """Max of the visible levels over each block's 3x3x3 neighbourhood (invisible counts as 0).
+
+    Separable: a 3-wide running max along z, y and x with edge replication.
+    """
+    m = np.where(levels_grid >= 0, levels_grid, 0).astype(np.int16)
+    for axis in range(3):
+        pad = [(0, 0)] * 3
+        pad[axis] = (1, 1)
+        p = np.pad(m, pad, mode="edge")
+        n = m.shape[axis]
+        sl = lambda a, b: tuple(slice(a, b) if k == axis else slice(None) for k in range(3))  # noqa: E731
+        m = np.maximum(np.maximum(p[sl(0, n)], p[sl(1, n + 1)]), p[sl(2, n + 2)])
+    return m
 
 
 @dataclass
@@ -34,7 +63,8 @@ class Atlas:
     data : ndarray (Z, Y, X)
         Atlas texels, in the pyramid's dtype (16-bit normalized when uploaded).
     index : ndarray (nbz, nby, nbx, 4) uint16
-        Per block: atlas origin x, y, z (texels) and level (INDEX_INVISIBLE if invisible).
+        Per block: atlas origin x, y, z (texels) and level | reach << 8 (level INDEX_INVISIBLE
+        if invisible; see :func:`index_levels`, :func:`index_reach`).
     means : ndarray (nbz, nby, nbx) float32
         Block means, in the volume's unit.
     levels : ndarray (n_blocks,) int8
@@ -141,7 +171,8 @@ def pack(voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray, report: 
     index = np.zeros((pyramid.n_blocks, 4), dtype=np.uint16)
     vis = lv >= 0
     index[vis, :3] = origin[vis]
-    index[:, 3] = np.where(vis, lv, INDEX_INVISIBLE)
+    reach = neighbourhood_max_level(lv.reshape(nbz, nby, nbx)).ravel().astype(np.int64)
+    index[:, 3] = np.where(vis, lv.astype(np.int64), INDEX_INVISIBLE) | (reach << 8)
     return Atlas(data=data, index=index.reshape(nbz, nby, nbx, 4),
                  means=pyramid.bmean.reshape(nbz, nby, nbx).copy(), levels=lv.astype(np.int8),
                  block_size=bs, grid=pyramid.grid, report=report)

@@ -39,11 +39,23 @@ def compose(name: str, defines: dict[str, str] | None = None) -> str:
     return expand(name)
 
 
-def raycast_sources(mode: str, backend: str = "fragment") -> dict[str, str]:
-    """Vertex+fragment (``backend='fragment'``) or compute sources for a sampling mode."""
+def _with_defines(src: str, flags) -> str:
+    """Insert ``#define FLAG`` lines after the ``#version`` line."""
+    if not flags:
+        return src
+    head, _, rest = src.partition("\n")
+    return head + "\n" + "".join(f"#define {f}\n" for f in flags) + rest
+
+
+def raycast_sources(mode: str, backend: str = "fragment", flags=()) -> dict[str, str]:
+    """Vertex+fragment (``backend='fragment'``) or compute sources for a sampling mode.
+
+    ``flags`` are preprocessor switches, e.g. ``II_DENSE`` (all eight II corners, branch-free).
+    """
     if mode not in SAMPLING_FILES:
         raise ValueError(f"unknown sampling mode {mode!r}; use one of {', '.join(SAMPLING_FILES)}")
     defines = {"SAMPLING_FILE": SAMPLING_FILES[mode]}
     if backend == "compute":
-        return {"compute_shader": compose("raycast.comp", defines)}
-    return {"vertex_shader": compose("raycast.vert"), "fragment_shader": compose("raycast.frag", defines)}
+        return {"compute_shader": _with_defines(compose("raycast.comp", defines), flags)}
+    return {"vertex_shader": compose("raycast.vert"),
+            "fragment_shader": _with_defines(compose("raycast.frag", defines), flags)}

@@ -9,7 +9,7 @@ import pytest
 
 from mrviewer.blocking import block_coords, build_pyramid
 from mrviewer.lod import INVISIBLE, LodReport, block_significance, level_voxels, select_lod
-from mrviewer.packing import INDEX_INVISIBLE, atlas_dims, block_placement, pack
+from mrviewer.packing import INDEX_INVISIBLE, atlas_dims, block_placement, index_levels, index_reach, pack
 from mrviewer.transfer import TransferFunction, load_preset
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -46,12 +46,13 @@ def report_for(pyr, levels, max_texture=2048) -> LodReport:
 def unpack_all(atlas):
     """Vectorized unpack through the index: {level: (block ids, (k, s, s, s) texels, flat atlas indices)}."""
     flat = atlas.index.reshape(-1, 4).astype(np.int64)
+    lev = index_levels(flat)
     Z, Y, X = atlas.data.shape
     out = {}
-    for level in np.unique(flat[:, 3]):
+    for level in np.unique(lev):
         if level == INDEX_INVISIBLE:
             continue
-        ids = np.flatnonzero(flat[:, 3] == level)
+        ids = np.flatnonzero(lev == level)
         s = atlas.block_size >> int(level)
         r = np.arange(s)
         zi = (flat[ids, 2, None] + r)[:, :, None, None]
@@ -68,9 +69,18 @@ def check_atlas(atlas, pyr, voxels, levels):
     lv = np.asarray(levels)
     flat_index = atlas.index.reshape(-1, 4)
     assert atlas.index.shape == pyr.grid + (4,) and atlas.index.dtype == np.uint16
-    # invisible blocks: level 65535 in the index
-    np.testing.assert_array_equal(flat_index[:, 3] == INDEX_INVISIBLE, lv < 0)
-    np.testing.assert_array_equal(flat_index[lv >= 0, 3], lv[lv >= 0])
+    # invisible blocks: level code INDEX_INVISIBLE (low byte) in the index
+    np.testing.assert_array_equal(index_levels(flat_index) == INDEX_INVISIBLE, lv < 0)
+    np.testing.assert_array_equal(index_levels(flat_index)[lv >= 0], lv[lv >= 0])
+    # reach (high byte): coarsest visible level in the 3x3x3 neighbourhood, by brute force
+    g = np.where(lv >= 0, lv, 0).reshape(atlas.grid)
+    nbz, nby, nbx = atlas.grid
+    brute = np.zeros_like(g)
+    for z in range(nbz):
+        for y in range(nby):
+            for x in range(nbx):
+                brute[z, y, x] = g[max(z - 1, 0):z + 2, max(y - 1, 0):y + 2, max(x - 1, 0):x + 2].max()
+    np.testing.assert_array_equal(index_reach(atlas.index), brute)
     np.testing.assert_array_equal(atlas.levels, lv)
     # atlas dims: multiples of the block size, within max texture, as the report says
     assert atlas.shape_xyz == tuple(atlas.report.atlas_shape)
@@ -280,7 +290,7 @@ def test_no_visible_blocks():
     levels, report = select_lod(pyr, tf_op(SIG_TF), 32)
     assert (levels == INVISIBLE).all() and report.invisible == pyr.n_blocks and report.packed_voxels == 0
     atlas = pack(v, pyr, levels, report)
-    assert (atlas.index[..., 3] == INDEX_INVISIBLE).all()
+    assert (index_levels(atlas.index) == INDEX_INVISIBLE).all()
 
 
 # --- packing ---------------------------------------------------------------------------------------------

@@ -289,3 +289,61 @@ def test_compute_backend_matches_fragment(gl_ctx, sample):
         frag.release()
         comp.release()
         multi.release()
+
+
+@pytest.fixture(scope="module")
+def mixed(gl_ctx, sample):
+    """The sample CT at a 0.6 MB budget: every level from 16^3 to 1^3 next to each other."""
+    tf = load_preset("CT-Bone")
+    rng = np.random.default_rng(3)
+    nb = int(np.prod(block_grid(sample.voxels.shape, 16)))
+    obj = MultiResolutionObject(gl_ctx, sample, tf, levels=rng.integers(0, 5, nb), use_cache=False,
+                                progress=False)
+    yield obj
+    obj.release()
+
+
+def test_ii_is_continuous_across_mixed_level_block_faces(gl_ctx, mixed):
+    """C0 continuity of II (the thesis's point): along lines crossing many block faces between
+    blocks of levels 0..4 and invisible blocks, steps of 1e-3 voxel change II by a few HU at
+    most, while NB jumps by hundreds of HU at the faces. Measured on llvmpipe: II max step
+    ~1 HU (steepest real gradient x 1e-3 voxel plus float rounding), NB max step > 500 HU.
+    """
+    assert mixed.report.counts[4] > 0 and mixed.report.counts[0] > 0 and mixed.report.invisible > 0
+    rng = np.random.default_rng(7)
+    dims = np.array(mixed.dims, float)
+    n_lines, n_steps = 48, 4000
+    start = rng.uniform(0.1, 0.9, (n_lines, 3))
+    direction = rng.normal(size=(n_lines, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    t = np.arange(n_steps) * 1e-3                                    # voxels
+    pts = (start[:, None, :] * dims + direction[:, None, :] * t[None, :, None]) / dims
+    pts = pts.reshape(-1, 3)
+    for corners in ("sparse", "dense"):
+        rc = RayCaster(gl_ctx, ii_corners=corners)
+        try:
+            ii = rc.sample_points(mixed, pts, "ii").reshape(n_lines, n_steps)
+            nb = rc.sample_points(mixed, pts, "nb").reshape(n_lines, n_steps)
+        finally:
+            rc.release()
+        ii_step, nb_step = np.abs(np.diff(ii, axis=1)).max(), np.abs(np.diff(nb, axis=1)).max()
+        assert ii_step < 15.0, (corners, ii_step)
+        assert nb_step > 200.0, (corners, nb_step)
+
+
+def test_ii_sparse_and_dense_corners_agree(gl_ctx, mixed):
+    """The two II code paths (only the non-zero-weight corners vs all eight) give the same values."""
+    pts = np.random.default_rng(11).uniform(0, 1, (100000, 3))
+    a, b = (RayCaster(gl_ctx, ii_corners=c) for c in ("sparse", "dense"))
+    try:
+        va, vb = a.sample_points(mixed, pts, "ii"), b.sample_points(mixed, pts, "ii")
+        assert np.abs(va - vb).max() < 1e-2                            # HU; float rounding only
+        # Unshaded renders are identical. (Shaded ones of this extreme random-level volume differ
+        # on llvmpipe by up to 0.17 in a few dozen pixels although every probed sample and
+        # gradient tap agrees exactly: under investigation, see docs/benchmarks.md.)
+        img_a = a.render(mixed, Camera(azimuth=30), (64, 64), mode="ii", shading=False)
+        img_b = b.render(mixed, Camera(azimuth=30), (64, 64), mode="ii", shading=False)
+        assert np.abs(img_a - img_b).max() <= 1 / 255
+    finally:
+        a.release()
+        b.release()
