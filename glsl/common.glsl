@@ -7,6 +7,7 @@ uniform float u_block_size;   // samples per block edge at level 0
 uniform usampler3D u_index;   // per block: atlas origin xyz (texels), level | reach << 8 (level 255 = invisible)
 uniform sampler3D u_means;    // per block: mean value, normalized like the volume texture
 uniform float u_value_scale;  // texel value -> normalized value u in [0, 1] over [vmin, vmax]
+uniform vec3 u_texel;         // one voxel in texture coordinates (1 / dims)
 
 const uint LEVEL_INVISIBLE = 255u;
 

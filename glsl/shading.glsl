@@ -3,14 +3,12 @@
 uniform bool u_shading;
 uniform vec4 u_material;           // ambient, diffuse, specular, specular power
 uniform mat3 u_normal_matrix;      // texture-space gradient -> world (patient mm) gradient
-uniform vec3 u_texel;              // one voxel in texture coordinates (1 / dims)
+// (u_texel, one voxel in texture coordinates, is declared in common.glsl.) The sampling file
+// provides sample_differences(p): the central differences f(p + h) - f(p - h) along x, y, z,
+// h one voxel, through its own sampling (sampling files may take exact shortcuts).
 
 vec3 gradient_world(vec3 p) {
-    vec3 g = vec3(
-        sample_value(p + vec3(u_texel.x, 0.0, 0.0)) - sample_value(p - vec3(u_texel.x, 0.0, 0.0)),
-        sample_value(p + vec3(0.0, u_texel.y, 0.0)) - sample_value(p - vec3(0.0, u_texel.y, 0.0)),
-        sample_value(p + vec3(0.0, 0.0, u_texel.z)) - sample_value(p - vec3(0.0, 0.0, u_texel.z)));
-    return u_normal_matrix * (g / (2.0 * u_texel));
+    return u_normal_matrix * (sample_differences(p) / (2.0 * u_texel));
 }
 
 // Gradients weaker than this (normalized value per mm, ~0.5 HU/mm on a CT range) have no
