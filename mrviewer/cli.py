@@ -1,4 +1,4 @@
-"""Command line: ``mrviewer info | presets | preprocess | snapshot``.
+"""Command line: ``mrviewer info | presets | preprocess | snapshot | view``.
 
 Every user error (:class:`mrviewer.errors.InputError`) ends as one line on stderr,
 ``mrviewer: error: ...``, and exit status 2, without a traceback.
@@ -184,6 +184,19 @@ def cmd_snapshot(args) -> int:
     return 0
 
 
+def cmd_view(args) -> int:
+    from .viewer import Script, check_display, run_viewer
+    check_display()                      # before reading: no display is a one-line error, exit 2
+    if args.script:
+        Script.load(args.script)         # a bad script fails before the window opens
+    from pathlib import Path
+    if not Path(args.screenshot_dir).is_dir():
+        raise InputError(f"--screenshot-dir {args.screenshot_dir}: not a folder")
+    vol = _read(args)
+    tf = _tf(args, vol)
+    return run_viewer(vol, tf, args)
+
+
 def _positive(text: str) -> float:
     try:
         v = float(text)
@@ -233,6 +246,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="GLSL 3.3 fragment pass (default) or GLSL 4.3 compute shader")
     p.add_argument("--repeat", action="store_true", help="render twice and report the second (warm) frame time")
     p.set_defaults(func=cmd_snapshot)
+
+    p = sub.add_parser("view", help="desktop viewer: a window with the TF presets, TF editor and LOD report")
+    _add_volume_args(p)
+    _add_pre_args(p)
+    p.add_argument("--mode", choices=("full", "nb", "ii"), default="ii", help="sampling of the refined image (default ii)")
+    p.add_argument("--size", type=_size, default=(1280, 800), help="window WxH (default 1280x800)")
+    p.add_argument("--azimuth", type=float, default=0.0, help="degrees; 0 = anterior view (default)")
+    p.add_argument("--elevation", type=float, default=0.0, help="degrees; positive looks from above")
+    p.add_argument("--zoom", type=_positive, default=1.0, help="1 fits the volume's bounding sphere")
+    p.add_argument("--step", type=_positive, default=0.5, help="ray step in voxels of the smallest spacing (default 0.5)")
+    p.add_argument("--background", type=_color, default=(0.10, 0.10, 0.12, 1.0),
+                   help="black, white, #rrggbb, r,g,b (default 0.1,0.1,0.12)")
+    p.add_argument("--no-shading", action="store_true", help="start with gradient shading off (key l)")
+    p.add_argument("--no-interaction-lod", action="store_true",
+                   help="render every frame at full quality (default: nb, 2x step, lower resolution while dragging)")
+    p.add_argument("--screenshot-dir", default=".", help="folder for the PNGs of keys s / S (default .)")
+    p.add_argument("--script", default=None, metavar="FILE",
+                   help="JSON list of timed input actions (tests, demos; see mrviewer.viewer.Script)")
+    p.set_defaults(func=cmd_view)
     return parser
 
 

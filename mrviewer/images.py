@@ -39,6 +39,9 @@ def write_image(path, img: np.ndarray) -> Path:
         pixels, fmt = np.ascontiguousarray(img, dtype=np.float32), oiio.FLOAT
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=ext, dir=path.parent)
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)       # mkstemp makes 0600; an image is an ordinary file
     try:
         out = oiio.ImageOutput.create(tmp)
         if out is None:

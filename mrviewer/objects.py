@@ -215,13 +215,23 @@ class MultiResolutionObject(VolumeRenderObject):
         With ``levels``: pack the invisible blocks too (no mean fall-back; eq. 4.6 tests).
     use_cache : bool
         Use the fingerprint cache for the pyramid.
+    incremental : bool
+        Re-pack incrementally on TF / budget changes (:func:`mrviewer.packing.repack`): blocks
+        whose level is unchanged stay where they are, only the blocks whose visibility or level
+        changed are packed and uploaded (``texture.write`` of their cells); the atlas keeps its
+        shape while it fits the budget, else (and when the free cells do not suffice) a full
+        re-pack. Off by default (then the atlas shape is always the LOD selection's).
     """
 
     mode_default = "ii"
 
     def __init__(self, ctx, volume, tf, camera: Camera | None = None, *, budget_mb: float = 32.0,
                  block_size: int = 16, use_cache: bool = True, force_level: int | None = None,
-                 levels=None, pack_invisible: bool = False, progress: bool = True):
+                 levels=None, pack_invisible: bool = False, progress: bool = True, incremental: bool = False):
+        self.incremental = incremental
+        self._written = None       # block ids the last incremental re-pack wrote (only those are uploaded)
+        #: What the last re-pack did: incremental (bool), blocks written, LOD + pack and upload seconds.
+        self.last_repack = {}
         self.budget_mb = budget_mb
         self.force_level = force_level
         self.levels_override = levels
@@ -244,21 +254,62 @@ class MultiResolutionObject(VolumeRenderObject):
         return self.pre.report
 
     def _repack(self) -> None:
+        import time
+        self._written = None
+        t0 = time.perf_counter()
+        if (self.incremental and self.pre is not None and self._atlas is not None and self.force_level is None
+                and self.levels_override is None):
+            from dataclasses import replace
+            from .lod import select_lod
+            from .packing import repack
+            from .pipeline import bytes_per_voxel
+            levels, report = select_lod(self.pre.pyramid, self.tf, self.budget_mb,
+                                        bytes_per_voxel=bytes_per_voxel(self.volume.voxels.dtype),
+                                        max_texture=self.max_texture)
+            res = repack(self.pre.atlas, self.volume.voxels, self.pre.pyramid, levels, report)
+            if res is not None:
+                atlas, self._written = res
+                dt = time.perf_counter() - t0
+                self.pre = replace(self.pre, atlas=atlas, report=atlas.report, timings={"metadata": 0.0, "pack": dt})
+                self.last_repack = {"incremental": True, "written": int(len(self._written)), "pack_s": dt}
+                return
         self.pre = preprocess(self.volume, self.tf, self.budget_mb, block_size=self.block_size,
                               use_cache=self.use_cache, max_texture=self.max_texture,
                               force_level=self.force_level, levels=self.levels_override,
                               pack_invisible=self.pack_invisible, progress=self.progress,
                               pyramid=self.pre.pyramid if self.pre is not None else None)
+        self.last_repack = {"incremental": False, "written": int((self.pre.atlas.levels >= 0).sum()),
+                            "pack_s": time.perf_counter() - t0}
 
     def _upload_index(self) -> None:
         if self.pre is None or self.pre.report is None:
             return
+        import time
+        t0 = time.perf_counter()
         atlas = self.pre.atlas
-        if self._atlas is not None:
-            self._atlas.release()
-        self._atlas = self._texture3d(encode(atlas.data, self.vmin, self.vmax, self.encoding), 1,
-                                      self.encoding[0], linear=True)
+        written, self._written = self._written, None
+        if written is not None and self._atlas is not None and tuple(self._atlas.size) == atlas.shape_xyz:
+            bs = atlas.block_size
+            Z, Y, X = atlas.data.shape
+            origin = atlas.index.reshape(-1, 4)[:, :3].astype(np.int64)
+            lv = atlas.levels.astype(np.int64)
+            for level in np.unique(lv[written]):           # only the cells of the blocks written
+                ids = written[lv[written] == level]
+                s = bs >> int(level)
+                o = origin[ids]
+                a6 = atlas.data.reshape(Z // s, s, Y // s, s, X // s, s)
+                blocks = encode(a6[o[:, 2] // s, :, o[:, 1] // s, :, o[:, 0] // s, :], self.vmin, self.vmax,
+                                self.encoding)
+                for k in range(len(ids)):
+                    self._atlas.write(np.ascontiguousarray(blocks[k]).tobytes(),
+                                      viewport=(int(o[k, 0]), int(o[k, 1]), int(o[k, 2]), s, s, s))
+        else:
+            if self._atlas is not None:
+                self._atlas.release()
+            self._atlas = self._texture3d(encode(atlas.data, self.vmin, self.vmax, self.encoding), 1,
+                                          self.encoding[0], linear=True)
         self._set_index(atlas.index, atlas.means)
+        self.last_repack["upload_s"] = time.perf_counter() - t0
 
     def set_transfer_function(self, tf) -> None:
         self.tf = tf

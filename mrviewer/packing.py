@@ -168,11 +168,100 @@ def pack(voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray, report: 
             o = origin[chunk] // s
             a6[o[:, 2], :, o[:, 1], :, o[:, 0], :] = src
     nbz, nby, nbx = pyramid.grid
-    index = np.zeros((pyramid.n_blocks, 4), dtype=np.uint16)
+    return Atlas(data=data, index=build_index(lv, origin, pyramid.grid),
+                 means=pyramid.bmean.reshape(nbz, nby, nbx).copy(), levels=lv.astype(np.int8),
+                 block_size=bs, grid=pyramid.grid, report=report)
+
+
+def build_index(levels: np.ndarray, origin: np.ndarray, grid) -> np.ndarray:
+    """The index (nbz, nby, nbx, 4) uint16 from levels (-1 invisible) and atlas origins (n, 3)."""
+    nbz, nby, nbx = grid
+    lv = np.asarray(levels).astype(np.int64)
+    index = np.zeros((lv.size, 4), dtype=np.uint16)
     vis = lv >= 0
     index[vis, :3] = origin[vis]
     reach = neighbourhood_max_level(lv.reshape(nbz, nby, nbx)).ravel().astype(np.int64)
-    index[:, 3] = np.where(vis, lv.astype(np.int64), INDEX_INVISIBLE) | (reach << 8)
-    return Atlas(data=data, index=index.reshape(nbz, nby, nbx, 4),
-                 means=pyramid.bmean.reshape(nbz, nby, nbx).copy(), levels=lv.astype(np.int8),
-                 block_size=bs, grid=pyramid.grid, report=report)
+    index[:, 3] = np.where(vis, lv, INDEX_INVISIBLE) | (reach << 8)
+    return index.reshape(nbz, nby, nbx, 4)
+
+
+def repack(previous: Atlas, voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray,
+           report: LodReport) -> tuple[Atlas, np.ndarray] | None:
+    """Incremental packing after a TF or budget change (the thesis's future work, section 6).
+
+    Blocks whose level is unchanged keep their place and texels in ``previous``; only blocks
+    whose visibility or level changed are written, into free cells of the previous atlas
+    (cells of blocks that became invisible or changed level are free again; free space is
+    found at the granularity of the smallest block, so freed small cells merge). The atlas
+    keeps its shape, which must fit the budget of ``report``.
+
+    Returns ``(atlas, written)``: the new Atlas, whose ``data`` is ``previous.data`` updated in
+    place (``previous`` is consumed), and the ids of the blocks written (what a texture
+    manager must upload). Returns None when the grid differs, the previous atlas exceeds the
+    budget, or its free cells cannot hold the changed blocks: then :func:`pack` from scratch.
+    Sampling reads only inside a block's own cell, so stale texels in free cells are harmless.
+    """
+    bs = pyramid.block_size
+    lv = np.asarray(levels).astype(np.int64)
+    old = np.asarray(previous.levels).astype(np.int64)
+    if tuple(previous.grid) != tuple(pyramid.grid) or old.shape != lv.shape or previous.block_size != bs:
+        return None
+    X, Y, Z = previous.shape_xyz
+    budget_voxels = report.budget_mb * 2 ** 20 / report.bytes_per_voxel
+    if X * Y * Z > budget_voxels or any(d > m for d, m in zip((X, Y, Z), (2 ** 31,) * 3)):
+        return None
+    flat = previous.index.reshape(-1, 4)
+    present = np.unique(lv[lv >= 0])
+    g = bs >> int(present.max()) if present.size else bs        # occupancy cell edge (texels)
+
+    def place(keep):
+        """Origins (n, 3) with the kept blocks in place and the others in free cells, or None."""
+        need = np.flatnonzero((lv >= 0) & ~keep)
+        origin = np.full((lv.size, 3), -1, dtype=np.int64)
+        origin[keep] = flat[keep, :3].astype(np.int64)
+        occ = np.zeros((Z // g, Y // g, X // g), dtype=bool)
+
+        def cells_view(level):
+            c = (bs >> int(level)) // g
+            return occ.reshape(occ.shape[0] // c, c, occ.shape[1] // c, c, occ.shape[2] // c, c), bs >> int(level)
+
+        for level in np.unique(lv[keep]):
+            ids = np.flatnonzero(keep & (lv == level))
+            v6, s = cells_view(level)
+            o = origin[ids] // s
+            v6[o[:, 2], :, o[:, 1], :, o[:, 0], :] = True
+        for level in np.unique(lv[need]):                  # largest blocks first
+            ids = need[lv[need] == level]
+            v6, s = cells_view(level)
+            free = np.argwhere(~v6.any(axis=(1, 3, 5)))    # (k, 3) cell z, y, x
+            if len(free) < ids.size:
+                return None
+            pick = free[:ids.size]
+            v6[pick[:, 0], :, pick[:, 1], :, pick[:, 2], :] = True
+            origin[ids] = pick[:, ::-1] * s
+        return origin, need
+
+    unchanged = (lv == old) & (lv >= 0)
+    # First keep every unchanged block; when freed cells are too fragmented for the blocks that
+    # grew, keep only the unchanged full-resolution blocks (whole slots, the costly ones to
+    # gather) and re-place the small ones, which then pack as tightly as a full pack.
+    placed = place(unchanged) or place(unchanged & (lv == 0))
+    if placed is None:
+        return None
+    origin, need = placed
+    data = previous.data
+    for level in np.unique(lv[need]):
+        ids = need[lv[need] == level]
+        s = bs >> int(level)
+        a6 = data.reshape(Z // s, s, Y // s, s, X // s, s)
+        src = gather_level0(voxels, ids, bs, pyramid.pad_value) if level == 0 else pyramid.levels[int(level)][ids]
+        o = origin[ids] // s
+        a6[o[:, 2], :, o[:, 1], :, o[:, 0], :] = src
+    if (X, Y, Z) != tuple(report.atlas_shape):
+        from dataclasses import replace
+        report = replace(report, atlas_shape=(X, Y, Z))
+    nbz, nby, nbx = pyramid.grid
+    atlas = Atlas(data=data, index=build_index(lv, origin, pyramid.grid),
+                  means=pyramid.bmean.reshape(nbz, nby, nbx).copy(), levels=lv.astype(np.int8),
+                  block_size=bs, grid=pyramid.grid, report=report)
+    return atlas, need

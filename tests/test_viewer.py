@@ -1,0 +1,374 @@
+"""The desktop viewer, ``mrviewer view``: a real window under Xvfb, real screenshots from the X server.
+
+The viewer runs in a subprocess on the embedded sample CT, driven by ``--script`` (actions that
+call the same handlers as the window's mouse and key callbacks) and, for one drag and one key,
+by real X input through xdotool (XTEST). At each ``pause`` the viewer prints its window id and
+state and waits; the test then takes a screenshot of the window with ``xwd`` (the X server's
+pixels, not an offscreen buffer) and checks them. Xvfb, xwd (x11-apps) and xdotool are Debian
+packages that ``.ci/run`` installs; without them these tests fail, they never skip.
+"""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import re
+import shutil
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BACKGROUND = (0.2, 0.3, 0.4)
+BG8 = np.array([round(c * 255) for c in BACKGROUND])
+
+
+def _need(tool: str, package: str) -> str:
+    exe = shutil.which(tool)
+    if exe is None:
+        pytest.fail(f"{tool} is not installed: the viewer tests need it (Debian: apt-get install {package}; "
+                    f".ci/run installs it when missing)", pytrace=False)
+    return exe
+
+
+def read_xwd(path) -> np.ndarray:
+    """An XWD file (``xwd`` output, ZPixmap, 24/32-bit TrueColor) as (H, W, 3) uint8."""
+    b = Path(path).read_bytes()
+    h = struct.unpack(">25I", b[:100])
+    header_size, _, fmt, depth, width, height = h[:6]
+    byte_order, bits_per_pixel, bytes_per_line = h[7], h[11], h[12]
+    red_mask, green_mask, blue_mask = h[14], h[15], h[16]
+    ncolors = h[19]
+    assert fmt == 2 and bits_per_pixel == 32, f"unexpected XWD format {fmt}, {bits_per_pixel} bpp"
+    offset = header_size + 12 * ncolors
+    raw = np.frombuffer(b, dtype="<u4" if byte_order == 0 else ">u4", count=height * bytes_per_line // 4,
+                        offset=offset).reshape(height, bytes_per_line // 4)[:, :width]
+
+    def channel(mask):
+        shift = (mask & -mask).bit_length() - 1
+        return ((raw & mask) >> shift).astype(np.uint8)
+
+    return np.stack([channel(red_mask), channel(green_mask), channel(blue_mask)], axis=-1)
+
+
+@pytest.fixture(scope="module")
+def xvfb():
+    """A private X server (Xvfb picks a free display number itself with -displayfd)."""
+    exe = _need("Xvfb", "xvfb")
+    proc = subprocess.Popen([exe, "-displayfd", "1", "-screen", "0", "1280x800x24", "-nolisten", "tcp"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = [None]
+    t = threading.Thread(target=lambda: line.__setitem__(0, proc.stdout.readline()), daemon=True)
+    t.start()
+    t.join(20)
+    if not line[0] or not line[0].strip().isdigit():
+        proc.kill()
+        pytest.fail(f"Xvfb did not start: {proc.stderr.read() if proc.poll() is not None else 'no display number in 20 s'}",
+                    pytrace=False)
+    display = f":{line[0].strip()}"
+    yield display
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def _env(**extra):
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.update(extra)
+    return env
+
+
+def test_view_without_display_is_one_line_exit_2(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "mrviewer", "view"], cwd=tmp_path, env=_env(),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("mrviewer: error: no display") and "mrviewer snapshot" in lines[0], lines[0]
+    assert r.stdout == ""
+
+
+def test_view_bad_script_is_one_line_exit_2(tmp_path, xvfb):
+    bad = tmp_path / "bad.json"
+    bad.write_text('[{"spin": 3}]')
+    r = subprocess.run([sys.executable, "-m", "mrviewer", "view", "--script", str(bad)], cwd=tmp_path,
+                       env=_env(DISPLAY=xvfb), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "action 0" in r.stderr
+
+
+class _Viewer:
+    """The viewer subprocess: its stdout lines through a queue, stdin to resume a pause."""
+
+    def __init__(self, args, display, cwd):
+        self.err = open(cwd / "viewer.stderr", "w+")
+        self.proc = subprocess.Popen([sys.executable, "-m", "mrviewer", "view", *args], cwd=cwd,
+                                     env=_env(DISPLAY=display, MRVIEWER_CACHE=str(cwd / "cache")),
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.err, text=True)
+        self.lines = queue.Queue()
+        threading.Thread(target=self._pump, daemon=True).start()
+        self.out = []
+
+    def _pump(self):
+        for line in self.proc.stdout:
+            self.lines.put(line)
+        self.lines.put(None)
+
+    def next_line(self, timeout=90.0) -> str:
+        try:
+            line = self.lines.get(timeout=timeout)
+        except queue.Empty:
+            line = None
+        if line is None:
+            self.err.seek(0)
+            pytest.fail(f"viewer stopped or hung; stdout so far:\n{''.join(self.out)}\nstderr:\n{self.err.read()[-3000:]}",
+                        pytrace=False)
+        self.out.append(line)
+        return line
+
+    def resume(self):
+        self.proc.stdin.write("\n")
+        self.proc.stdin.flush()
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(10)
+        self.err.close()
+
+
+def _diff(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.abs(a.astype(np.float32) - b.astype(np.float32)).mean())
+
+
+def test_viewer_under_xvfb(tmp_path, xvfb):
+    xwd = _need("xwd", "x11-apps")
+    xdotool = _need("xdotool", "xdotool")
+    display_env = _env(DISPLAY=xvfb)
+    shot = tmp_path / "volume.png"
+    winshot = tmp_path / "window_gl.png"
+    script = [
+        {"pause": "bone"},                       # initial: CT-Bone, ii, refined
+        {"preset": "skin"}, {"pause": "skin"},
+        {"rotate": [60, 0]}, {"pause": "rotated"},
+        {"mode": "nb"}, {"pause": "nb"},
+        # the test sends a real X drag and key "3" here (xdotool), handled in these frames:
+        {"frames": 4}, {"pause": "xinput"},
+        {"mode": "nb"}, {"pause": "nb2"},
+        {"budget": 0.5}, {"pause": "budget"},
+        # the test clicks into the TF editor here (xdotool): a new opacity point
+        {"frames": 4}, {"pause": "tf_click"},
+        {"tf_drag": [[-750.0, 0.0], [-700.0, 0.06]]}, {"pause": "tf_drag"},
+        {"screenshot": str(shot)}, {"screenshot_window": str(winshot)},
+        {"zoom": 2}, {"pan": [20, 0]}, {"reset": True}, {"settle": True}, {"print": "end"},
+        {"quit": True},
+    ]
+    (tmp_path / "script.json").write_text(json.dumps(script))
+    t0 = time.perf_counter()
+    v = _Viewer(["--size", "640x480", "--background", ",".join(map(str, BACKGROUND)), "--script", "script.json"],
+                xvfb, tmp_path)
+    shots, states = {}, {}
+    try:
+        while True:
+            line = v.next_line()
+            if "GL resources released" in line:
+                break
+            m = re.match(r"mrviewer: script: state end (.*)$", line.strip())
+            if m:
+                states["end"] = json.loads(m.group(1))
+            m = re.match(r"mrviewer: script: paused (\S+) window=(0x[0-9a-f]+) state=(.*)$", line.strip())
+            if not m:
+                continue
+            tag, wid, state = m.group(1), m.group(2), json.loads(m.group(3))
+            out = tmp_path / f"{tag}.xwd"
+            subprocess.run([xwd, "-silent", "-id", wid, "-out", str(out)], env=display_env, check=True, timeout=30)
+            shots[tag], states[tag] = read_xwd(out), state
+            if tag == "nb":
+                # real X input: a 100-pixel left drag in the render area, then key "3" (mode full)
+                subprocess.run([xdotool, "mousemove", "--window", wid, "200", "240", "mousedown", "1",
+                                "mousemove", "--window", wid, "150", "240", "mousemove", "--window", wid, "100", "240",
+                                "mouseup", "1", "key", "3"], env=display_env, check=True, timeout=30)
+            if tag == "budget":
+                # real X input: a click into the TF editor's plot at -850 HU, opacity 0.7
+                x0, y0, w, h = state["tf_canvas"]["rect"]
+                lo, hi = state["tf_canvas"]["range"]
+                x = int(round(x0 + (-850.0 - lo) / (hi - lo) * w))
+                y = int(round(y0 + 0.3 * h))
+                assert y < 478, "the TF editor's plot is below the window"
+                subprocess.run([xdotool, "mousemove", "--window", wid, str(x), str(y), "click", "1",
+                                "mousemove", "--window", wid, "100", "100"], env=display_env, check=True, timeout=30)
+            v.resume()
+        assert v.proc.wait(30) == 0
+    finally:
+        v.close()
+    elapsed = time.perf_counter() - t0
+
+    from mrviewer.images import read_image, write_image
+    for tag, img in shots.items():              # kept beside the test's tmp_path for a person to look at
+        write_image(tmp_path / f"{tag}.png", img.astype(np.float32) / 255.0)
+    bone = shots["bone"]
+    assert bone.shape == (480, 640, 3), bone.shape
+    area_w = states["bone"]["area_px"][0]
+    assert 300 <= area_w < 640 and states["bone"]["panel_px"] == 640 - area_w
+
+    def area(img):
+        return img[:, :area_w]
+
+    # the volume is visible: a good part of the render area is not the background
+    for tag in ("bone", "skin", "rotated", "xinput", "budget"):
+        fg = np.abs(area(shots[tag]).astype(int) - BG8).max(axis=-1) > 40
+        assert 0.08 < fg.mean() < 0.9, (tag, fg.mean())
+    # the panel is there: imgui's dark window background with light text, not the clear colour
+    panel = shots["bone"][:, area_w + 2:]
+    near_bg = (np.abs(panel.astype(int) - BG8).max(axis=-1) < 12).mean()
+    text = (panel.min(axis=-1) > 200).mean()
+    dark = (panel.max(axis=-1) < 40).mean()
+    assert near_bg < 0.05 and text > 0.005 and dark > 0.3, (near_bg, text, dark)
+    # the image changes with the preset and with the rotation (measured: 7.5 and 7.9 grey levels)
+    assert states["skin"]["preset"] == "skin" and states["bone"]["preset"] == "CT-Bone"
+    assert _diff(area(shots["bone"]), area(shots["skin"])) > 2.5
+    assert states["rotated"]["camera"][0] == pytest.approx(60.0)
+    assert _diff(area(shots["skin"]), area(shots["rotated"])) > 2.5
+    # mode switch: the refined image is made in that mode at the full step
+    assert states["rotated"]["refined"].startswith("ii ") and "step 0.5" in states["rotated"]["refined"]
+    assert states["nb"]["mode"] == "nb" and states["nb"]["refined"].startswith("nb ")
+    # real X input: the drag orbited by 100 px x 0.4 deg/px, the key switched to full
+    assert states["xinput"]["camera"][0] == pytest.approx(100.0, abs=0.5)
+    assert states["xinput"]["mode"] == "full" and states["xinput"]["refined"].startswith("full ")
+    assert _diff(area(shots["nb"]), area(shots["xinput"])) > 2.5
+    # budget: re-packed with lower levels under 0.5 MB (the sample needs about 5 MB at level 0)
+    b = states["budget"]
+    assert b["budget_mb"] == 0.5 and b["atlas_mb"] <= 0.5 and sum(b["blocks_per_level"][1:]) > 0
+    assert b["reduction"] > states["nb2"]["reduction"] and b["last_repack_s"] is not None
+    assert _diff(area(shots["nb2"]), area(shots["budget"])) > 0.5
+    # TF editor: a real click added an opacity point (re-packed), a scripted drag another one
+    assert states["tf_click"]["tf_points"] == b["tf_points"] + 1, states["tf_click"]
+    assert states["tf_click"]["preset"] == "skin (edited)"
+    assert states["tf_click"]["invisible"] < b["invisible"]      # -850 HU now shows: air blocks are visible
+    assert _diff(area(shots["budget"]), area(shots["tf_click"])) > 2.5
+    assert states["tf_drag"]["tf_points"] == b["tf_points"] + 2
+    assert _diff(area(shots["tf_click"]), area(shots["tf_drag"])) > 0.2
+    # reset view
+    assert states["end"]["camera"] == [0.0, 0.0, 1.0, [0.0, 0.0]]
+    # the PNG keys' code paths
+    vol = read_image(shot)
+    assert vol.shape[:2] == (480, area_w)
+    win = read_image(winshot)
+    assert win.shape[:2] == (480, 640)
+    assert elapsed < 120, elapsed
+
+
+# --------------------------------------------------------------------------------------------
+# headless parts of the viewer: RayCaster.draw, incremental re-packing, the TF editor's model
+# --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sample():
+    from mrviewer.reading import read_volume, sample_path
+    return read_volume(sample_path())
+
+
+def test_draw_into_framebuffer_matches_render(gl_ctx, sample):
+    """RayCaster.draw (the window path) gives render()'s image, also when refined in scissored strips."""
+    from mrviewer.camera import Camera
+    from mrviewer.objects import MultiResolutionObject
+    from mrviewer.raycast import RayCaster
+    from mrviewer.transfer import load_preset
+    w, h = 72, 56
+    with MultiResolutionObject(gl_ctx, sample, load_preset("skin"), budget_mb=2, progress=False) as obj, \
+            RayCaster(gl_ctx) as rc:
+        cam = Camera(azimuth=30, elevation=10)
+        tex = gl_ctx.texture((w, h), 4, dtype="f4")
+        fbo = gl_ctx.framebuffer(color_attachments=[tex])
+        try:
+            for mode in ("nb", "ii"):
+                ref = rc.render(obj, cam, (w, h), mode=mode)
+                fbo.clear(0.0, 0.0, 0.0, 0.0)
+                rc.draw(obj, cam, (w, h), fbo, mode=mode)
+                got = np.frombuffer(tex.read(), np.float32).reshape(h, w, 4)[::-1]
+                assert np.array_equal(got, ref), mode
+                fbo.clear(0.0, 0.0, 0.0, 0.0)
+                for y0 in range(0, h, 10):                    # strips, as the viewer refines
+                    rc.draw(obj, cam, (w, h), fbo, mode=mode, scissor=(0, y0, w, min(10, h - y0)))
+                got = np.frombuffer(tex.read(), np.float32).reshape(h, w, 4)[::-1]
+                assert np.array_equal(got, ref), mode
+        finally:
+            fbo.release()
+            tex.release()
+
+
+def test_incremental_repack_matches_full_repack(gl_ctx, sample):
+    """Only changed blocks are written, yet every block's texels and the images equal a full pack's."""
+    from mrviewer.camera import Camera
+    from mrviewer.objects import MultiResolutionObject
+    from mrviewer.raycast import RayCaster
+    from mrviewer.transfer import load_preset
+    from mrviewer.packing import index_levels
+    seen_incremental = 0
+    for budget in (32.0, 1.0):
+        inc = MultiResolutionObject(gl_ctx, sample, load_preset("CT-Bone"), budget_mb=budget, progress=False,
+                                    incremental=True)
+        full = MultiResolutionObject(gl_ctx, sample, load_preset("CT-Bone"), budget_mb=budget, progress=False)
+        rc = RayCaster(gl_ctx)
+        try:
+            for name in ("skin", "CT-AAA", "CT-Bone", "bone", "skin"):
+                tf = load_preset(name)
+                inc.set_transfer_function(tf)
+                full.set_transfer_function(tf)
+                a, b = inc.pre.atlas, full.pre.atlas
+                assert np.array_equal(a.levels, b.levels), name
+                assert a.report.counts == b.report.counts and a.report.invisible == b.report.invisible
+                assert np.prod(a.shape_xyz) * a.report.bytes_per_voxel <= budget * 2 ** 20
+                ia, ib = a.index.reshape(-1, 4), b.index.reshape(-1, 4)
+                assert np.array_equal(ia[:, 3], ib[:, 3])               # levels and reach
+                for blk in np.flatnonzero(a.levels >= 0):
+                    s = a.block_size >> int(index_levels(ia[blk]))
+                    (xa, ya, za), (xb, yb, zb) = ia[blk, :3], ib[blk, :3]
+                    assert np.array_equal(a.data[za:za + s, ya:ya + s, xa:xa + s], b.data[zb:zb + s, yb:yb + s, xb:xb + s])
+                if inc.last_repack["incremental"]:
+                    seen_incremental += 1
+                    assert inc.last_repack["written"] < int((a.levels >= 0).sum())
+                for mode in ("nb", "ii"):            # the GPU atlas got the written blocks
+                    ra = rc.render(inc, Camera(azimuth=30), (64, 64), mode=mode)
+                    rb = rc.render(full, Camera(azimuth=30), (64, 64), mode=mode)
+                    assert np.abs(ra - rb).max() < 1e-3, (budget, name, mode)
+        finally:
+            rc.release()
+            inc.release()
+            full.release()
+    assert seen_incremental >= 4
+
+
+def test_tf_editor_model_add_move_remove():
+    from mrviewer.tf_editor import TFEditModel
+    from mrviewer.transfer import load_preset
+    tf = load_preset("skin")
+    changes = []
+    m = TFEditModel(tf, on_change=lambda t, final: changes.append((t, final)))
+    n = len(tf.opacity)
+    m.press(-800.0, 0.3, "left", tol_value=20.0, tol_y=0.05)         # empty spot: a new point, dragged
+    assert len(m.tf.opacity) == n + 1 and m.dragging and changes[-1][1] is False
+    i = m.selected
+    m.drag(-5000.0, 1.7)                                               # clamped to its neighbours / [0, 1]
+    assert m.tf.opacity[i, 0] == m.tf.opacity[i - 1, 0] and m.tf.opacity[i, 1] == 1.0
+    m.release()
+    assert changes[-1][1] is True and m.tf.name == "skin (edited)"
+    assert np.all(np.diff(m.tf.opacity[:, 0]) >= 0)
+    m.press(float(m.tf.opacity[2, 0]), float(m.tf.opacity[2, 1]), "right", tol_value=1.0, tol_y=0.01)
+    assert len(m.tf.opacity) == n and changes[-1][1] is True
+    m.target = "color"
+    k = len(m.tf.color)
+    m.add_point(500.0)
+    assert len(m.tf.color) == k + 1
+    m.set_color(m.selected, (0.0, 1.0, 0.0))
+    assert np.allclose(m.tf.evaluate(np.array([500.0]))[0, :3], (0.0, 1.0, 0.0))
+    assert tf.name == "skin" and len(tf.opacity) == n                 # TFs are values: the preset is untouched
