@@ -143,14 +143,15 @@ def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
     return statistics.median(ts), ts
 
 
-def _preprocess_once(voxels, tf):
+def _preprocess_once(voxels, tf, budget_mb: float | None = None):
     from mrviewer.blocking import build_pyramid
     from mrviewer.lod import select_lod
     from mrviewer.packing import pack
+    budget_mb = BUDGET_MB if budget_mb is None else budget_mb
     t0 = time.perf_counter()
     pyr = build_pyramid(voxels, BLOCK)
     t1 = time.perf_counter()
-    levels, report = select_lod(pyr, tf, BUDGET_MB)
+    levels, report = select_lod(pyr, tf, budget_mb)
     t2 = time.perf_counter()
     atlas = pack(voxels, pyr, levels, report)
     t3 = time.perf_counter()
@@ -168,15 +169,15 @@ def _vm_hwm_kib() -> int | None:
     return None
 
 
-def _rss_child(npy: str) -> None:
+def _rss_child(npy: str, preset: str | None = None, budget_mb: float | None = None) -> None:
     """Child process: load the volume, then pre-process it; print the peak RSS before and after (KiB).
 
     Two measures: ru_maxrss, and VmHWM after resetting it (``5 > /proc/self/clear_refs``, Linux).
     """
     from mrviewer.transfer import load_preset
-    tf = load_preset(PRESET)
+    tf = load_preset(preset or PRESET)
     voxels = np.load(npy, allow_pickle=False)
-    _preprocess_once(voxels[:BLOCK, :BLOCK, :BLOCK].copy(), tf)  # imports, thread pool: not counted
+    _preprocess_once(voxels[:BLOCK, :BLOCK, :BLOCK].copy(), tf, budget_mb)  # imports, thread pool: not counted
     gc.collect()
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     try:
@@ -184,14 +185,15 @@ def _rss_child(npy: str) -> None:
         hwm_before = _vm_hwm_kib()
     except OSError:
         hwm_before = None
-    _preprocess_once(voxels, tf)
+    _preprocess_once(voxels, tf, budget_mb)
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     hwm_after = _vm_hwm_kib() if hwm_before is not None else None
     print(json.dumps({"before_kib": before, "after_kib": after, "hwm_before_kib": hwm_before,
                       "hwm_after_kib": hwm_after}))
 
 
-def _rss_delta(voxels: np.ndarray) -> tuple[float | None, float | None]:
+def _rss_delta(voxels: np.ndarray, preset: str | None = None,
+               budget_mb: float | None = None) -> tuple[float | None, float | None]:
     """Peak RSS growth (bytes) of pre-processing ``voxels`` in a fresh process: (ru_maxrss, VmHWM)."""
     with tempfile.TemporaryDirectory() as d:
         npy = os.path.join(d, "v.npy")
@@ -199,8 +201,9 @@ def _rss_delta(voxels: np.ndarray) -> tuple[float | None, float | None]:
         # Through a shell that *forks* python: a process exec'd straight from this (large) one
         # inherits its ru_maxrss (Linux keeps the high-water mark across execve), which would
         # hide the child's own peak; a forked grandchild of a small shell starts from zero.
-        cmd = ['/bin/sh', '-c', '"$0" "$1" --rss-child "$2"; exit $?', sys.executable,
-               str(Path(__file__).resolve()), npy]
+        cmd = ['/bin/sh', '-c', '"$0" "$1" --rss-child "$2" --preset "$3" --budget "$4"; exit $?',
+               sys.executable, str(Path(__file__).resolve()), npy, preset or PRESET,
+               str(BUDGET_MB if budget_mb is None else budget_mb)]
         try:
             out = subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600).stdout
         except (subprocess.SubprocessError, OSError) as exc:
@@ -211,15 +214,22 @@ def _rss_delta(voxels: np.ndarray) -> tuple[float | None, float | None]:
     return (r["after_kib"] - r["before_kib"]) * 1024.0, hwm
 
 
-def bench_volume(name: str, vol, tf, repeats: int, read_s: float | None = None, rss: bool = True) -> dict:
-    """Every figure for one volume (a mrviewer Volume)."""
+def bench_volume(name: str, vol, tf, repeats: int, read_s: float | None = None, rss: bool = True, *,
+                 budget_mb: float | None = None, preset: str | None = None) -> dict:
+    """Every figure for one volume (a mrviewer Volume).
+
+    ``tf`` is the TransferFunction; ``preset`` its name (for the record and the peak-RSS child;
+    default PRESET), ``budget_mb`` the texture budget (default BUDGET_MB).
+    """
     from mrviewer import cache
+    budget_mb = BUDGET_MB if budget_mb is None else float(budget_mb)
+    preset = preset or PRESET
     voxels = vol.voxels
     nbytes = voxels.nbytes
     res: dict = {"name": name, "shape_zyx": list(voxels.shape), "dtype": str(voxels.dtype),
                  "bytes": int(nbytes), "spacing_xyz_mm": [float(s) for s in vol.spacing],
                  "value_range": [float(voxels.min()), float(voxels.max())], "read_s": read_s,
-                 "preset": PRESET, "budget_mb": BUDGET_MB, "block_size": BLOCK, "repeats": repeats}
+                 "preset": preset, "budget_mb": budget_mb, "block_size": BLOCK, "repeats": repeats}
 
     copy_s, copy_runs = _median_time(voxels.copy, repeats)
     res["copy_s"], res["copy_runs_s"] = copy_s, copy_runs
@@ -227,7 +237,7 @@ def bench_volume(name: str, vol, tf, repeats: int, read_s: float | None = None, 
     runs = []
     for _ in range(repeats):
         gc.collect()
-        pyr, atlas, report, t = _preprocess_once(voxels, tf)
+        pyr, atlas, report, t = _preprocess_once(voxels, tf, budget_mb)
         runs.append(t)
     for k in ("metadata", "lod", "pack", "total"):
         res[f"{k}_s"] = statistics.median(r[k] for r in runs)
@@ -248,7 +258,7 @@ def bench_volume(name: str, vol, tf, repeats: int, read_s: float | None = None, 
     tracemalloc.start()
     tracemalloc.reset_peak()
     try:
-        _preprocess_once(voxels, tf)
+        _preprocess_once(voxels, tf, budget_mb)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
@@ -256,7 +266,7 @@ def bench_volume(name: str, vol, tf, repeats: int, read_s: float | None = None, 
     res["tracemalloc_peak_x"] = peak / nbytes
     d = hwm = None
     if rss:
-        d, hwm = _rss_delta(voxels)
+        d, hwm = _rss_delta(voxels, preset, budget_mb)
     res["maxrss_delta_bytes"] = d
     res["maxrss_delta_x"] = None if d is None else d / nbytes
     res["vmhwm_delta_bytes"] = hwm
@@ -286,7 +296,7 @@ def bench_volume(name: str, vol, tf, repeats: int, read_s: float | None = None, 
                 assert p is not None, "warm cache entry did not load"
                 from mrviewer.lod import select_lod
                 from mrviewer.packing import pack
-                levels, report = select_lod(p, tf, BUDGET_MB)
+                levels, report = select_lod(p, tf, budget_mb)
                 pack(voxels, p, levels, report)
                 t3 = time.perf_counter()
                 fp_runs.append(t1 - t0)
@@ -438,9 +448,11 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=None, help="edge of the synthetic volume (default 512)")
     ap.add_argument("--tag", default="", help="suffix of the JSON file name (e.g. 'before')")
     ap.add_argument("--rss-child", metavar="NPY", help=argparse.SUPPRESS)
+    ap.add_argument("--preset", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--budget", type=float, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.rss_child:
-        _rss_child(a.rss_child)
+        _rss_child(a.rss_child, a.preset, a.budget)
         return 0
     run(quick=a.quick, repeats=a.repeats, write=False if a.no_write else None,
         real=False if a.no_real else None, synthetic_n=a.n, tag=a.tag)

@@ -67,8 +67,12 @@ def load(name: str, data_dir: Path | None) -> Volume:
 
 
 def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset, shading=True, *,
-                 deadline: float | None = None, skip: dict | None = None) -> list[dict]:
+                 deadline: float | None = None, skip: dict | None = None, ii_corners: str = "auto",
+                 max_case_s: float | None = None) -> list[dict]:
     """Rows of fps per backend, size and mode for one volume.
+
+    ``max_case_s``: stop a case's frames once they took this long (after at least 2 frames); the
+    row's ``frames`` says how many were timed.
 
     ``skip``: mode -> reason, recorded instead of measured (e.g. ``full`` of a volume too big for
     the machine); ``deadline``: a ``time.monotonic()`` after which the remaining cases are
@@ -84,7 +88,7 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset,
     rows = []
     try:
         for backend in backends:
-            rc = RayCaster(ctx, backend=backend)
+            rc = RayCaster(ctx, backend=backend, ii_corners=ii_corners)
             try:
                 for size in sizes:
                     for mode in modes:
@@ -105,12 +109,14 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset,
                         first = time.perf_counter() - t1
                         times = []
                         for i in range(frames):
+                            if max_case_s is not None and i >= 2 and sum(times) > max_case_s:
+                                break
                             cam = Camera(azimuth=(i + 1) * 360.0 / frames, elevation=10, zoom=1.3)
                             rc.render(obj, cam, (size, size), mode=mode, shading=shading, readback=False)
                             times.append(rc.last_seconds)
                         row = {"volume": name, "dims": list(vol.shape_xyz), "backend": backend, "size": size,
-                               "shading": shading,
-                               "mode": mode, "frames": frames, "fps": frames / sum(times),
+                               "shading": shading, "ii_corners": rc.ii_corners,
+                               "mode": mode, "frames": len(times), "fps": len(times) / sum(times),
                                "median_ms": 1000 * float(np.median(times)), "first_frame_s": first,
                                "budget_mb": budget, "preset": preset, "B": r.counts, "invisible": r.invisible,
                                "reduction": r.reduction, "atlas_mb": r.atlas_mb, "preprocess_upload_s": t_pre}
@@ -127,7 +133,8 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset,
 
 def run(quick: bool = False, volumes=("chest", "head"), sizes=(512, 1024), modes=("nb", "ii", "full"),
         backends=("fragment", "compute"), frames: int = 12, budget: float = 32.0, preset: str = "CT-Bone",
-        data_dir: Path | None = None, out: Path | None = None, ctx=None, shading=(True,)) -> dict:
+        data_dir: Path | None = None, out: Path | None = None, ctx=None, shading=(True,),
+        ii_corners="auto") -> dict:
     own_ctx = ctx is None
     if ctx is None:
         try:
@@ -145,7 +152,8 @@ def run(quick: bool = False, volumes=("chest", "head"), sizes=(512, 1024), modes
         for name in volumes:
             vol = load(name, data_dir)
             for sh in shading:
-                result["rows"] += bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset, sh)
+                result["rows"] += bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset, sh,
+                                               ii_corners=ii_corners)
     if own_ctx:
         ctx.release()
     if out is not None:
@@ -167,12 +175,13 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="CT-Bone")
     p.add_argument("--data-dir", type=Path, default=None)
     p.add_argument("--shading", nargs="+", default=["on"], choices=["on", "off"])
+    p.add_argument("--ii-corners", default="auto", choices=["auto", "sparse", "dense"])
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
     out = a.out or ROOT / "benchmarks" / "results" / (
         f"render-{socket.gethostname()}-{_dt.date.today().isoformat()}{'-quick' if a.quick else ''}.json")
     run(a.quick, a.volumes, a.sizes, a.modes, a.backends, a.frames, a.budget, a.preset, a.data_dir, out,
-        shading=tuple(v == "on" for v in a.shading))
+        shading=tuple(v == "on" for v in a.shading), ii_corners=a.ii_corners)
     return 0
 
 

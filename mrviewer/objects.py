@@ -38,7 +38,11 @@ def encode(values: np.ndarray, vmin: float, vmax: float, enc) -> np.ndarray:
     """Volume values -> texel integers (exact ``v - vmin`` when the encoding is exact)."""
     _, store, top, exact = enc
     if exact:
-        return (values.astype(np.int32) - int(vmin)).astype(store)
+        # v - vmin in the texel type with modular arithmetic: exact because 0 <= v - vmin <= top,
+        # and one temporary of the texel size instead of int32 copies.
+        out = values.astype(store)
+        out -= store(int(vmin) % (top + 1))
+        return out
     span = max(vmax - vmin, 1e-30)
     return np.rint((values.astype(np.float32) - np.float32(vmin)) * np.float32(top / span)).clip(0, top).astype(store)
 

@@ -36,3 +36,82 @@ def test_transport_round_trip(tmp_path):
     back = transport.unpack_volume(tmp_path / "s.vol")
     assert np.array_equal(back.voxels, vol.voxels) and np.allclose(back.affine, vol.affine)
     assert back.spacing == vol.spacing
+
+
+# --- issue 5: phantom, quality against budget, the VTK peer, the one-run entry point -----------
+import numpy as np  # noqa: E402
+import phantom  # noqa: E402
+import quality_bench  # noqa: E402
+import vtk_peer  # noqa: E402
+import run as bench_run  # noqa: E402
+
+
+def test_phantom_deterministic_and_ct_like():
+    a = phantom.phantom_ct(48, workers=1)
+    b = phantom.phantom_ct(48, workers=2)
+    assert a.dtype == np.int16 and a.shape == (48, 48, 48)
+    assert np.array_equal(a, b), "the phantom must not depend on the thread count"
+    assert a.min() >= -1024 and a.max() <= 3071
+    assert np.mean(a < -900) > 0.3                          # air around the body
+    assert np.mean((a > -200) & (a < 100)) > 0.2           # soft tissue
+    assert np.mean(a > 250) > 0.005                        # bone and contrast
+    assert np.mean((a > -950) & (a < -700)) > 0.02         # lungs
+    vol = phantom.phantom_volume(48)
+    assert np.allclose(vol.spacing, phantom.FOV_MM / 48) and vol.modality == "CT"
+
+
+def test_quality_bench_tiny(gl_ctx, tmp_path):
+    vol = phantom.phantom_volume(32)
+    res = quality_bench.run({"p32": vol}, ctx=gl_ctx, presets=["CT-Bone"], budgets_pct=[100, 5], size=32,
+                            example_pct=5, verbose=False)
+    rows = res["cases"][0]["rows"]
+    assert [r["budget_pct"] for r in rows] == [100, 5]
+    assert rows[0]["ii"]["psnr"] > 40                      # everything at level 0: II ~ full (eq. 4.6)
+    assert rows[1]["reduction"] > rows[0]["reduction"]
+    for r in rows:
+        for m in ("nb", "ii"):
+            assert 0 <= r[m]["share_de_gt6"] <= 1 and r[m]["mean_de"] >= 0
+    assert Path(quality_bench.plot(res, tmp_path / "q.png")).stat().st_size > 1000
+    assert Path(quality_bench.plot_examples(res, tmp_path / "e.png")).stat().st_size > 1000
+    assert "CT-Bone" in quality_bench.markdown(res)
+    json.dumps(bench_run._clean(quality_bench.strip_examples(res)))
+
+
+def test_vtk_peer_tiny(tmp_path):
+    vol = phantom.phantom_volume(32)
+    out = vtk_peer.run_peer(vol, "p32", sizes=[(40, 40)], frames=2, backends=["fragment"],
+                            image_path=tmp_path / "peer.png", time_s=120, verbose=False)
+    assert out["mrviewer"]["status"] == "ok", out["mrviewer"]
+    st = vtk_peer.vtk_status()
+    if st["vtk"] is None:
+        assert out["vtk"]["vtk"]["status"].startswith("vtk not available")
+        return
+    v = out["vtk"]["vtk"]
+    assert v["status"] == "ok", v
+    assert v["first_frame_s"] > 0 and v["sizes"][0]["fps"] > 0
+    assert {r["mode"] for r in out["ratios"]} == {"full", "nb", "ii"}
+    full = next(c for c in out["compare"] if c["mode"] == "full")
+    assert full["silhouette_iou"] > 0.9, full              # the same camera: the pictures line up
+    assert abs(full["centroid_offset_px"][0]) < 1 and abs(full["centroid_offset_px"][1]) < 1
+    assert (tmp_path / "peer.png").stat().st_size > 1000
+
+
+def test_vtk_peer_without_vtk(monkeypatch):
+    monkeypatch.setattr(vtk_peer, "vtk_status", lambda: {"vtk": None, "pyvista": None, "reason": "vtk not available"})
+    out = vtk_peer.run_peer(phantom.phantom_volume(16), "p16", sizes=[(16, 16)], frames=1, modes=["full"],
+                            backends=["fragment"], verbose=False)
+    assert out["vtk"]["vtk"]["status"] == "vtk not available"
+    assert out["ratios"] == [] and out["mrviewer"]["status"] == "ok"
+
+
+def test_run_quick(gl_ctx, tmp_path):
+    res = bench_run.run(["--quick", "--out", str(tmp_path)], ctx=gl_ctx)
+    data = json.loads(Path(res["json_path"]).read_text())
+    assert data["gl"]["GL_RENDERER"] and data["machine"]["cpu_count"] and data["packages"]["numpy"]
+    assert data["table_5_1"][0]["table_5_1"]["total_s"] > 0
+    assert {r["mode"] for r in data["table_5_2"]} == {"nb", "ii", "full"}
+    assert data["quality"]["cases"][0]["rows"][0]["nb"]["psnr"]
+    assert data["peer"] and data["peer"][0]["mrviewer"]["status"] == "ok"
+    md = Path(res["json_path"]).with_suffix(".md").read_text()
+    assert "Table 5.1" in md and "Table 5.2" in md
+    assert list(tmp_path.glob("quality_budget_quick.png"))
