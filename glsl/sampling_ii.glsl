@@ -17,6 +17,18 @@
 #define SAMPLING_II
 #include "sampling_nb.glsl"
 
+// Factor of corner i's weight from its edge along axis k (eq. 3.5): the maximum-distance edge
+// weight of the upper block, e = clamp((rho + delta_lo) / (delta_lo + delta_hi), 0, 1) (eq. 4.5),
+// or 1 - e for the lower corner; an edge touching an invisible block uses delta_0 on both sides.
+float corner_edge_factor(int i, int k, float rho, float dl[8], bool empty[8], float d0) {
+    int bit = 1 << k;
+    int lo = i & ~bit, hi = i | bit;
+    bool inv = empty[lo] || empty[hi];
+    float dlo = inv ? d0 : dl[lo], dhi = inv ? d0 : dl[hi];
+    float e = clamp((rho + dlo) / (dlo + dhi), 0.0, 1.0);
+    return (i & bit) != 0 ? e : 1.0 - e;
+}
+
 // Half-width D of the shell around a block's faces outside which II is the block's own NB
 // sample (see the fast path below).
 float ii_fast_delta(uvec4 e) {
@@ -62,14 +74,8 @@ float sample_value(vec3 p) {
     }
     for (int i = 0; i < 8; ++i) {
         float w = 1.0;                                    // eq. 3.5: product of edge weights
-        for (int k = 0; k < 3; ++k) {
-            int bit = 1 << k;
-            int lo = i & ~bit, hi = i | bit;              // the edge along axis k through corner i
-            bool inv = empty[lo] || empty[hi];            // see the note on invisible blocks
-            float dlo = inv ? d0 : dl[lo], dhi = inv ? d0 : dl[hi];
-            float e = clamp((rho[k] + dlo) / (dlo + dhi), 0.0, 1.0);   // eq. 4.5
-            w *= (i & bit) != 0 ? e : 1.0 - e;
-        }
+        for (int k = 0; k < 3; ++k)
+            w *= corner_edge_factor(i, k, rho[k], dl, empty, d0);
         num += w * phi[i];
         den += w;
     }
@@ -99,15 +105,8 @@ float sample_value(vec3 p) {
     for (int i = 0; i < 8; ++i) {
         if (!used[i]) continue;
         float w = 1.0;                                    // eq. 3.5: product of edge weights
-        for (int k = 0; k < 3; ++k) {
-            if (!shell[k]) continue;
-            int bit = 1 << k;
-            int lo = i & ~bit, hi = i | bit;              // the edge along axis k through corner i
-            bool inv = empty[lo] || empty[hi];            // see the note on invisible blocks
-            float dlo = inv ? d0 : dl[lo], dhi = inv ? d0 : dl[hi];
-            float e = clamp((rho[k] + dlo) / (dlo + dhi), 0.0, 1.0);   // eq. 4.5
-            w *= (i & bit) != 0 ? e : 1.0 - e;
-        }
+        for (int k = 0; k < 3; ++k)
+            if (shell[k]) w *= corner_edge_factor(i, k, rho[k], dl, empty, d0);   // else exactly 1
         num += w * phi[i];
         den += w;
     }

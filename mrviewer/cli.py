@@ -73,6 +73,13 @@ def _block(text: str) -> int:
     return v
 
 
+def _add_view_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--azimuth", type=float, default=0.0, help="degrees; 0 = anterior view (default)")
+    p.add_argument("--elevation", type=float, default=0.0, help="degrees; positive looks from above")
+    p.add_argument("--zoom", type=_positive, default=1.0, help="1 fits the volume's bounding sphere")
+    p.add_argument("--step", type=_positive, default=0.5, help="ray step in voxels of the smallest spacing (default 0.5)")
+
+
 def _add_pre_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=None, help="TF preset name or JSON file (default CT-Bone / MR-Default); see `mrviewer presets`")
     p.add_argument("--budget", type=_budget, default=32.0, help="texture budget in MB of atlas data (default 32)")
@@ -236,10 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="output image (.png 8-bit RGBA, .exr float RGBA)")
     p.add_argument("--mode", choices=("full", "nb", "ii"), default="ii", help="sampling (default ii)")
     p.add_argument("--size", type=_size, default=(512, 512), help="WxH pixels (default 512x512)")
-    p.add_argument("--azimuth", type=float, default=0.0, help="degrees; 0 = anterior view (default)")
-    p.add_argument("--elevation", type=float, default=0.0, help="degrees; positive looks from above")
-    p.add_argument("--zoom", type=_positive, default=1.0, help="1 fits the volume's bounding sphere")
-    p.add_argument("--step", type=_positive, default=0.5, help="ray step in voxels of the smallest spacing (default 0.5)")
+    _add_view_args(p)
     p.add_argument("--background", type=_color, default=(0.0, 0.0, 0.0, 1.0), help="black, white, transparent, #rrggbb, r,g,b[,a]")
     p.add_argument("--no-shading", action="store_true", help="no gradient shading")
     p.add_argument("--backend", choices=("fragment", "compute"), default="fragment",
@@ -252,10 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_pre_args(p)
     p.add_argument("--mode", choices=("full", "nb", "ii"), default="ii", help="sampling of the refined image (default ii)")
     p.add_argument("--size", type=_size, default=(1280, 800), help="window WxH (default 1280x800)")
-    p.add_argument("--azimuth", type=float, default=0.0, help="degrees; 0 = anterior view (default)")
-    p.add_argument("--elevation", type=float, default=0.0, help="degrees; positive looks from above")
-    p.add_argument("--zoom", type=_positive, default=1.0, help="1 fits the volume's bounding sphere")
-    p.add_argument("--step", type=_positive, default=0.5, help="ray step in voxels of the smallest spacing (default 0.5)")
+    _add_view_args(p)
     p.add_argument("--background", type=_color, default=(0.10, 0.10, 0.12, 1.0),
                    help="black, white, #rrggbb, r,g,b (default 0.1,0.1,0.12)")
     p.add_argument("--no-shading", action="store_true", help="start with gradient shading off (key l)")

@@ -378,11 +378,10 @@ def test_block_placement_largest_first_without_gaps():
 
 # --- real CT ---------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def chest():
-    if not CHEST.is_dir():
-        pytest.skip(f"real CT not found at {CHEST}")
-    reading = pytest.importorskip("mrviewer.reading")
-    return reading.read_volume(CHEST)
+def chest(shared_data):
+    """The real chest CT (the shared_data fixture fails, never skips, when ../shared/data is missing)."""
+    from mrviewer.reading import read_volume
+    return read_volume(shared_data / "lidc-idri-0001_chest_ct")
 
 
 def test_real_chest_ct_end_to_end(chest):
