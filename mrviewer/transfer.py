@@ -160,6 +160,14 @@ def bin_index(values, vmin: float, vmax: float, nbins: int = 1024) -> np.ndarray
 # --------------------------------------------------------------------------------------------
 # piecewise-linear helpers
 # --------------------------------------------------------------------------------------------
+def _value_range(vmin, vmax) -> tuple[float, float]:
+    """(vmin, vmax) as floats; ValueError when vmax < vmin."""
+    vmin, vmax = float(vmin), float(vmax)
+    if vmax < vmin:
+        raise ValueError(f"vmax ({vmax}) < vmin ({vmin})")
+    return vmin, vmax
+
+
 def _interp_right(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
     """Piecewise-linear interpolation, clamped at the ends, right-continuous at repeated ``xp``."""
     n = xp.shape[0]
@@ -339,10 +347,7 @@ class TransferFunction:
         size = int(size)
         if size < 1:
             raise ValueError("size must be >= 1")
-        vmin = float(vmin)
-        vmax = float(vmax)
-        if vmax < vmin:
-            raise ValueError(f"vmax ({vmax}) < vmin ({vmin})")
+        vmin, vmax = _value_range(vmin, vmax)
         x = vmin + (np.arange(size, dtype=np.float64) + 0.5) / size * (vmax - vmin)
         table = self.evaluate(x)
         if step_mm is not None:
@@ -442,10 +447,7 @@ class TransferFunction:
         nbins = int(nbins)
         if nbins < 1:
             raise ValueError("nbins must be >= 1")
-        vmin = float(vmin)
-        vmax = float(vmax)
-        if vmax < vmin:
-            raise ValueError(f"vmax ({vmax}) < vmin ({vmin})")
+        vmin, vmax = _value_range(vmin, vmax)
         if vmax == vmin:  # bin_index puts everything in bin 0
             res = np.zeros(nbins, dtype=bool)
             res[0] = bool(self._intervals) if extend_ends else bool(self.visible(vmin, vmin))
