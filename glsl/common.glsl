@@ -4,8 +4,8 @@
 uniform vec3 u_dims;          // volume size in voxels (x, y, z)
 uniform ivec3 u_grid;         // blocks per axis (x, y, z)
 uniform float u_block_size;   // samples per block edge at level 0
-uniform usampler3D u_index;   // per block: atlas origin xyz (texels), level | reach << 8 (level 255 = invisible)
-uniform sampler3D u_means;    // per block: mean value, normalized like the volume texture
+uniform usampler3D u_index;   // per block: atlas origin xyz (texels), level | reach << 8 (level 255 = invisible;
+                              // an invisible block's .x holds its mean as a 16-bit normalized texel value)
 uniform float u_value_scale;  // texel value -> normalized value u in [0, 1] over [vmin, vmax]
 uniform vec3 u_texel;         // one voxel in texture coordinates (1 / dims)
 
@@ -29,3 +29,17 @@ uint entry_level(uvec4 e) { return e.w & 255u; }
 bool entry_invisible(uvec4 e) { return (e.w & 255u) == LEVEL_INVISIBLE; }
 // Reach (high byte): the coarsest visible level among the block's 3x3x3 neighbours.
 uint entry_reach(uvec4 e) { return e.w >> 8; }
+// Mean of an invisible block, as the texel value the volume texture would return.
+float entry_mean(uvec4 e) { return float(e.x) * (1.0 / 65535.0); }
+
+// The sampling interface every sampling file implements: the texel value at voxel coordinate
+// v (from voxel_coord), given v's block b = block_of(v / u_block_size) and its index entry e.
+// The ray caster caches e while consecutive samples stay in one block.
+float sample_block(vec3 v, ivec3 b, uvec4 e);
+
+// The same at texture coordinate p, looking the entry up (probes, tools).
+float sample_value(vec3 p) {
+    vec3 v = voxel_coord(p);
+    ivec3 b = block_of(v / u_block_size);
+    return sample_block(v, b, block_entry(b));
+}

@@ -5,9 +5,27 @@
 // invisible block (the block shrunk by half a voxel, where no sampling mode can produce a
 // non-zero opacity) jumps to the first lattice point past that interior. Samples in the
 // half-voxel shell at the faces are taken as usual: there they mix in the neighbour's voxels.
+// The index entry of the current block is kept while consecutive samples stay in it (one
+// index fetch per block visited, not per sample).
 uniform float u_step;          // step length dt in mm
 uniform float u_max_alpha;     // early ray termination threshold (0.99)
 uniform bool u_skip_empty;
+
+// Central differences f(p + h) - f(p - h), h one voxel along x, y, z, through the active
+// sampling mode: six independent taps (their fetches overlap on a GPU); a tap in the sample's
+// own block b reuses its index entry e.
+vec3 sample_differences(vec3 p, ivec3 b, uvec4 e) {
+    vec3 diff = vec3(0.0);
+    for (int i = 0; i < 6; ++i) {
+        vec3 v = voxel_coord(p + tap_offset(i));
+        ivec3 bt = block_of(v / u_block_size);
+        uvec4 et = e;
+        if (any(notEqual(bt, b))) et = block_entry(bt);
+        float s = sample_block(v, bt, et);
+        diff[i >> 1] += (i & 1) == 0 ? s : -s;
+    }
+    return diff;
+}
 
 vec4 composite(Ray r) {
     vec2 tt = intersect_box(r.o_tex, r.d_tex, vec3(0.0), vec3(1.0));
@@ -15,29 +33,30 @@ vec4 composite(Ray r) {
     if (tt.x > tt.y) return acc;
     float k = 0.0;
     bool done = false;
-    float half_voxel = 0.5;
+    ivec3 cur = ivec3(-1);     // the block whose index entry e holds
+    uvec4 e = uvec4(0u);
     for (int outer = 0; outer < 255; ++outer) {
         for (int inner = 0; inner < 255; ++inner) {
             float t = tt.x + k * u_step;
             if (t > tt.y || acc.a >= u_max_alpha) { done = true; break; }
             vec3 p = r.o_tex + t * r.d_tex;
             k += 1.0;
-            if (u_skip_empty) {
-                vec3 v = voxel_coord(p);
-                ivec3 b = block_of(v / u_block_size);
-                vec3 vlo = vec3(b) * u_block_size + half_voxel;
-                vec3 vhi = vec3(b + 1) * u_block_size - half_voxel;
-                if (entry_invisible(block_entry(b)) && all(greaterThanEqual(v, vlo)) && all(lessThanEqual(v, vhi))) {
+            vec3 v = voxel_coord(p);
+            ivec3 b = block_of(v / u_block_size);
+            if (any(notEqual(b, cur))) { e = block_entry(b); cur = b; }
+            if (u_skip_empty && entry_invisible(e)) {
+                vec3 vlo = vec3(b) * u_block_size + 0.5;
+                vec3 vhi = vec3(b + 1) * u_block_size - 0.5;
+                if (all(greaterThanEqual(v, vlo)) && all(lessThanEqual(v, vhi))) {
                     vec2 tb = intersect_box(r.o_tex, r.d_tex, vlo / u_dims, vhi / u_dims);
                     if (tb.y > t) k = max(k, floor((tb.y - tt.x) / u_step) + 1.0);
                     continue;
                 }
             }
-            float u = sample_value(p) * u_value_scale;
-            vec4 c = transfer(u);
+            vec4 c = transfer(sample_block(v, b, e) * u_value_scale);
             if (c.a <= 0.0) continue;
             float a = correct_opacity(c.a);
-            vec3 rgb = shade(c.rgb, p, r.d_world);
+            vec3 rgb = u_shading ? shade(c.rgb, sample_differences(p, b, e) * u_value_scale, r.d_world) : c.rgb;
             acc.rgb += (1.0 - acc.a) * a * rgb;
             acc.a += (1.0 - acc.a) * a;
         }

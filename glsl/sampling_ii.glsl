@@ -35,10 +35,8 @@ float ii_fast_delta(uvec4 e) {
     return max(block_delta(e), 0.5 * float(1u << min(entry_reach(e), 15u)) / u_block_size);
 }
 
-float sample_value(vec3 p) {
-    vec3 q = voxel_coord(p) / u_block_size;
-    ivec3 b = block_of(q);
-    uvec4 e = block_entry(b);
+float sample_block(vec3 v, ivec3 b, uvec4 e) {
+    vec3 q = v / u_block_size;
     vec3 local = q - vec3(b);
     // Fast path: one fetch when the sample is at least D from the block's faces, D the largest
     // sample-boundary delta in the 3x3x3 neighbourhood (the index's reach). There every other
@@ -47,16 +45,38 @@ float sample_value(vec3 p) {
     // would break continuity next to coarser neighbours (their deltas reach further).
     float d = ii_fast_delta(e);
     if (all(greaterThanEqual(local, vec3(d))) && all(lessThanEqual(local, vec3(1.0 - d))))
-        return nb_block_sample(b, e, local);
+        return nb_block_sample(e, local);
 
     ivec3 c = ivec3(floor(q - 0.5));                      // lower corner of the 2x2x2 neighbourhood
     vec3 rho = q - vec3(c) - 1.0;                         // position past the shared faces
     float d0 = 0.5 / u_block_size;
+    // The axes on which the sample is within D of a face. On the others every corner that
+    // differs from the own block there has weight exactly 0 (see the fast path).
+    bvec3 shell = bvec3(local.x < d || local.x > 1.0 - d,
+                        local.y < d || local.y > 1.0 - d,
+                        local.z < d || local.z > 1.0 - d);
     float phi[8];
     float dl[8];
     bool empty[8];
     float num = 0.0, den = 0.0;
 #ifdef II_DENSE
+    // Face shell (one shell axis k, most shell samples): only the own block and its neighbour
+    // across that face have non-zero weight; phi = (1 - e) phi_lower + e phi_upper (eq. 3.5-3.6).
+    if (int(shell.x) + int(shell.y) + int(shell.z) == 1) {
+        int k = shell.x ? 0 : (shell.y ? 1 : 2);
+        bool own_lower = local[k] > 0.5;
+        ivec3 bn = b;
+        bn[k] += own_lower ? 1 : -1;
+        bn = clamp(bn, ivec3(0), u_grid - ivec3(1));
+        uvec4 en = block_entry(bn);
+        float phi_own = nb_block_sample_select(e, local);
+        float phi_n = nb_block_sample_select(en, q - vec3(bn));
+        uvec4 elo = own_lower ? e : en, ehi = own_lower ? en : e;
+        bool inv = entry_invisible(elo) || entry_invisible(ehi);
+        float dlo = inv ? d0 : block_delta(elo), dhi = inv ? d0 : block_delta(ehi);
+        float w = clamp((rho[k] + dlo) / (dlo + dhi), 0.0, 1.0);      // eq. 4.5
+        return own_lower ? mix(phi_own, phi_n, w) : mix(phi_n, phi_own, w);
+    }
     // All eight corners, without branches: the eight index fetches, then the eight value
     // fetches, are independent and overlap on a GPU (SIMT lanes in a warp would otherwise
     // serialize on diverging corner sets). Weights on axes where the sample is inside the own
@@ -70,7 +90,7 @@ float sample_value(vec3 p) {
     for (int i = 0; i < 8; ++i) {
         dl[i] = block_delta(ee[i]);
         empty[i] = entry_invisible(ee[i]);
-        phi[i] = nb_block_sample_select(bb[i], ee[i], q - vec3(bb[i]));
+        phi[i] = nb_block_sample_select(ee[i], q - vec3(bb[i]));
     }
     for (int i = 0; i < 8; ++i) {
         float w = 1.0;                                    // eq. 3.5: product of edge weights
@@ -85,9 +105,6 @@ float sample_value(vec3 p) {
     // there has weight exactly 0, so only the 2, 4 or 8 corners that match the own block on
     // those axes are fetched and weighted; the result equals the dense formula.
     ivec3 own = b - c;
-    bvec3 shell = bvec3(local.x < d || local.x > 1.0 - d,
-                        local.y < d || local.y > 1.0 - d,
-                        local.z < d || local.z > 1.0 - d);
     bool used[8];
     for (int i = 0; i < 8; ++i) {
         ivec3 o = ivec3(i & 1, (i >> 1) & 1, (i >> 2) & 1);
@@ -100,7 +117,7 @@ float sample_value(vec3 p) {
         uvec4 ee = block_entry(bb);
         dl[i] = block_delta(ee);
         empty[i] = entry_invisible(ee);
-        phi[i] = nb_block_sample(bb, ee, q - vec3(bb));
+        phi[i] = nb_block_sample(ee, q - vec3(bb));
     }
     for (int i = 0; i < 8; ++i) {
         if (!used[i]) continue;
@@ -112,11 +129,4 @@ float sample_value(vec3 p) {
     }
 #endif
     return num / max(den, 1e-20);                         // eq. 3.6
-}
-
-// II central differences: six II samples. (Sharing the own block's entry when all six taps
-// are in the fast-path region gives the same values, but on an H200 it gained nothing
-// measurable, 32.8 vs 30.7 fps shaded at 512^2: the divergent branch costs what it saves.)
-vec3 sample_differences(vec3 p) {
-    return tap_differences(p);
 }

@@ -5,7 +5,7 @@ uniform sampler2D u_tf;
 uniform float u_opacity_exponent;   // step length / TF unit distance (eq. 3.1)
 
 vec4 transfer(float u) {
-    return texture(u_tf, vec2(u, 0.5));
+    return textureLod(u_tf, vec2(u, 0.5), 0.0);
 }
 
 // Opacity correction for the step length (thesis eq. 3.1): a_adj = 1 - (1 - a)^(dx_adj / dx_orig).

@@ -91,7 +91,6 @@ class VolumeRenderObject:
         self._full = None
         self._lut = None
         self._occupancy = None
-        self._means = None
         self._upload_tf()
 
     # -- geometry ---------------------------------------------------------------------------
@@ -112,11 +111,13 @@ class VolumeRenderObject:
         tex.repeat_x = tex.repeat_y = tex.repeat_z = False
         return tex
 
-    def _encode_means(self, means: np.ndarray) -> np.ndarray:
+    def _mean_texels(self, means: np.ndarray) -> np.ndarray:
+        """Block means as 16-bit normalized texel values (what the volume texture would return
+        for them, times 65535), for the .x of invisible index entries."""
         _, _, top, exact = self.encoding
-        if exact:
-            return ((means.astype(np.float64) - self.vmin) / top).astype(np.float32)
-        return ((means.astype(np.float64) - self.vmin) / max(self.vmax - self.vmin, 1e-30)).astype(np.float32)
+        span = top if exact else max(self.vmax - self.vmin, 1e-30)
+        norm = (means.astype(np.float64) - self.vmin) / span
+        return np.rint(norm * 65535.0).clip(0, 65535).astype(np.uint16)
 
     def full_texture(self):
         """The whole volume as one 3-D texture (uploaded on first use)."""
@@ -150,11 +151,13 @@ class VolumeRenderObject:
         self._set_index(index.reshape(*self.grid, 4), bmean.reshape(self.grid))
 
     def _set_index(self, index: np.ndarray, means: np.ndarray) -> None:
-        for t in (self._occupancy, self._means):
-            if t is not None:
-                t.release()
+        """Upload the index; invisible entries carry their block's mean in .x (no atlas origin)."""
+        if self._occupancy is not None:
+            self._occupancy.release()
+        index = index.copy()
+        invisible = (index[..., 3] & 0xFF) == INDEX_INVISIBLE
+        index[..., 0][invisible] = self._mean_texels(np.asarray(means).reshape(index.shape[:3])[invisible])
         self._occupancy = self._texture3d(index, 4, "u2", linear=False)
-        self._means = self._texture3d(self._encode_means(means), 1, "f4", linear=False)
 
     def set_transfer_function(self, tf) -> None:
         self.tf = tf
@@ -179,7 +182,7 @@ class VolumeRenderObject:
 
     def bind(self, mode: str) -> dict:
         """Bind textures to units; returns the uniform values the ray caster must set."""
-        units = {"u_index": self._occupancy, "u_means": self._means, "u_tf": self._lut}
+        units = {"u_index": self._occupancy, "u_tf": self._lut}
         units.update(self.sampler_textures(mode))
         values = {}
         for unit, (name, tex) in enumerate(units.items()):
@@ -191,7 +194,7 @@ class VolumeRenderObject:
         return values
 
     def release(self) -> None:
-        for name in ("_full", "_lut", "_occupancy", "_means"):
+        for name in ("_full", "_lut", "_occupancy"):
             t = getattr(self, name, None)
             if t is not None:
                 t.release()

@@ -17,6 +17,7 @@ from .camera import Camera
 from .shaders import SAMPLING_FILES, raycast_sources
 
 MODES = tuple(SAMPLING_FILES)
+II_CORNERS = {"sparse": (), "dense": ("II_DENSE",)}
 
 
 @dataclass
@@ -54,8 +55,8 @@ class RayCaster:
         if ii_corners == "auto":
             renderer = str(ctx.info.get("GL_RENDERER", "")).lower()
             ii_corners = "sparse" if ("llvmpipe" in renderer or "softpipe" in renderer) else "dense"
-        if ii_corners not in ("sparse", "dense"):
-            raise ValueError("ii_corners must be 'auto', 'sparse' or 'dense'")
+        if ii_corners not in II_CORNERS:
+            raise ValueError(f"ii_corners must be 'auto' or one of {', '.join(II_CORNERS)}")
         self.ii_corners = ii_corners
         if backend == "compute" and ctx.version_code < 430:
             raise ValueError(f"the compute backend needs OpenGL 4.3 (this context: {ctx.version_code})")
@@ -67,11 +68,14 @@ class RayCaster:
         self._target_size = None
         self.last_seconds = float("nan")
 
+    def _flags(self) -> tuple:
+        return II_CORNERS[self.ii_corners]
+
     def program(self, mode: str):
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; use one of {', '.join(MODES)}")
         if mode not in self._programs:
-            src = raycast_sources(mode, self.backend, ("II_DENSE",) if self.ii_corners == "dense" else ())
+            src = raycast_sources(mode, self.backend, self._flags())
             if self.backend == "compute":
                 self._programs[mode] = self.ctx.compute_shader(src["compute_shader"])
             else:
@@ -221,7 +225,7 @@ void main() {
     if (i < u_count) values[i] = sample_value(points[i].xyz) * u_value_scale;
 }""")
             self._programs[key] = self.ctx.compute_shader(
-                _with_defines(src, ("II_DENSE",) if self.ii_corners == "dense" else ()))
+                _with_defines(src, self._flags()))
         prog = self._programs[key]
         pts = np.zeros((len(points), 4), np.float32)
         pts[:, :3] = points
