@@ -365,7 +365,7 @@ def parse(argv=None):
     ap.add_argument("--quality-volumes", nargs="+")
     ap.add_argument("--quality-presets", nargs="+")
     ap.add_argument("--quality-size", type=int)
-    ap.add_argument("--budgets", nargs="+", type=float, help="quality budgets, % of the volume's bytes")
+    ap.add_argument("--budgets", nargs="+", type=float, help="quality budgets, %% of the volume's bytes")
     ap.add_argument("--peer-volumes", nargs="+")
     ap.add_argument("--peer-sizes", nargs="+", type=int)
     ap.add_argument("--peer-frames", type=int)

@@ -115,3 +115,12 @@ def test_run_quick(gl_ctx, tmp_path):
     md = Path(res["json_path"]).with_suffix(".md").read_text()
     assert "Table 5.1" in md and "Table 5.2" in md
     assert list(tmp_path.glob("quality_budget_quick.png"))
+
+
+def test_benchmark_scripts_print_their_help():
+    """Every benchmark script's -h works (argparse help strings are %-formatted)."""
+    import subprocess
+    for script in ("run.py", "render_bench.py", "preprocess_bench.py", "quality_bench.py", "vtk_peer.py",
+                   "phantom.py"):
+        r = subprocess.run([sys.executable, str(BENCH / script), "-h"], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and "usage" in r.stdout, (script, r.stderr[-500:])
