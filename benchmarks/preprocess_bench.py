@@ -48,6 +48,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
+sys.path.insert(0, str(REPO))      # this checkout's mrviewer, also in the peak-RSS child process
 DATA = REPO.parent / "shared" / "data"
 REAL_CTS = {
     "chest CT (LIDC-IDRI-0001)": DATA / "lidc-idri-0001_chest_ct",
