@@ -103,16 +103,18 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset,
                                          "atlas_mb": r.atlas_mb, "preprocess_upload_s": t_pre})
                             print(f"{name:6s} {backend:8s} {size:5d}^2 {mode:4s} skipped: {why}", flush=True)
                             continue
+                        # "full-noskip": the traditional pipeline, full without the index's empty-space skipping
+                        opts = {"mode": mode.split("-")[0], "shading": shading, "skip_empty": mode != "full-noskip"}
                         t1 = time.perf_counter()
-                        rc.render(obj, Camera(azimuth=0, elevation=10, zoom=1.3), (size, size), mode=mode,
-                                  shading=shading, readback=False)
+                        rc.render(obj, Camera(azimuth=0, elevation=10, zoom=1.3), (size, size), readback=False,
+                                  **opts)
                         first = time.perf_counter() - t1
                         times = []
                         for i in range(frames):
                             if max_case_s is not None and i >= 2 and sum(times) > max_case_s:
                                 break
                             cam = Camera(azimuth=(i + 1) * 360.0 / frames, elevation=10, zoom=1.3)
-                            rc.render(obj, cam, (size, size), mode=mode, shading=shading, readback=False)
+                            rc.render(obj, cam, (size, size), readback=False, **opts)
                             times.append(rc.last_seconds)
                         row = {"volume": name, "dims": list(vol.shape_xyz), "backend": backend, "size": size,
                                "shading": shading, "ii_corners": rc.ii_corners, 
@@ -168,7 +170,8 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--volumes", nargs="+", default=["chest", "head"])
     p.add_argument("--sizes", nargs="+", type=int, default=[512, 1024])
-    p.add_argument("--modes", nargs="+", default=["nb", "ii", "full"])
+    p.add_argument("--modes", nargs="+", default=["nb", "ii", "full"],
+                   help="nb, ii, full, full-noskip (full without empty-space skipping)")
     p.add_argument("--backends", nargs="+", default=["fragment", "compute"])
     p.add_argument("--frames", type=int, default=12)
     p.add_argument("--budget", type=float, default=32.0)
