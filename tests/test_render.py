@@ -338,12 +338,13 @@ def test_ii_sparse_and_dense_corners_agree(gl_ctx, mixed):
     try:
         va, vb = a.sample_points(mixed, pts, "ii"), b.sample_points(mixed, pts, "ii")
         assert np.abs(va - vb).max() < 1e-2                            # HU; float rounding only
-        # Unshaded renders are identical. (Shaded ones of this extreme random-level volume differ
-        # on llvmpipe by up to 0.17 in a few dozen pixels although every probed sample and
-        # gradient tap agrees exactly: under investigation, see docs/benchmarks.md.)
-        img_a = a.render(mixed, Camera(azimuth=30), (64, 64), mode="ii", shading=False)
-        img_b = b.render(mixed, Camera(azimuth=30), (64, 64), mode="ii", shading=False)
-        assert np.abs(img_a - img_b).max() <= 1 / 255
+        # Renders agree too, shaded (gradient taps through II) and unshaded. Measured on llvmpipe
+        # (Mesa 22.3): max difference 1.5e-7 over three views (before the gradient taps moved to
+        # composite.glsl, shaded renders differed by up to 0.17 in a few pixels there).
+        for shading in (False, True):
+            img_a = a.render(mixed, Camera(azimuth=30), (64, 64), mode="ii", shading=shading)
+            img_b = b.render(mixed, Camera(azimuth=30), (64, 64), mode="ii", shading=shading)
+            assert np.abs(img_a - img_b).max() <= 1 / 255, shading
     finally:
         a.release()
         b.release()
