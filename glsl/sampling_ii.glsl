@@ -17,15 +17,20 @@
 #define SAMPLING_II
 #include "sampling_nb.glsl"
 
-// Factor of corner i's weight from its edge along axis k (eq. 3.5): the maximum-distance edge
-// weight of the upper block, e = clamp((rho + delta_lo) / (delta_lo + delta_hi), 0, 1) (eq. 4.5),
-// or 1 - e for the lower corner; an edge touching an invisible block uses delta_0 on both sides.
+// Maximum-distance edge weight of the upper block on an edge (eq. 4.5),
+// e = clamp((rho + delta_lo) / (delta_lo + delta_hi), 0, 1); an edge touching an invisible
+// block uses delta_0 on both sides.
+float edge_weight(float rho, float dlo, float dhi, bool invisible_edge, float d0) {
+    float a = invisible_edge ? d0 : dlo, b = invisible_edge ? d0 : dhi;
+    return clamp((rho + a) / (a + b), 0.0, 1.0);
+}
+
+// Factor of corner i's weight from its edge along axis k (eq. 3.5): the edge weight e for the
+// upper corner, 1 - e for the lower one.
 float corner_edge_factor(int i, int k, float rho, float dl[8], bool empty[8], float d0) {
     int bit = 1 << k;
     int lo = i & ~bit, hi = i | bit;
-    bool inv = empty[lo] || empty[hi];
-    float dlo = inv ? d0 : dl[lo], dhi = inv ? d0 : dl[hi];
-    float e = clamp((rho + dlo) / (dlo + dhi), 0.0, 1.0);
+    float e = edge_weight(rho, dl[lo], dl[hi], empty[lo] || empty[hi], d0);
     return (i & bit) != 0 ? e : 1.0 - e;
 }
 
@@ -72,9 +77,8 @@ float sample_block(vec3 v, ivec3 b, uvec4 e) {
         float phi_own = nb_block_sample_select(e, local);
         float phi_n = nb_block_sample_select(en, q - vec3(bn));
         uvec4 elo = own_lower ? e : en, ehi = own_lower ? en : e;
-        bool inv = entry_invisible(elo) || entry_invisible(ehi);
-        float dlo = inv ? d0 : block_delta(elo), dhi = inv ? d0 : block_delta(ehi);
-        float w = clamp((rho[k] + dlo) / (dlo + dhi), 0.0, 1.0);      // eq. 4.5
+        float w = edge_weight(rho[k], block_delta(elo), block_delta(ehi),
+                              entry_invisible(elo) || entry_invisible(ehi), d0);
         return own_lower ? mix(phi_own, phi_n, w) : mix(phi_n, phi_own, w);
     }
     // All eight corners, without branches: the eight index fetches, then the eight value
