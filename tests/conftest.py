@@ -22,6 +22,18 @@ def shared_data() -> Path:
     return d
 
 
+def pytest_report_header(config):
+    """Name the GL the pixel tests run on (tolerances are stated for Mesa 22 and Mesa 25)."""
+    try:
+        from mrviewer.context import create_context, gl_info
+        ctx = create_context(330)
+        info = gl_info(ctx)
+        ctx.release()
+        return f"GL: {info['GL_RENDERER']} / {info['GL_VERSION']}"
+    except Exception as exc:          # the gl_ctx fixture fails the GL tests with the full message
+        return f"GL: unavailable ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+
+
 @pytest.fixture(scope="session")
 def gl_ctx():
     """A headless OpenGL 3.3+ context through EGL (Mesa llvmpipe on CI). Never skips: no GL fails."""
