@@ -121,6 +121,15 @@ def test_benchmark_scripts_print_their_help():
     """Every benchmark script's -h works (argparse help strings are %-formatted)."""
     import subprocess
     for script in ("run.py", "render_bench.py", "preprocess_bench.py", "quality_bench.py", "vtk_peer.py",
-                   "phantom.py"):
+                   "phantom.py", "compare.py"):
         r = subprocess.run([sys.executable, str(BENCH / script), "-h"], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0 and "usage" in r.stdout, (script, r.stderr[-500:])
+
+
+def test_compare_exports_a_revision_and_tabulates(tmp_path):
+    import compare
+    tree = compare.export_rev("HEAD", tmp_path)
+    assert (tree / "glsl" / "composite.glsl").is_file() and (tree / "benchmarks" / "render_bench.py").is_file()
+    row = {"volume": "v", "backend": "compute", "size": 512, "shading": True, "mode": "ii"}
+    text = compare.table({"rows": [dict(row, median_ms=10.0)]}, {"rows": [dict(row, median_ms=4.0), dict(row, mode="nb")]})
+    assert "| v | compute | 512² | shaded | ii | 10.00 | 4.00 | 2.50 |" in text and "| nb |" not in text

@@ -1,0 +1,84 @@
+"""Render speed of two versions of mrviewer in one run (same machine, same minute): a base and this tree.
+
+    python benchmarks/compare.py --base-rev HEAD~1 -- --data-dir .devdata --sizes 512 --frames 12
+    python benchmarks/compare.py --base-dir /tmp/old -- --quick
+
+The base is a git revision (``git archive`` of mrviewer/, glsl/, presets/ and benchmarks/ into a
+temporary folder) or a folder holding such a copy (for machines without the repository's .git).
+Arguments after ``--`` go to ``render_bench.py`` for both runs, each in its own process (its own
+GL context and imports). Prints median frame times side by side with the ratio base / this, and
+writes both JSON files and the table to ``--out`` (default benchmarks/results/compare-<host>-<date>).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import socket
+import subprocess
+import sys
+import tarfile
+import tempfile
+from io import BytesIO
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PARTS = ("mrviewer", "glsl", "presets", "benchmarks")
+
+
+def export_rev(rev: str, dest: Path) -> Path:
+    """Unpack ``rev``'s PARTS into ``dest`` (git archive)."""
+    data = subprocess.run(["git", "-C", str(ROOT), "archive", rev, *PARTS], check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=BytesIO(data)) as tar:
+        tar.extractall(dest, filter="data")
+    return dest
+
+
+def bench(tree: Path, args: list[str], out: Path) -> dict:
+    subprocess.run([sys.executable, str(tree / "benchmarks" / "render_bench.py"), *args, "--out", str(out)],
+                   check=True)
+    return json.loads(out.read_text())
+
+
+def key(row: dict) -> tuple:
+    return row["volume"], row["backend"], row["size"], "shaded" if row["shading"] else "unshaded", row["mode"]
+
+
+def table(base: dict, this: dict) -> str:
+    b = {key(r): r for r in base["rows"] if "median_ms" in r}
+    lines = ["| volume | backend | viewport | shading | mode | base ms | this ms | base / this |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in this["rows"]:
+        if "median_ms" not in r or key(r) not in b:
+            continue
+        m0, m1 = b[key(r)]["median_ms"], r["median_ms"]
+        v, be, size, sh, mode = key(r)
+        lines.append(f"| {v} | {be} | {size}² | {sh} | {mode} | {m0:.2f} | {m1:.2f} | {m0 / m1:.2f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    rest = argv[argv.index("--") + 1:] if "--" in argv else []
+    own = argv[:argv.index("--")] if "--" in argv else argv
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--base-rev", help="git revision of the base")
+    g.add_argument("--base-dir", type=Path, help="folder with the base's mrviewer/, glsl/, presets/, benchmarks/")
+    p.add_argument("--out", type=Path, default=None)
+    a = p.parse_args(own)
+    out = a.out or ROOT / "benchmarks" / "results" / f"compare-{socket.gethostname()}-{_dt.date.today().isoformat()}"
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        base_tree = a.base_dir or export_rev(a.base_rev, Path(tmp))
+        base = bench(base_tree, rest, out / "base.json")
+        this = bench(ROOT, rest, out / "this.json")
+    text = (f"base: {a.base_rev or a.base_dir}; this: {ROOT}; GL: {this['gl']['GL_RENDERER']}; "
+            f"render_bench.py {' '.join(rest)}\n\n" + table(base, this) + "\n")
+    (out / "compare.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
