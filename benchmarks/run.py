@@ -74,19 +74,19 @@ PROFILES = {
                 quality_presets=["CT-Bone", "skin"], budgets=[100, 50, 25, 12, 6, 3, 1.5, 1],
                 peer_volumes=["phantom512"], peer_sizes=[192], peer_frames=4, peer_api=["vtk"],
                 peer_backends=["fragment"], full_max_voxels=512 ** 3, peer_max_voxels=512 ** 3,
-                budget_seconds=1500.0, max_case_s=None),
+                budget_seconds=1500.0, max_case_s=None, modes=["nb", "ii", "full"]),
     "gpu": dict(volumes=["chest", "head", "phantom512", "phantom1024"], sizes=[512, 1024], frames=24,
                 backends=["fragment", "compute"], repeats=3, rss=True, quality_size=512,
                 quality_volumes=["chest", "head"], quality_presets=["CT-Bone", "skin"],
                 budgets=[100, 50, 25, 12, 6, 3, 1.5, 1], peer_volumes=["phantom512"], peer_sizes=[512, 1024],
                 peer_frames=24, peer_api=["vtk"], peer_backends=["fragment", "compute"],
                 full_max_voxels=2048 ** 3, peer_max_voxels=2048 ** 3, budget_seconds=480.0,
-                max_case_s=6.0),
+                max_case_s=6.0, modes=["nb", "ii", "full", "full-noskip"]),
     "quick": dict(volumes=["phantom32"], sizes=[32], frames=2, backends=["fragment"], repeats=1, rss=False,
                   quality_size=32, quality_volumes=["phantom32"], quality_presets=["CT-Bone"], budgets=[100, 10],
                   peer_volumes=["phantom32"], peer_sizes=[32], peer_frames=2, peer_api=["vtk"],
                   peer_backends=["fragment"], full_max_voxels=512 ** 3, peer_max_voxels=512 ** 3,
-                  budget_seconds=300.0, max_case_s=None),
+                  budget_seconds=300.0, max_case_s=None, modes=["nb", "ii", "full"]),
 }
 BASE_BUDGET_MB = 32.0          # Table 5.2 budget for volumes up to 512^3 (the thesis's 256^3 16-bit texture)
 
@@ -241,7 +241,8 @@ def markdown(results: dict) -> str:
     if rows:
         out += ["Table 5.2 (fps over the rotating camera; first frame = upload + compile + one frame, seconds):", "",
                 "| data | B0 | B1 | B2 | B3 | B4 | invisible | reduction | budget MB | backend | viewport | "
-                "NB fps | II fps | full fps | first frame NB / II / full (s) |", "|" + "---|" * 15]
+                "NB fps | II fps | full fps | full without skipping fps | first frame NB / II / full (s) |",
+                "|" + "---|" * 16]
         keyed = {}
         for r in rows:
             keyed.setdefault((r["volume"], r["backend"], r["size"]), {})[r["mode"]] = r
@@ -260,7 +261,7 @@ def markdown(results: dict) -> str:
                 return "–" if r is None or "skipped" in r else f"{r['first_frame_s']:.2f}"
             out.append(f"| {vol} | " + " | ".join(str(b) for b in B) + f" | {any_r['invisible']} | "
                        f"{any_r['reduction']:.1f}:1 | {any_r['budget_mb']:g} | {backend} | {size}² | {fps('nb')} | "
-                       f"{fps('ii')} | {fps('full')} | {first('nb')} / {first('ii')} / {first('full')} |")
+                       f"{fps('ii')} | {fps('full')} | {fps('full-noskip')} | {first('nb')} / {first('ii')} / {first('full')} |")
         out.append("")
     q = results.get("quality")
     if q and q.get("cases"):
@@ -358,7 +359,8 @@ def parse(argv=None):
     ap.add_argument("--sizes", nargs="+", type=int, help="Table 5.2 viewports (square)")
     ap.add_argument("--frames", type=int, help="Table 5.2 frames per case")
     ap.add_argument("--backends", nargs="+", choices=["fragment", "compute"])
-    ap.add_argument("--modes", nargs="+", default=["nb", "ii", "full"], choices=["nb", "ii", "full"])
+    ap.add_argument("--modes", nargs="+", choices=["nb", "ii", "full", "full-noskip"],
+                    help="Table 5.2 modes (full-noskip: full without empty-space skipping; GPU profile: all four)")
     ap.add_argument("--repeats", type=int, help="Table 5.1 runs per volume (median)")
     ap.add_argument("--no-rss", action="store_true", help="skip the peak-RSS child of Table 5.1")
     ap.add_argument("--full-max-voxels", type=float, help="largest volume rendered in full mode (default: CPU 512^3)")
@@ -471,8 +473,8 @@ def run(argv=None, ctx=None) -> dict:
                 import render_bench
                 skip = {}
                 if vol.voxels.size > a.full_max_voxels:
-                    skip["full"] = (f"skipped ({vol.voxels.nbytes / 2**30:.0f} GiB full texture; "
-                                    f"--full-max-voxels)")
+                    skip["full"] = skip["full-noskip"] = (f"skipped ({vol.voxels.nbytes / 2**30:.0f} GiB "
+                                                          f"full texture; --full-max-voxels)")
                 backends = [b for b in a.backends if b != "compute" or ctx.version_code >= 430]
                 if len(backends) < len(a.backends):
                     results["skipped"].append(f"compute backend: GL {ctx.version_code} < 4.3")
