@@ -2,9 +2,14 @@
 
     python benchmarks/compare.py --base-rev HEAD~1 -- --data-dir .devdata --sizes 512 --frames 12
     python benchmarks/compare.py --base-dir /tmp/old -- --quick
+    python benchmarks/compare.py --base-rev 7bf2979 --patch benchmarks/variants/block-cursor-faces.patch -- --sizes 512
 
 The base is a git revision (``git archive`` of mrviewer/, glsl/, presets/ and benchmarks/ into a
 temporary folder) or a folder holding such a copy (for machines without the repository's .git).
+"This" is this tree, or with ``--patch`` a copy of the base with a unified diff applied (``git
+apply -p1``, paths from the repository root): an experiment measured against the revision it
+was written for, without landing in the tree.
+
 Arguments after ``--`` go to ``render_bench.py`` for both runs, each in its own process (its own
 GL context and imports). Prints median frame times side by side with the ratio base / this, and
 writes both JSON files and the table to ``--out`` (default benchmarks/results/compare-<host>-<date>).
@@ -31,6 +36,20 @@ def export_rev(rev: str, dest: Path) -> Path:
     data = subprocess.run(["git", "-C", str(ROOT), "archive", rev, *PARTS], check=True, capture_output=True).stdout
     with tarfile.open(fileobj=BytesIO(data)) as tar:
         tar.extractall(dest, filter="data")
+    return dest
+
+
+def patched_copy(tree: Path, patch: Path, dest: Path) -> Path:
+    """Copy ``tree``'s PARTS into ``dest`` and apply the unified diff ``patch`` there (git apply -p1)."""
+    import shutil
+    for part in PARTS:
+        shutil.copytree(tree / part, dest / part, ignore=shutil.ignore_patterns("__pycache__", "results"))
+    r = subprocess.run(["git", "apply", "-p1", str(Path(patch).resolve())], cwd=dest, capture_output=True, text=True)
+    if r.returncode != 0:
+        why = (r.stderr.strip().splitlines() or ["git apply failed"])[0]
+        print(f"compare.py: {patch} does not apply to {tree} ({why}); give the --base-rev it was written for",
+              file=sys.stderr)
+        raise SystemExit(2)
     return dest
 
 
@@ -65,15 +84,19 @@ def main(argv=None) -> int:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--base-rev", help="git revision of the base")
     g.add_argument("--base-dir", type=Path, help="folder with the base's mrviewer/, glsl/, presets/, benchmarks/")
+    p.add_argument("--patch", type=Path, default=None,
+                   help="measure the base with this unified diff applied (git apply -p1) instead of this tree")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(own)
     out = a.out or ROOT / "benchmarks" / "results" / f"compare-{socket.gethostname()}-{_dt.date.today().isoformat()}"
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
-        base_tree = a.base_dir or export_rev(a.base_rev, Path(tmp))
+        base_tree = a.base_dir or export_rev(a.base_rev, Path(tmp) / "base")
+        this_tree = patched_copy(base_tree, a.patch, Path(tmp) / "this") if a.patch else ROOT
         base = bench(base_tree, rest, out / "base.json")
-        this = bench(ROOT, rest, out / "this.json")
-    text = (f"base: {a.base_rev or a.base_dir}; this: {ROOT}; GL: {this['gl']['GL_RENDERER']}; "
+        this = bench(this_tree, rest, out / "this.json")
+    this_name = f"base + {a.patch}" if a.patch else str(ROOT)
+    text = (f"base: {a.base_rev or a.base_dir}; this: {this_name}; GL: {this['gl']['GL_RENDERER']}; "
             f"render_bench.py {' '.join(rest)}\n\n" + table(base, this) + "\n")
     (out / "compare.md").write_text(text)
     print(text)

@@ -5,6 +5,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))
 
@@ -133,3 +135,22 @@ def test_compare_exports_a_revision_and_tabulates(tmp_path):
     row = {"volume": "v", "backend": "compute", "size": 512, "shading": True, "mode": "ii"}
     text = compare.table({"rows": [dict(row, median_ms=10.0)]}, {"rows": [dict(row, median_ms=4.0), dict(row, mode="nb")]})
     assert "| v | compute | 512² | shaded | ii | 10.00 | 4.00 | 2.50 |" in text and "| nb |" not in text
+
+
+def test_compare_applies_a_patch_to_a_copy_of_the_base(tmp_path, capsys):
+    import compare
+    base = compare.export_rev("HEAD", tmp_path / "base")
+    patch = tmp_path / "p.patch"
+    old = (base / "glsl" / "sampling_full.glsl").read_text().splitlines()
+    patch.write_text("--- a/glsl/sampling_full.glsl\n+++ b/glsl/sampling_full.glsl\n"
+                     f"@@ -1,2 +1,3 @@\n {old[0]}\n+// patched\n {old[1]}\n")
+    this = compare.patched_copy(base, patch, tmp_path / "this")
+    assert (this / "glsl" / "sampling_full.glsl").read_text().splitlines()[:2] == [old[0], "// patched"]
+    assert (base / "glsl" / "sampling_full.glsl").read_text().splitlines() == old   # the base is untouched
+    (tmp_path / "bad.patch").write_text(patch.read_text().replace(old[0], "no such line"))
+    with pytest.raises(SystemExit) as exit_info:
+        compare.patched_copy(base, tmp_path / "bad.patch", tmp_path / "other")
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.patch does not apply" in err[0] and "--base-rev" in err[0]
+
