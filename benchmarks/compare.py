@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import shutil
 import socket
 import subprocess
 import sys
@@ -41,7 +42,6 @@ def export_rev(rev: str, dest: Path) -> Path:
 
 def patched_copy(tree: Path, patch: Path, dest: Path) -> Path:
     """Copy ``tree``'s PARTS into ``dest`` and apply the unified diff ``patch`` there (git apply -p1)."""
-    import shutil
     for part in PARTS:
         shutil.copytree(tree / part, dest / part, ignore=shutil.ignore_patterns("__pycache__", "results"))
     r = subprocess.run(["git", "apply", "-p1", str(Path(patch).resolve())], cwd=dest, capture_output=True, text=True)
