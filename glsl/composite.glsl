@@ -4,7 +4,9 @@
 // ray termination at A >= u_max_alpha, empty-space skipping: a sample inside the interior of an
 // invisible block (the block shrunk by half a voxel, where no sampling mode can produce a
 // non-zero opacity) jumps to the first lattice point past that interior. Samples in the
-// half-voxel shell at the faces are taken as usual: there they mix in the neighbour's voxels.
+// half-voxel shell at the faces are taken as usual: there they mix in the neighbour's voxels,
+// unless the sampling mode says the whole block may be skipped (skip_whole_block: NB always,
+// full and II where the neighbourhood is transparent too, mrviewer/skipping.py).
 // The index entry of the current block is kept while consecutive samples stay in it (one
 // index fetch per block visited, not per sample).
 uniform float u_step;          // step length dt in mm
@@ -45,8 +47,9 @@ vec4 composite(Ray r) {
             ivec3 b = block_of(v / u_block_size);
             if (any(notEqual(b, cur))) { e = block_entry(b); cur = b; }
             if (u_skip_empty && entry_invisible(e)) {
-                vec3 vlo = vec3(b) * u_block_size + 0.5;
-                vec3 vhi = vec3(b + 1) * u_block_size - 0.5;
+                float inset = skip_whole_block(e) ? 0.0 : 0.5;
+                vec3 vlo = vec3(b) * u_block_size + inset;
+                vec3 vhi = vec3(b + 1) * u_block_size - inset;
                 if (all(greaterThanEqual(v, vlo)) && all(lessThanEqual(v, vhi))) {
                     vec2 tb = intersect_box(r.o_tex, r.d_tex, vlo / u_dims, vhi / u_dims);
                     if (tb.y > t) k = max(k, floor((tb.y - tt.x) / u_step) + 1.0);

@@ -40,6 +40,9 @@ float ii_fast_delta(uvec4 e) {
     return max(block_delta(e), 0.5 * float(1u << min(entry_reach(e), 15u)) / u_block_size);
 }
 
+// In an invisible block's face shell II blends the neighbours' NB samples and means.
+bool skip_whole_block(uvec4 e) { return entry_skip_whole(e); }
+
 float sample_block(vec3 v, ivec3 b, uvec4 e) {
     vec3 q = v / u_block_size;
     vec3 local = q - vec3(b);

@@ -40,4 +40,8 @@ float nb_block_sample_select(uvec4 e, vec3 local) {
 float sample_block(vec3 v, ivec3 b, uvec4 e) {
     return nb_block_sample(e, v / u_block_size - vec3(b));
 }
+
+// NB's every sample in an invisible block is the block's mean, which lies in the block's own
+// (transparent) value range: the whole block can be skipped, face shell included.
+bool skip_whole_block(uvec4 e) { return true; }
 #endif

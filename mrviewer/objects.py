@@ -20,6 +20,7 @@ from .camera import Camera, model_matrix
 from .errors import InputError
 from .packing import INDEX_INVISIBLE
 from .pipeline import preprocess
+from .skipping import INDEX_SKIP_WHOLE, skippable_blocks
 
 LUT_SIZE = 4096
 
@@ -151,12 +152,18 @@ class VolumeRenderObject:
         self._set_index(index.reshape(*self.grid, 4), bmean.reshape(self.grid))
 
     def _set_index(self, index: np.ndarray, means: np.ndarray) -> None:
-        """Upload the index; invisible entries carry their block's mean in .x (no atlas origin)."""
+        """Upload the index; invisible entries carry their block's mean in .x (no atlas origin)
+        and bit 15 of .w where the block is skippable whole (:mod:`mrviewer.skipping`)."""
         if self._occupancy is not None:
             self._occupancy.release()
         index = index.copy()
         invisible = (index[..., 3] & 0xFF) == INDEX_INVISIBLE
         index[..., 0][invisible] = self._mean_texels(np.asarray(means).reshape(index.shape[:3])[invisible])
+        if self._stats is not None and invisible.any():
+            bmin, bmax, _ = self._stats
+            whole = skippable_blocks(invisible, np.reshape(bmin, invisible.shape), np.reshape(bmax, invisible.shape),
+                                     self.tf)
+            index[..., 3][whole] |= INDEX_SKIP_WHOLE
         self._occupancy = self._texture3d(index, 4, "u2", linear=False)
 
     def set_transfer_function(self, tf) -> None:

@@ -9,10 +9,11 @@ the packing wastes nothing but the unused tail of the last slot and of the atlas
 Fully vectorized: offsets by cumulative sum, positions by Morton decoding.
 
 The index has one entry per block: atlas origin (x, y, z) in texels and a fourth word whose
-low byte is the level (``INDEX_INVISIBLE`` for invisible blocks) and whose high byte is the
+low byte is the level (``INDEX_INVISIBLE`` for invisible blocks) and whose bits 8-14 hold the
 *reach*: the coarsest level among the visible blocks of the 3x3x3 neighbourhood. Interblock
 interpolation needs it to know where a sample is far enough from every neighbour's sample
-boundary for the one-fetch fast path to be exact. :attr:`Atlas.means` holds the block means
+boundary for the one-fetch fast path to be exact. (Bit 15 is set at upload for blocks that
+empty-space skipping may jump over whole: :mod:`mrviewer.skipping`.) :attr:`Atlas.means` holds the block means
 (used for invisible blocks).
 """
 from __future__ import annotations
@@ -34,8 +35,10 @@ def index_levels(index: np.ndarray) -> np.ndarray:
 
 
 def index_reach(index: np.ndarray) -> np.ndarray:
-    """The reach (high byte): coarsest visible level in each block's 3x3x3 neighbourhood."""
-    return np.asarray(index)[..., 3] >> 8
+    """The reach (bits 8-14): coarsest visible level in each block's 3x3x3 neighbourhood.
+
+    Bit 15 is the skip-whole flag of the uploaded index (:mod:`mrviewer.skipping`)."""
+    return (np.asarray(index)[..., 3] >> 8) & 0x7F
 
 
 def neighbourhood_max_level(levels_grid: np.ndarray) -> np.ndarray:
