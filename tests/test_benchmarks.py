@@ -154,3 +154,34 @@ def test_compare_applies_a_patch_to_a_copy_of_the_base(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bad.patch does not apply" in err[0] and "--base-rev" in err[0]
 
+
+
+import ii_paths  # noqa: E402
+
+
+@pytest.mark.parametrize("level,reach,axis_share", [(0, 0, 1 / 16), (1, 0, 1 / 8), (0, 1, 1 / 8), (2, 1, 1 / 4)])
+def test_ii_paths_shell_axes_match_the_shell_volume(level, reach, axis_share):
+    """Uniform points: each axis is in the shell (within D of a face) with probability 2 D."""
+    rng = np.random.default_rng(7)
+    levels = np.full((6, 7, 8), level, np.uint16)
+    reaches = np.full((6, 7, 8), reach, np.int64)
+    v = rng.uniform(0, 1, size=(400_000, 3)) * np.array([8, 7, 6]) * 16
+    counts = np.bincount(ii_paths.shell_axes(v, levels, reaches, 16), minlength=4)
+    share = counts / counts.sum()
+    s = axis_share
+    want = [(1 - s) ** 3, 3 * s * (1 - s) ** 2, 3 * s * s * (1 - s), s ** 3]
+    np.testing.assert_allclose(share, want, atol=0.004)
+
+
+def test_ii_paths_on_a_small_volume(tmp_path, monkeypatch):
+    """The emulation runs end to end; samples of a blocky sphere take every path but the corner often."""
+    vol = render_bench.synthetic(48)
+    monkeypatch.setattr(render_bench, "load", lambda name, data_dir: vol)
+    out = tmp_path / "paths.json"
+    assert ii_paths.main(["--volumes", "sphere", "--size", "48", "--out", str(out)]) == 0
+    r = json.loads(out.read_text())["rows"][0]
+    assert r["iterations"] > 20 and sum(r["lanes"].values()) > 1000
+    assert abs(sum(r["lane_share"].values()) - 1) < 1e-9 and abs(sum(r["tap_share"].values()) - 1) < 1e-9
+    assert r["lane_share"]["fast"] > 0.3 and r["lane_share"]["face"] > 0.05
+    # a warp pays for a path whenever one lane takes it: more warp-steps than lanes see the face path
+    assert r["warp_step_share"]["face"] > r["lane_share"]["face"]
