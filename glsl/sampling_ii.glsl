@@ -84,6 +84,29 @@ float sample_block(vec3 v, ivec3 b, uvec4 e) {
                               entry_invisible(elo) || entry_invisible(ehi), d0);
         return own_lower ? mix(phi_own, phi_n, w) : mix(phi_n, phi_own, w);
     }
+    // Edge shell (two shell axes k < m; n the third): only the four blocks that match the own
+    // block on axis n have non-zero weight (eq. 3.5 with the n factor exactly 1). Axes are
+    // picked by masks, not by runtime-indexed components.
+    if (int(shell.x) + int(shell.y) + int(shell.z) == 2) {
+        int k = shell.x ? 0 : 1, m = shell.z ? 2 : 1;
+        ivec3 uk = ivec3(equal(ivec3(k), ivec3(0, 1, 2))), um = ivec3(equal(ivec3(m), ivec3(0, 1, 2)));
+        ivec3 un = ivec3(1) - uk - um;
+        ivec3 base = c * (uk + um) + b * un;
+        ivec3 hi = u_grid - ivec3(1);
+        ivec3 b00 = clamp(base, ivec3(0), hi), b10 = clamp(base + uk, ivec3(0), hi);
+        ivec3 b01 = clamp(base + um, ivec3(0), hi), b11 = clamp(base + uk + um, ivec3(0), hi);
+        uvec4 e00 = block_entry(b00), e10 = block_entry(b10), e01 = block_entry(b01), e11 = block_entry(b11);
+        float p00 = nb_block_sample_select(e00, q - vec3(b00)), p10 = nb_block_sample_select(e10, q - vec3(b10));
+        float p01 = nb_block_sample_select(e01, q - vec3(b01)), p11 = nb_block_sample_select(e11, q - vec3(b11));
+        float rk = dot(rho, vec3(uk)), rm = dot(rho, vec3(um));
+        float s00 = block_delta(e00), s10 = block_delta(e10), s01 = block_delta(e01), s11 = block_delta(e11);
+        bool i00 = entry_invisible(e00), i10 = entry_invisible(e10), i01 = entry_invisible(e01), i11 = entry_invisible(e11);
+        float ek0 = edge_weight(rk, s00, s10, i00 || i10, d0), ek1 = edge_weight(rk, s01, s11, i01 || i11, d0);
+        float em0 = edge_weight(rm, s00, s01, i00 || i01, d0), em1 = edge_weight(rm, s10, s11, i10 || i11, d0);
+        float w00 = (1.0 - ek0) * (1.0 - em0), w10 = ek0 * (1.0 - em1);
+        float w01 = (1.0 - ek1) * em0, w11 = ek1 * em1;
+        return (w00 * p00 + w10 * p10 + w01 * p01 + w11 * p11) / max(w00 + w10 + w01 + w11, 1e-20);
+    }
     // All eight corners, without branches: the eight index fetches, then the eight value
     // fetches, are independent and overlap on a GPU (SIMT lanes in a warp would otherwise
     // serialize on diverging corner sets). Weights on axes where the sample is inside the own
