@@ -175,8 +175,10 @@ class VolumeRenderObject:
 
         Block visibility, levels and empty-space skipping stay those of the last
         :meth:`set_transfer_function` until it is called again: blocks that ``tf`` makes visible
-        show as their mean meanwhile. The viewer uses this while a TF control point is dragged
-        on a volume whose re-packing is too slow to run on every mouse move.
+        are still skipped meanwhile (their interiors, or the whole block where the last TF's
+        skip-whole flag is set), and where a ray does sample them (face shells) they take their
+        mean. The viewer uses this while a TF control point is dragged on a volume whose
+        re-packing is too slow to run on every mouse move.
         """
         self.tf = tf
         lut = np.ascontiguousarray(tf.lut(self.vmin, self.vmax, LUT_SIZE), dtype=np.float32)
