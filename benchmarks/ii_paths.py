@@ -79,9 +79,8 @@ def analyse(volume, tf, camera: Camera, size: int = 512, budget_mb: float = 32.0
     levels = index_levels(pre.atlas.index)                      # (nbz, nby, nbx)
     reach = index_reach(pre.atlas.index).astype(np.int64)
     invisible = levels == INDEX_INVISIBLE
-    shape = invisible.shape
-    whole = skippable_blocks(invisible, pre.pyramid.bmin.reshape(shape), pre.pyramid.bmax.reshape(shape), tf)
-    grid = np.array(shape[::-1])
+    whole = skippable_blocks(invisible, pre.pyramid.bmin, pre.pyramid.bmax, tf)
+    grid = np.array(invisible.shape[::-1])
     dims = np.array(volume.shape_xyz, dtype=np.float64)
     o, d, _ = make_rays(model_matrix(volume.shape_xyz, volume.affine), camera, size, size)
     t_near, t_far = intersect_unit_box(o, d)

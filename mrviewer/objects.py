@@ -161,9 +161,7 @@ class VolumeRenderObject:
         index[..., 0][invisible] = self._mean_texels(np.asarray(means).reshape(index.shape[:3])[invisible])
         if self._stats is not None and invisible.any():
             bmin, bmax, _ = self._stats
-            whole = skippable_blocks(invisible, np.reshape(bmin, invisible.shape), np.reshape(bmax, invisible.shape),
-                                     self.tf)
-            index[..., 3][whole] |= INDEX_SKIP_WHOLE
+            index[..., 3][skippable_blocks(invisible, bmin, bmax, self.tf)] |= INDEX_SKIP_WHOLE
         self._occupancy = self._texture3d(index, 4, "u2", linear=False)
 
     def set_transfer_function(self, tf) -> None:

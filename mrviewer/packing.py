@@ -13,8 +13,8 @@ low byte is the level (``INDEX_INVISIBLE`` for invisible blocks) and whose bits 
 *reach*: the coarsest level among the visible blocks of the 3x3x3 neighbourhood. Interblock
 interpolation needs it to know where a sample is far enough from every neighbour's sample
 boundary for the one-fetch fast path to be exact. (Bit 15 is set at upload for blocks that
-empty-space skipping may jump over whole: :mod:`mrviewer.skipping`.) :attr:`Atlas.means` holds the block means
-(used for invisible blocks).
+empty-space skipping may jump over whole: :mod:`mrviewer.skipping`.) :attr:`Atlas.means`
+holds the block means (used for invisible blocks).
 """
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ import numpy as np
 
 from .blocking import BlockPyramid, block_coords, gather_level0
 from .lod import LodReport
+from .skipping import neighbourhood_reduce
 
 #: Level code (low byte of the index's fourth word) of invisible blocks.
 INDEX_INVISIBLE = 0xFF
@@ -42,19 +43,8 @@ def index_reach(index: np.ndarray) -> np.ndarray:
 
 
 def neighbourhood_max_level(levels_grid: np.ndarray) -> np.ndarray:
-    """Max of the visible levels over each block's 3x3x3 neighbourhood (invisible counts as 0).
-
-    Separable: a 3-wide running max along z, y and x with edge replication.
-    """
-    m = np.where(levels_grid >= 0, levels_grid, 0).astype(np.int16)
-    for axis in range(3):
-        pad = [(0, 0)] * 3
-        pad[axis] = (1, 1)
-        p = np.pad(m, pad, mode="edge")
-        n = m.shape[axis]
-        sl = lambda a, b: tuple(slice(a, b) if k == axis else slice(None) for k in range(3))  # noqa: E731
-        m = np.maximum(np.maximum(p[sl(0, n)], p[sl(1, n + 1)]), p[sl(2, n + 2)])
-    return m
+    """Max of the visible levels over each block's 3x3x3 neighbourhood (invisible counts as 0)."""
+    return neighbourhood_reduce(np.where(levels_grid >= 0, levels_grid, 0).astype(np.int16), np.maximum)
 
 
 @dataclass
