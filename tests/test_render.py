@@ -348,3 +348,56 @@ def test_ii_sparse_and_dense_corners_agree(gl_ctx, mixed):
     finally:
         a.release()
         b.release()
+
+
+def test_ii_fast_path_across_contiguous_faces_changes_nothing(gl_ctx, sample):
+    """II's one-fetch fast path across atlas-contiguous faces (packing.contiguous_faces) gives
+    II's values: on a mostly level-0 atlas (most x faces contiguous) the values and renders
+    with it on equal those of the thesis's fast path. Setting the face bits on every face
+    between visible blocks instead, contiguous in the atlas or not, must change them: the test
+    sees the path. Measured on llvmpipe (Mesa 22.3): max difference 6e-3 HU, renders 1.3e-6."""
+    tf = load_preset("CT-Bone")
+    nb = int(np.prod(block_grid(sample.voxels.shape, 16)))
+    levels = np.random.default_rng(5).choice([0, 0, 0, 1], nb)
+    obj = MultiResolutionObject(gl_ctx, sample, tf, levels=levels, use_cache=False, progress=False)
+    rng = np.random.default_rng(12)
+    # points near block faces (within 0.6 voxel of a face along x), where the new path applies
+    dims = np.array(obj.dims, float)
+    v = rng.uniform(0.5, dims - 0.5, (60000, 3))
+    v[:, 0] = np.clip(np.rint(v[:, 0] / 16) * 16 + rng.uniform(-0.6, 0.6, len(v)), 0.5, dims[0] - 0.5)
+    pts = v / dims
+    caster = RayCaster(gl_ctx)
+    try:
+        from mrviewer.packing import contiguous_faces
+        faces = contiguous_faces(obj.pre.atlas.index, 16)
+        assert faces[..., 0, 0].sum() > 0.25 * (levels == 0).sum()
+        on = caster.sample_points(obj, pts, "ii")
+        imgs_on = [caster.render(obj, Camera(azimuth=30), (64, 64), mode="ii", shading=s) for s in (False, True)]
+        obj.set_contiguous_faces(False)
+        off = caster.sample_points(obj, pts, "ii")
+        imgs_off = [caster.render(obj, Camera(azimuth=30), (64, 64), mode="ii", shading=s) for s in (False, True)]
+        print(f"contiguous on vs off: max {np.abs(on - off).max():.2e} HU, renders "
+              f"{max(np.abs(a - b).max() for a, b in zip(imgs_on, imgs_off)):.2e}")
+        assert np.abs(on - off).max() < 0.5                          # HU
+        for a, b in zip(imgs_on, imgs_off):
+            assert np.abs(a - b).max() <= 1 / 255
+        # forged bits: every face between visible blocks marked contiguous
+        index = obj.pre.atlas.index.copy()
+        lv = index[..., 3] & 0xFF
+        vis = lv != 0xFF
+        every = np.zeros(index.shape[:3] + (3, 2), bool)
+        for k in range(3):
+            g = 2 - k
+            a = [slice(None)] * 3
+            b = [slice(None)] * 3
+            a[g], b[g] = slice(0, -1), slice(1, None)
+            both = vis[tuple(a)] & vis[tuple(b)]
+            every[tuple(b) + (k, 0)] = both
+            every[tuple(a) + (k, 1)] = both
+        index[..., :3] |= (every[..., 0] * 0x4000 | every[..., 1] * 0x8000).astype(np.uint16)
+        obj._set_index(index, obj.pre.atlas.means)
+        forged = caster.sample_points(obj, pts, "ii")
+        assert np.abs(forged - off).max() > 100.0                     # HU
+    finally:
+        caster.release()
+        obj.release()
