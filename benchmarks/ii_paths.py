@@ -42,7 +42,7 @@ for p in (str(ROOT), str(HERE)):
         sys.path.insert(0, p)
 
 from mrviewer.camera import Camera, model_matrix  # noqa: E402
-from mrviewer.packing import INDEX_INVISIBLE, contiguous_faces, index_levels, index_reach  # noqa: E402
+from mrviewer.packing import INDEX_INVISIBLE, index_levels, index_reach  # noqa: E402
 from mrviewer.pipeline import preprocess  # noqa: E402
 from mrviewer.reference import intersect_unit_box, make_rays, trilinear  # noqa: E402
 from mrviewer.skipping import skippable_blocks  # noqa: E402
@@ -52,14 +52,11 @@ PATHS = ("fast", "face", "edge", "corner")
 WARP = (8, 4)          # pixels (x, y) of one 32-lane warp in an 8x8 work group
 
 
-def shell_axes(v: np.ndarray, levels: np.ndarray, reach: np.ndarray, block_size: int,
-               faces: np.ndarray | None = None) -> np.ndarray:
+def shell_axes(v: np.ndarray, levels: np.ndarray, reach: np.ndarray, block_size: int) -> np.ndarray:
     """Number of axes (0..3) on which voxel coordinates ``v`` (n, 3; x, y, z) are within II's D of a face.
 
     D = max(delta_own, delta of the reach level), delta_l = 0.5 * 2^l / block_size (invisible
-    blocks count as level 0), as ``ii_fast_delta`` in glsl/sampling_ii.glsl. With ``faces``
-    (:func:`mrviewer.packing.contiguous_faces`), a sample within D of one face only, a
-    contiguous one, counts 0 (the shader's fast path takes it).
+    blocks count as level 0), as ``ii_fast_delta`` in glsl/sampling_ii.glsl.
     """
     grid = np.array(levels.shape[::-1])
     q = v / block_size
@@ -68,13 +65,7 @@ def shell_axes(v: np.ndarray, levels: np.ndarray, reach: np.ndarray, block_size:
     own = np.where(lv == INDEX_INVISIBLE, 0, lv)
     d = 0.5 * np.exp2(np.maximum(own, reach[b[:, 2], b[:, 1], b[:, 0]])) / block_size
     local = q - b
-    below, above = local < d[:, None], local > 1.0 - d[:, None]
-    n = (below | above).sum(axis=1)
-    if faces is not None:
-        f = faces[b[:, 2], b[:, 1], b[:, 0]]                     # (n, 3, 2)
-        open_side = (below & f[:, :, 0]) | (above & f[:, :, 1])
-        n = np.where((n == 1) & open_side.any(axis=1), 0, n)
-    return n
+    return ((local < d[:, None]) | (local > 1.0 - d[:, None])).sum(axis=1)
 
 
 def _path_counts(n_axes: np.ndarray) -> np.ndarray:
@@ -82,13 +73,11 @@ def _path_counts(n_axes: np.ndarray) -> np.ndarray:
 
 
 def analyse(volume, tf, camera: Camera, size: int = 512, budget_mb: float = 32.0, step: float = 0.5,
-            max_alpha: float = 0.99, block_size: int = 16, max_iterations: int = 255 * 255,
-            contiguous: bool = True) -> dict:
+            max_alpha: float = 0.99, block_size: int = 16, max_iterations: int = 255 * 255) -> dict:
     """Lane and warp-step shares of II's paths for one volume, TF and camera (see the module doc)."""
     pre = preprocess(volume, tf, budget_mb, block_size=block_size, progress=False)
     levels = index_levels(pre.atlas.index)                      # (nbz, nby, nbx)
     reach = index_reach(pre.atlas.index).astype(np.int64)
-    faces = contiguous_faces(pre.atlas.index, block_size) if contiguous else None
     invisible = levels == INDEX_INVISIBLE
     whole = skippable_blocks(invisible, pre.pyramid.bmin, pre.pyramid.bmax, tf)
     grid = np.array(invisible.shape[::-1])
@@ -141,7 +130,7 @@ def analyse(volume, tf, camera: Camera, size: int = 512, budget_mb: float = 32.0
         warp_steps += warps_with(np.ones(active.size, bool), active)
         skipped += int(skip.sum())
         rays, vs = active[~skip], v[~skip]
-        axes = shell_axes(vs, levels, reach, block_size, faces)
+        axes = shell_axes(vs, levels, reach, block_size)
         lanes += _path_counts(axes)
         for j in range(4):
             warp_any[j] += warps_with(np.minimum(axes, 3) == j, rays)
@@ -155,7 +144,7 @@ def analyse(volume, tf, camera: Camera, size: int = 512, budget_mb: float = 32.0
             for i in range(6):
                 off = np.zeros(3)
                 off[i // 2] = 1.0 if i % 2 == 0 else -1.0
-                ax = np.minimum(shell_axes(np.clip(vo + off, 0.5, dims - 0.5), levels, reach, block_size, faces), 3)
+                ax = np.minimum(shell_axes(np.clip(vo + off, 0.5, dims - 0.5), levels, reach, block_size), 3)
                 per_ray[np.arange(ro.size), ax] += 1
             taps += per_ray.sum(axis=0)
             for j in range(4):
@@ -163,7 +152,7 @@ def analyse(volume, tf, camera: Camera, size: int = 512, budget_mb: float = 32.0
     rep = pre.report
     return {
         "size": size, "azimuth": camera.azimuth, "elevation": camera.elevation, "zoom": camera.zoom,
-        "budget_mb": budget_mb, "contiguous_faces": contiguous, "B": list(map(int, rep.counts)), "invisible": int(rep.invisible),
+        "budget_mb": budget_mb, "B": list(map(int, rep.counts)), "invisible": int(rep.invisible),
         "skip_whole_blocks": int(whole.sum()), "iterations": it, "warp_steps": warp_steps,
         "skipped_lane_steps": skipped,
         "lanes": {pth: int(c) for pth, c in zip(PATHS, lanes)},
@@ -184,8 +173,6 @@ def main(argv=None) -> int:
     ap.add_argument("--azimuth", type=float, nargs="+", default=[30.0])
     ap.add_argument("--budget", type=float, default=32.0, help="texture budget, MB")
     ap.add_argument("--preset", default="CT-Bone")
-    ap.add_argument("--closed", action="store_true",
-                    help="the thesis's fast path only (not across atlas-contiguous faces)")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
     from render_bench import load
@@ -195,7 +182,7 @@ def main(argv=None) -> int:
         vol = load(name, a.data_dir)
         for az in a.azimuth:
             t0 = time.perf_counter()
-            r = analyse(vol, tf, Camera(azimuth=az, elevation=10, zoom=1.3), a.size, a.budget, contiguous=not a.closed)
+            r = analyse(vol, tf, Camera(azimuth=az, elevation=10, zoom=1.3), a.size, a.budget)
             r.update(volume=name, seconds=time.perf_counter() - t0)
             rows.append(r)
             ls, ws, ts, tw = r["lane_share"], r["warp_step_share"], r["tap_share"], r["tap_warp_step_share"]

@@ -104,9 +104,7 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset,
                             print(f"{name:6s} {backend:8s} {size:5d}^2 {mode:4s} skipped: {why}", flush=True)
                             continue
                         # "full-noskip": the traditional pipeline, full without the index's empty-space skipping
-                        # "ii-closed": II with the thesis's fast path only (not across atlas-contiguous faces)
                         opts = {"mode": mode.split("-")[0], "shading": shading, "skip_empty": mode != "full-noskip"}
-                        obj.set_contiguous_faces(mode != "ii-closed")
                         t1 = time.perf_counter()
                         rc.render(obj, Camera(azimuth=0, elevation=10, zoom=1.3), (size, size), readback=False,
                                   **opts)
@@ -173,8 +171,7 @@ def main(argv=None) -> int:
     p.add_argument("--volumes", nargs="+", default=["chest", "head"])
     p.add_argument("--sizes", nargs="+", type=int, default=[512, 1024])
     p.add_argument("--modes", nargs="+", default=["nb", "ii", "full"],
-                   help="nb, ii, full, full-noskip (full without empty-space skipping), "
-                        "ii-closed (II's fast path not across atlas-contiguous faces)")
+                   help="nb, ii, full, full-noskip (full without empty-space skipping)")
     p.add_argument("--backends", nargs="+", default=["fragment", "compute"])
     p.add_argument("--frames", type=int, default=12)
     p.add_argument("--budget", type=float, default=32.0)

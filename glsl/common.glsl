@@ -4,10 +4,9 @@
 uniform vec3 u_dims;          // volume size in voxels (x, y, z)
 uniform ivec3 u_grid;         // blocks per axis (x, y, z)
 uniform float u_block_size;   // samples per block edge at level 0
-uniform usampler3D u_index;   // per block: atlas origin xyz (texels, bits 0-13) with bit 14 / 15 set
-                              // where the lower / upper face on that axis is atlas-contiguous;
-                              // level | reach << 8 | skip-whole << 15 (level 255 = invisible; an
-                              // invisible block's .x holds its mean as a 16-bit normalized texel value)
+uniform usampler3D u_index;   // per block: atlas origin xyz (texels), level | reach << 8 | skip-whole << 15
+                              // (level 255 = invisible; an invisible block's .x holds its mean as a
+                              // 16-bit normalized texel value)
 uniform float u_value_scale;  // texel value -> normalized value u in [0, 1] over [vmin, vmax]
 uniform vec3 u_texel;         // one voxel in texture coordinates (1 / dims)
 
@@ -35,13 +34,6 @@ uint entry_reach(uvec4 e) { return (e.w >> 8) & 127u; }
 // and the TF is transparent over the hull of their value ranges, so no sampling mode gives a
 // sample in the block, face shell included, a non-zero opacity (mrviewer/skipping.py).
 bool entry_skip_whole(uvec4 e) { return (e.w & 32768u) != 0u; }
-// Atlas origin of a visible block's entry, in texels.
-uvec3 entry_origin(uvec4 e) { return e.xyz & 16383u; }
-// Per axis, whether the atlas continues across the block's lower / upper face: the neighbour
-// there is visible, at the same level and stored beside it (mrviewer/packing.contiguous_faces).
-// Only for visible entries (an invisible entry's .x holds its mean).
-bvec3 entry_open_lower(uvec4 e) { return notEqual(e.xyz & 16384u, uvec3(0u)); }
-bvec3 entry_open_upper(uvec4 e) { return notEqual(e.xyz & 32768u, uvec3(0u)); }
 // Mean of an invisible block, as the texel value the volume texture would return.
 float entry_mean(uvec4 e) { return float(e.x) * (1.0 / 65535.0); }
 

@@ -52,19 +52,8 @@ float sample_block(vec3 v, ivec3 b, uvec4 e) {
     // clamps to 0, since |rho| >= D >= both deltas of that edge. Using only the own delta here
     // would break continuity next to coarser neighbours (their deltas reach further).
     float d = ii_fast_delta(e);
-    uvec3 below = uvec3(lessThan(local, vec3(d))), above = uvec3(greaterThan(local, vec3(1.0 - d)));
-    uvec3 near = below | above;
-    uint n_near = near.x + near.y + near.z;
-    if (n_near == 0u)
+    if (all(greaterThanEqual(local, vec3(d))) && all(lessThanEqual(local, vec3(1.0 - d))))
         return nb_block_sample(e, local);
-    // Contiguous face: within D of one face only, and the atlas continues across it (the
-    // neighbour there is visible, at the same level and stored beside the block). Of all the
-    // blocks only the own one and that neighbour have non-zero weight (as above, on the other
-    // two axes), and between two same-level blocks II is trilinear interpolation (eq. 4.6)
-    // over the lattice they share, which is what one unclamped hardware fetch returns there.
-    if (n_near == 1u && !entry_invisible(e)
-            && any(notEqual((below & uvec3(entry_open_lower(e))) | (above & uvec3(entry_open_upper(e))), uvec3(0u))))
-        return textureLod(u_atlas, (vec3(entry_origin(e)) + local * block_samples(e)) * u_atlas_inv, 0.0).r;
 
     ivec3 c = ivec3(floor(q - 0.5));                      // lower corner of the 2x2x2 neighbourhood
     vec3 rho = q - vec3(c) - 1.0;                         // position past the shared faces

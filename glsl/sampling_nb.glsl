@@ -20,7 +20,7 @@ float atlas_sample(uvec4 e, vec3 local) {
     float s = max(block_samples(e), 1.0);         // (finite for invisible entries too)
     float d = 0.5 / s;
     vec3 l = clamp(local, vec3(d), vec3(1.0 - d));
-    return textureLod(u_atlas, (vec3(entry_origin(e)) + l * s) * u_atlas_inv, 0.0).r;
+    return textureLod(u_atlas, (vec3(e.xyz) + l * s) * u_atlas_inv, 0.0).r;
 }
 
 // NB sample of the block with entry e at block-local coordinate `local`.

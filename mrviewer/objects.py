@@ -18,7 +18,7 @@ import numpy as np
 from .blocking import block_grid, block_min_max
 from .camera import Camera, model_matrix
 from .errors import InputError
-from .packing import INDEX_INVISIBLE, open_face_bits
+from .packing import INDEX_INVISIBLE
 from .pipeline import preprocess
 from .skipping import INDEX_SKIP_WHOLE, skippable_blocks
 
@@ -229,10 +229,6 @@ class MultiResolutionObject(VolumeRenderObject):
         With ``levels``: pack the invisible blocks too (no mean fall-back; eq. 4.6 tests).
     use_cache : bool
         Use the fingerprint cache for the pyramid.
-    contiguous_faces : bool
-        Let II's one-fetch fast path reach up to the block faces the atlas continues across
-        (:func:`mrviewer.packing.contiguous_faces`; the same image, fewer blended samples). Off:
-        the thesis's fast path, inside the sample boundary only (benchmarks, tests).
     incremental : bool
         Re-pack incrementally on TF / budget changes (:func:`mrviewer.packing.repack`): blocks
         whose level is unchanged stay where they are, only the blocks whose visibility or level
@@ -245,10 +241,8 @@ class MultiResolutionObject(VolumeRenderObject):
 
     def __init__(self, ctx, volume, tf, camera: Camera | None = None, *, budget_mb: float = 32.0,
                  block_size: int = 16, use_cache: bool = True, force_level: int | None = None,
-                 levels=None, pack_invisible: bool = False, progress: bool = True, incremental: bool = False,
-                 contiguous_faces: bool = True):
+                 levels=None, pack_invisible: bool = False, progress: bool = True, incremental: bool = False):
         self.incremental = incremental
-        self.contiguous_faces = contiguous_faces
         self._written = None       # block ids the last incremental re-pack wrote (only those are uploaded)
         #: What the last re-pack did: incremental (bool), blocks written, LOD + pack and upload seconds.
         self.last_repack = {}
@@ -264,8 +258,7 @@ class MultiResolutionObject(VolumeRenderObject):
         self.volume = volume
         self.block_size = block_size
         self.tf = tf
-        # (at most 16384: the index keeps atlas origins in 14 bits, see packing.open_face_bits)
-        self.max_texture = min(int(ctx.info.get("GL_MAX_3D_TEXTURE_SIZE", 2048)), 16384)
+        self.max_texture = int(ctx.info.get("GL_MAX_3D_TEXTURE_SIZE", 2048))
         self._repack()
         p = self.pre.pyramid
         super().__init__(ctx, volume, tf, camera, block_size=block_size, block_stats=(p.bmin, p.bmax, p.bmean))
@@ -329,23 +322,8 @@ class MultiResolutionObject(VolumeRenderObject):
                 self._atlas.release()
             self._atlas = self._texture3d(encode(atlas.data, self.vmin, self.vmax, self.encoding), 1,
                                           self.encoding[0], linear=True)
-        self._set_index(self._index_texels(), atlas.means)
+        self._set_index(atlas.index, atlas.means)
         self.last_repack["upload_s"] = time.perf_counter() - t0
-
-    def _index_texels(self) -> np.ndarray:
-        """The atlas index as uploaded: with the contiguous-face bits when they are on."""
-        index = self.pre.atlas.index
-        if not self.contiguous_faces:
-            return index
-        index = index.copy()
-        index[..., :3] = open_face_bits(index, self.block_size)
-        return index
-
-    def set_contiguous_faces(self, on: bool) -> None:
-        """Switch II's fast path across atlas-contiguous faces on or off (re-uploads the index)."""
-        if bool(on) != self.contiguous_faces:
-            self.contiguous_faces = bool(on)
-            self._set_index(self._index_texels(), self.pre.atlas.means)
 
     def set_transfer_function(self, tf) -> None:
         self.tf = tf

@@ -14,9 +14,7 @@ low byte is the level (``INDEX_INVISIBLE`` for invisible blocks) and whose bits 
 interpolation needs it to know where a sample is far enough from every neighbour's sample
 boundary for the one-fetch fast path to be exact. (Bit 15 is set at upload for blocks that
 empty-space skipping may jump over whole: :mod:`mrviewer.skipping`.) :attr:`Atlas.means`
-holds the block means (used for invisible blocks). At upload, bits 14 and 15 of the origin
-words mark the faces across which the atlas is contiguous (:func:`contiguous_faces`), where
-II's one-fetch fast path extends up to the face.
+holds the block means (used for invisible blocks).
 """
 from __future__ import annotations
 
@@ -42,64 +40,6 @@ def index_reach(index: np.ndarray) -> np.ndarray:
 
     Bit 15 is the skip-whole flag of the uploaded index (:mod:`mrviewer.skipping`)."""
     return (np.asarray(index)[..., 3] >> 8) & 0x7F
-
-
-#: Bits 14 and 15 of an uploaded index entry's x, y and z words (visible blocks): the block's
-#: lower / upper face on that axis is *atlas-contiguous* (:func:`contiguous_faces`).
-INDEX_OPEN_LOWER, INDEX_OPEN_UPPER = 0x4000, 0x8000
-#: Mask of the atlas origin in an uploaded index entry's x, y and z words (atlas axes < 2^14 texels).
-INDEX_ORIGIN_MASK = 0x3FFF
-
-
-def contiguous_faces(index: np.ndarray, block_size: int) -> np.ndarray:
-    """Which faces of each block the atlas continues across; bool (nbz, nby, nbx, 3, 2).
-
-    ``[..., k, 0]`` (``[..., k, 1]``) is True where the block and its lower (upper) neighbour
-    along axis k (x, y, z) are both visible, at the same level l, and stored side by side in
-    the atlas: the upper block's origin is the lower one's plus ``block_size >> l`` texels
-    along k. Across such a face the atlas holds the two blocks' samples as one level-l
-    lattice, so hardware trilinear filtering there *is* Interblock Interpolation between the
-    two same-level blocks (thesis eq. 4.6), and II's one-fetch fast path may extend up to the
-    face (glsl/sampling_ii.glsl). :func:`block_placement` places consecutive full-resolution
-    blocks in consecutive slots along the atlas's x, so most x faces between level-0 blocks
-    are contiguous, at no cost in memory.
-
-    Parameters
-    ----------
-    index : ndarray (nbz, nby, nbx, 4) uint16
-        :attr:`Atlas.index` (atlas origins in the low 14 bits, as uploaded).
-    block_size : int
-        Samples per block edge at level 0.
-    """
-    index = np.asarray(index)
-    lv = (index[..., 3] & 0xFF).astype(np.int64)
-    vis = lv != INDEX_INVISIBLE
-    origin = (index[..., :3] & INDEX_ORIGIN_MASK).astype(np.int64)
-    out = np.zeros(index.shape[:3] + (3, 2), dtype=bool)
-    for k in range(3):                       # x, y, z; the grid's axis is 2 - k (z, y, x order)
-        g, n = 2 - k, index.shape[2 - k]
-        lo = tuple(slice(0, n - 1) if a == g else slice(None) for a in range(3))
-        hi = tuple(slice(1, n) if a == g else slice(None) for a in range(3))
-        edge = np.right_shift(np.int64(block_size), np.where(vis[lo], lv[lo], 0))
-        step = origin[hi] - origin[lo]
-        side_by_side = (step[..., k] == edge) & (step[..., (k + 1) % 3] == 0) & (step[..., (k + 2) % 3] == 0)
-        both = vis[lo] & vis[hi] & (lv[lo] == lv[hi]) & side_by_side
-        out[hi + (k, 0)] = both
-        out[lo + (k, 1)] = both
-    return out
-
-
-def open_face_bits(index: np.ndarray, block_size: int) -> np.ndarray:
-    """The index's x, y, z words with :data:`INDEX_OPEN_LOWER` / :data:`INDEX_OPEN_UPPER` set
-    on the atlas-contiguous faces (:func:`contiguous_faces`); (nbz, nby, nbx, 3) uint16.
-
-    Atlas origins must be below 2^14 texels (atlases are at most 16384 texels per axis)."""
-    index = np.asarray(index)
-    if index.size and int(index[..., :3].max(initial=0)) > INDEX_ORIGIN_MASK:
-        raise ValueError(f"atlas origins exceed {INDEX_ORIGIN_MASK} texels: the index cannot hold the face bits")
-    faces = contiguous_faces(index, block_size)
-    bits = (faces[..., 0] * INDEX_OPEN_LOWER) | (faces[..., 1] * INDEX_OPEN_UPPER)
-    return (index[..., :3] | bits).astype(np.uint16)
 
 
 def neighbourhood_max_level(levels_grid: np.ndarray) -> np.ndarray:

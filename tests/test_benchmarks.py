@@ -173,26 +173,6 @@ def test_ii_paths_shell_axes_match_the_shell_volume(level, reach, axis_share):
     np.testing.assert_allclose(share, want, atol=0.004)
 
 
-def test_ii_paths_shell_axes_with_contiguous_faces():
-    """With every x face contiguous, uniform points near x faces only leave the count (the
-    shader's fast path, sampling_ii.glsl); near an x and a y face they still count 2."""
-    rng = np.random.default_rng(8)
-    levels = np.zeros((6, 7, 8), np.uint16)
-    reaches = np.zeros((6, 7, 8), np.int64)
-    faces = np.zeros((6, 7, 8, 3, 2), bool)
-    faces[..., 0, :] = True
-    v = rng.uniform(0, 1, size=(400_000, 3)) * np.array([8, 7, 6]) * 16
-    closed = ii_paths.shell_axes(v, levels, reaches, 16)
-    opened = ii_paths.shell_axes(v, levels, reaches, 16, faces)
-    local = (v / 16) % 1.0
-    near = (local < 1 / 32) | (local > 1 - 1 / 32)
-    x_only = near[:, 0] & ~near[:, 1] & ~near[:, 2]
-    assert x_only.sum() > 10000
-    np.testing.assert_array_equal(opened[x_only], 0)
-    np.testing.assert_array_equal(opened[~x_only], closed[~x_only])
-    np.testing.assert_array_equal(closed[x_only], 1)
-
-
 def test_ii_paths_on_a_small_volume(tmp_path, monkeypatch):
     """The emulation runs end to end; samples of a blocky sphere take every path but the corner often."""
     vol = render_bench.synthetic(48)
@@ -202,10 +182,6 @@ def test_ii_paths_on_a_small_volume(tmp_path, monkeypatch):
     r = json.loads(out.read_text())["rows"][0]
     assert r["iterations"] > 20 and sum(r["lanes"].values()) > 1000
     assert abs(sum(r["lane_share"].values()) - 1) < 1e-9 and abs(sum(r["tap_share"].values()) - 1) < 1e-9
-    assert r["lane_share"]["fast"] > 0.3
-    assert ii_paths.main(["--volumes", "sphere", "--size", "48", "--closed", "--out", str(out)]) == 0
-    c = json.loads(out.read_text())["rows"][0]
-    assert c["lane_share"]["face"] > 0.05 and not c["contiguous_faces"] and r["contiguous_faces"]
-    assert r["lane_share"]["face"] < c["lane_share"]["face"]    # (3^3 blocks, all in the atlas as in the volume)
+    assert r["lane_share"]["fast"] > 0.3 and r["lane_share"]["face"] > 0.05
     # a warp pays for a path whenever one lane takes it: more warp-steps than lanes see the face path
-    assert c["warp_step_share"]["face"] > c["lane_share"]["face"]
+    assert r["warp_step_share"]["face"] > r["lane_share"]["face"]

@@ -9,8 +9,7 @@ import pytest
 
 from mrviewer.blocking import block_coords, build_pyramid
 from mrviewer.lod import INVISIBLE, LodReport, block_significance, level_voxels, select_lod
-from mrviewer.packing import (INDEX_INVISIBLE, INDEX_OPEN_LOWER, INDEX_OPEN_UPPER, INDEX_ORIGIN_MASK, atlas_dims,
-                              block_placement, contiguous_faces, index_levels, index_reach, open_face_bits, pack)
+from mrviewer.packing import INDEX_INVISIBLE, atlas_dims, block_placement, index_levels, index_reach, pack
 from mrviewer.transfer import TransferFunction, load_preset
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -409,40 +408,3 @@ def test_real_chest_ct_end_to_end(chest):
     assert rep.atlas_mb <= 2.0 and rep.counts[0] < report.counts[0]
     assert monotone_in_significance(levels, block_significance(pyr, tf))
     check_atlas(pack(v, pyr, levels, rep), pyr, v, levels)
-
-
-# --- atlas-contiguous faces (II's fast path across them) -------------------------------------------------
-@pytest.mark.parametrize("bs,shape,seed", [(16, (64, 96, 128), 0), (4, (20, 24, 30), 2)])
-def test_contiguous_faces_match_a_brute_force_check(bs, shape, seed):
-    """A face is contiguous exactly where both blocks are visible, share a level and lie side by
-    side in the atlas; most x faces between consecutive level-0 blocks are (block order packs
-    them into consecutive slots)."""
-    rng = np.random.default_rng(seed)
-    v = rng.integers(-1024, 3000, shape).astype(np.int16)
-    pyr = build_pyramid(v, bs)
-    levels = rng.choice([-1, 0, 0, 0, 1], pyr.n_blocks).astype(np.int8)
-    atlas = pack(v, pyr, levels, report_for(pyr, levels))
-    faces = contiguous_faces(atlas.index, bs)
-    nbz, nby, nbx = pyr.grid
-    lv = levels.reshape(pyr.grid).astype(int)
-    origin = atlas.index[..., :3].astype(int)
-    expect = np.zeros_like(faces)
-    for z in range(nbz):
-        for y in range(nby):
-            for x in range(nbx):
-                for k, off in enumerate(((1, 0, 0), (0, 1, 0), (0, 0, 1))):
-                    x2, y2, z2 = x + off[0], y + off[1], z + off[2]
-                    if x2 >= nbx or y2 >= nby or z2 >= nbz:
-                        continue
-                    a, b = lv[z, y, x], lv[z2, y2, x2]
-                    ok = a >= 0 and a == b and np.array_equal(origin[z2, y2, x2] - origin[z, y, x],
-                                                              np.array(off) * (bs >> a))
-                    expect[z, y, x, k, 1] = expect[z2, y2, x2, k, 0] = ok
-    np.testing.assert_array_equal(faces, expect)
-    both0 = (lv[:, :, 1:] == 0) & (lv[:, :, :-1] == 0)
-    assert atlas.shape_xyz[0] >= 4 * bs          # (in an atlas one slot wide x faces cannot be)
-    assert faces[:, :, 1:, 0, 0][both0].mean() > 0.5     # measured 0.74 and 0.82
-    bits = open_face_bits(atlas.index, bs)
-    np.testing.assert_array_equal(bits & INDEX_ORIGIN_MASK, atlas.index[..., :3])
-    np.testing.assert_array_equal((bits & INDEX_OPEN_LOWER) != 0, faces[..., 0])
-    np.testing.assert_array_equal((bits & INDEX_OPEN_UPPER) != 0, faces[..., 1])
