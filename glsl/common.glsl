@@ -4,6 +4,7 @@
 uniform vec3 u_dims;          // volume size in voxels (x, y, z)
 uniform ivec3 u_grid;         // blocks per axis (x, y, z)
 uniform float u_block_size;   // samples per block edge at level 0
+uniform float u_block_delta0; // 0.5 / u_block_size: the sample-boundary delta of a level-0 block
 uniform usampler3D u_index;   // per block: atlas origin xyz (texels), level | reach << 8 | skip-whole << 15
                               // (level 255 = invisible; an invisible block's .x holds its mean as a
                               // 16-bit normalized texel value)

@@ -37,7 +37,7 @@ float corner_edge_factor(int i, int k, float rho, float dl[8], bool empty[8], fl
 // Half-width D of the shell around a block's faces outside which II is the block's own NB
 // sample (see the fast path below).
 float ii_fast_delta(uvec4 e) {
-    return max(block_delta(e), 0.5 * float(1u << min(entry_reach(e), 15u)) / u_block_size);
+    return u_block_delta0 * pow2i(max(entry_invisible(e) ? 0 : entry_level_i(e), int(min(entry_reach(e), 15u))));
 }
 
 // In an invisible block's face shell II blends the neighbours' NB samples and means.
@@ -52,17 +52,23 @@ float sample_block(vec3 v, ivec3 b, uvec4 e) {
     // clamps to 0, since |rho| >= D >= both deltas of that edge. Using only the own delta here
     // would break continuity next to coarser neighbours (their deltas reach further).
     float d = ii_fast_delta(e);
-    if (all(greaterThanEqual(local, vec3(d))) && all(lessThanEqual(local, vec3(1.0 - d))))
-        return nb_block_sample(e, local);
-
-    ivec3 c = ivec3(floor(q - 0.5));                      // lower corner of the 2x2x2 neighbourhood
-    vec3 rho = q - vec3(c) - 1.0;                         // position past the shared faces
-    float d0 = 0.5 / u_block_size;
     // The axes on which the sample is within D of a face. On the others every corner that
-    // differs from the own block there has weight exactly 0 (see the fast path).
+    // differs from the own block there has weight exactly 0.
     bvec3 shell = bvec3(local.x < d || local.x > 1.0 - d,
                         local.y < d || local.y > 1.0 - d,
                         local.z < d || local.z > 1.0 - d);
+#ifdef II_DENSE
+    // The own block's NB sample, taken by every lane before the paths part (on SIMT hardware
+    // the fast path and the face path then share this fetch instead of issuing it twice).
+    float phi_own = nb_block_sample_select(e, local);
+    if (!any(shell)) return phi_own;
+#else
+    if (!any(shell)) return nb_block_sample(e, local);
+#endif
+
+    ivec3 c = ivec3(floor(q - 0.5));                      // lower corner of the 2x2x2 neighbourhood
+    vec3 rho = q - vec3(c) - 1.0;                         // position past the shared faces
+    float d0 = u_block_delta0;
     float phi[8];
     float dl[8];
     bool empty[8];
@@ -77,7 +83,6 @@ float sample_block(vec3 v, ivec3 b, uvec4 e) {
         bn[k] += own_lower ? 1 : -1;
         bn = clamp(bn, ivec3(0), u_grid - ivec3(1));
         uvec4 en = block_entry(bn);
-        float phi_own = nb_block_sample_select(e, local);
         float phi_n = nb_block_sample_select(en, q - vec3(bn));
         uvec4 elo = own_lower ? e : en, ehi = own_lower ? en : e;
         float w = edge_weight(rho[k], block_delta(elo), block_delta(ehi),

@@ -4,23 +4,31 @@
 uniform sampler3D u_atlas;
 uniform vec3 u_atlas_inv;     // 1 / atlas size in texels (x, y, z)
 
+// 2^n for an integer n in [-126, 127], exact, from the float's exponent bits (no division).
+float pow2i(int n) { return intBitsToFloat((127 + n) << 23); }
+
+// Level of an entry as an int, invisible (255) clamped to 15 (finite arithmetic either way).
+int entry_level_i(uvec4 e) { return int(min(entry_level(e), 15u)); }
+
 // Samples per edge of a block entry (level l: block_size >> l).
 float block_samples(uvec4 e) {
-    return u_block_size / float(1u << min(entry_level(e), 15u));
+    return u_block_size * pow2i(-entry_level_i(e));
 }
 
-// Sample boundary delta of a block in block-local units; invisible blocks count as level 0.
+// Sample boundary delta of a block in block-local units, 1 / (2 s) = delta_0 2^l; invisible
+// blocks count as level 0.
 float block_delta(uvec4 e) {
-    return entry_invisible(e) ? 0.5 / u_block_size : 0.5 / block_samples(e);
+    return u_block_delta0 * pow2i(entry_invisible(e) ? 0 : entry_level_i(e));
 }
 
 // Trilinear fetch in the atlas of the block with entry e (visible) at block-local coordinate
 // `local`, clamped to the block's sample boundary.
 float atlas_sample(uvec4 e, vec3 local) {
-    float s = max(block_samples(e), 1.0);         // (finite for invisible entries too)
-    float d = 0.5 / s;
-    vec3 l = clamp(local, vec3(d), vec3(1.0 - d));
-    return textureLod(u_atlas, (vec3(e.xyz) + l * s) * u_atlas_inv, 0.0).r;
+    int l = entry_level_i(e);
+    float s = max(u_block_size * pow2i(-l), 1.0);        // (finite for invisible entries too)
+    float d = min(u_block_delta0 * pow2i(l), 0.5);
+    vec3 lc = clamp(local, vec3(d), vec3(1.0 - d));
+    return textureLod(u_atlas, (vec3(e.xyz) + lc * s) * u_atlas_inv, 0.0).r;
 }
 
 // NB sample of the block with entry e at block-local coordinate `local`.

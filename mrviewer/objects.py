@@ -197,7 +197,8 @@ class VolumeRenderObject:
             values[name] = unit
         nbz, nby, nbx = self.grid
         values.update(u_dims=tuple(float(d) for d in self.dims), u_grid=(nbx, nby, nbz),
-                      u_block_size=float(self.block_size), u_value_scale=float(self.value_scale))
+                      u_block_size=float(self.block_size), u_block_delta0=0.5 / float(self.block_size),
+                      u_value_scale=float(self.value_scale))
         return values
 
     def release(self) -> None:
