@@ -24,9 +24,8 @@ float block_delta(uvec4 e) {
 // Trilinear fetch in the atlas of the block with entry e (visible) at block-local coordinate
 // `local`, clamped to the block's sample boundary.
 float atlas_sample(uvec4 e, vec3 local) {
-    int l = entry_level_i(e);
-    float s = max(u_block_size * pow2i(-l), 1.0);        // (finite for invisible entries too)
-    float d = min(u_block_delta0 * pow2i(l), 0.5);
+    float s = max(block_samples(e), 1.0);                 // (finite for invisible entries too)
+    float d = min(u_block_delta0 * pow2i(entry_level_i(e)), 0.5);
     vec3 lc = clamp(local, vec3(d), vec3(1.0 - d));
     return textureLod(u_atlas, (vec3(e.xyz) + lc * s) * u_atlas_inv, 0.0).r;
 }
