@@ -55,10 +55,12 @@ import numpy as np
 from .errors import InputError
 from .volume import MAX_EDGE, MAX_VOXELS, Volume
 
-__all__ = ["read_volume", "describe", "sample_path", "guess_modality", "SAMPLE_NAME"]
+__all__ = ["read_volume", "describe", "sample_path", "sample_dicom_path", "guess_modality", "SAMPLE_NAME"]
 
 #: File name of the embedded sample volume in ``sample_data/``.
 SAMPLE_NAME = "head_ct_small.nii.gz"
+#: Folder name of the embedded sample DICOM series in ``sample_data/``.
+SAMPLE_DICOM_NAME = "dicom_ct_small"
 
 SUPPORTED = "a DICOM folder, .nii, .nii.gz, .nrrd, .nhdr, .mha, .mhd, .vti or .npy (with --spacing)"
 
@@ -69,21 +71,31 @@ _LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 # public API
 # --------------------------------------------------------------------------------------
 
+def _sample(name: str) -> Path:
+    import mrviewer
+
+    pkg = Path(mrviewer.__file__).resolve().parent
+    candidates = (pkg.parent / "sample_data" / name, pkg / "sample_data" / name)
+    for c in candidates:
+        if c.exists():
+            return c
+    raise InputError(f"embedded sample {name} not found (looked in {candidates[0].parent} and "
+                     f"{candidates[1].parent}); give a volume PATH or reinstall mrviewer")
+
+
 def sample_path() -> Path:
-    """Path of the embedded sample CT (``sample_data/head_ct_small.nii.gz``).
+    """Path of the embedded sample CT (``sample_data/head_ct_small.nii.gz``), the default volume.
 
     Looked up beside the package in a checkout / editable install, then inside the
     installed package (``mrviewer/sample_data``).
     """
-    import mrviewer
+    return _sample(SAMPLE_NAME)
 
-    pkg = Path(mrviewer.__file__).resolve().parent
-    candidates = (pkg.parent / "sample_data" / SAMPLE_NAME, pkg / "sample_data" / SAMPLE_NAME)
-    for c in candidates:
-        if c.is_file():
-            return c
-    raise InputError(f"embedded sample {SAMPLE_NAME} not found (looked in {candidates[0].parent} and "
-                     f"{candidates[1].parent}); give a volume PATH or reinstall mrviewer")
+
+def sample_dicom_path() -> Path:
+    """Folder of the embedded sample DICOM series (``sample_data/dicom_ct_small``): 16 real
+    chest CT slices of 128 x 128 (LIDC-IDRI-0001, downsampled; ``sample_data/ATTRIBUTION.md``)."""
+    return _sample(SAMPLE_DICOM_NAME)
 
 
 def read_volume(source, *, series: str | None = None,

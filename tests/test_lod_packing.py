@@ -12,9 +12,6 @@ from mrviewer.lod import INVISIBLE, LodReport, block_significance, level_voxels,
 from mrviewer.packing import INDEX_INVISIBLE, atlas_dims, block_placement, index_levels, index_reach, pack
 from mrviewer.transfer import TransferFunction, load_preset
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-CHEST = DATA / "lidc-idri-0001_chest_ct"
-
 
 # --- helpers ---------------------------------------------------------------------------------------
 def tf_op(points, name="t") -> TransferFunction:
@@ -379,7 +376,8 @@ def test_block_placement_largest_first_without_gaps():
 # --- real CT ---------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def chest(shared_data):
-    """The real chest CT (the shared_data fixture fails, never skips, when ../shared/data is missing)."""
+    """The real chest CT (the shared_data fixture skips without ../shared/data, and fails with
+    MRVIEWER_REQUIRE_TEST_DATA=1)."""
     from mrviewer.reading import read_volume
     return read_volume(shared_data / "lidc-idri-0001_chest_ct")
 
