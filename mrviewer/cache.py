@@ -5,28 +5,81 @@ loaded on later runs; LOD selection and packing depend on the TF and are recompu
 
 * Key: SHA-256 over the voxel bytes, shape, dtype, spacing, affine, block size, histogram
   bins and :data:`FORMAT_VERSION`.
-* Entry: one uncompressed ``.npz`` (``np.load(..., allow_pickle=False)``: no pickle) with a
-  JSON manifest holding the SHA-256 of every array; an entry whose manifest or checksums
-  do not match (truncated, corrupt, written by another version) is deleted and rebuilt.
-* Writes go to a temporary file in the cache folder, fsync, then ``os.replace``: readers
-  never see half an entry.
+* Entry: one uncompressed ``.npz`` (``np.load(..., allow_pickle=False)``: no pickle) named
+  after the first 32 hex digits of the key, with a JSON manifest holding the SHA-256 of
+  every array and of the manifest itself.
+* Validation on load (:func:`load`): an entry is used only when the bytes *and* the manifest
+  are right: every field present with its JSON type and no other field, the manifest's own
+  checksum, key and version, block size a power of two in 2..256, grid = the blocks
+  covering the shape, the level dtype following from the volume dtype, exactly the arrays
+  the block size calls for (``bmin``, ``bmax``, ``bmean``, ``hist``, ``level1`` ..
+  ``level{log2(block_size)-1}``) with exactly their shapes and dtypes, every array's
+  checksum, value range = (min of ``bmin``, max of ``bmax``), pad value = its minimum, and,
+  when the caller passes them, the volume's own shape, dtype and block size. Anything else
+  (truncated, corrupt, edited, written by another version) is reported on stderr, treated
+  as a miss, deleted and rebuilt; :func:`load` never raises for a bad entry.
+* Writes go to a temporary file ``.tmp-*.npz`` in the cache folder, fsync, then
+  ``os.replace``: readers never see half an entry. :func:`save` raises
+  :class:`CacheWriteError` (an ``OSError``) naming the folder and the fix when the entry
+  cannot be written.
+* Size limit: ``$MRVIEWER_CACHE_MAX_GB`` gigabytes (10^9 bytes, a positive number, decimals
+  allowed; default :data:`DEFAULT_MAX_GB` = 4). Least recently used eviction: a hit touches
+  the entry's modification time, and after each write the entries used longest ago are
+  deleted until the total fits. The entry just written is never evicted; one that alone
+  exceeds the limit is not written at all (:class:`CacheWriteError` says so). Temporary
+  files of concurrent writers are left alone while young and deleted once older than
+  :data:`STALE_TEMP_SECONDS`. Only files named like entries or temporary files are ever
+  deleted, whatever else the folder holds.
 * Location: ``$MRVIEWER_CACHE`` or the platform's user cache folder.
+* For ``mrviewer cache info|clear``: :func:`info` (a :class:`CacheInfo` with ``summary()``)
+  and :func:`clear`.
 """
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 import hashlib
 import json
+import math
 import os
 from pathlib import Path
+import re
+import stat
 import sys
 import tempfile
+import time
 
 import numpy as np
 
-from .blocking import N_BINS, BlockPyramid
+from .blocking import N_BINS, BlockPyramid, block_grid, check_block_size
+from .errors import InputError
 
-FORMAT_VERSION = 1
+#: Entry format; part of the key. 2: manifest checksum and ``volume_dtype`` added.
+FORMAT_VERSION = 2
+
+#: Environment variable of the size limit, in gigabytes (10^9 bytes).
+MAX_GB_ENV = "MRVIEWER_CACHE_MAX_GB"
+#: Size limit when ``$MRVIEWER_CACHE_MAX_GB`` is not set.
+DEFAULT_MAX_GB = 4.0
+#: A temporary file untouched for this long belongs to a writer that died: deleted.
+STALE_TEMP_SECONDS = 3600.0
+
+_ENTRY_RE = re.compile(r"[0-9a-f]{32}\.npz")
+_TEMP_RE = re.compile(r"\.tmp-.*\.npz")
+_HEX64_RE = re.compile(r"[0-9a-f]{64}")
+#: Manifest fields and their JSON types (exactly these, no others).
+_FIELDS = {"key": str, "version": int, "block_size": int, "grid": list, "shape": list, "dtype": str,
+           "volume_dtype": str, "pad_value": (int, float), "value_range": list, "sha256": dict,
+           "manifest_sha256": str}
+_MAX_MANIFEST_BYTES = 1 << 20
+#: Zip and .npy header bytes per array, on top of the data, and the manifest with its headers
+#: (about 1.5 kB for 16^3 blocks): the size check before writing.
+_ARRAY_OVERHEAD = 512
+_MANIFEST_ESTIMATE = 4096
+
+
+class CacheWriteError(OSError):
+    """The cache entry was not written; the message names the folder and the fix."""
 
 
 def cache_dir() -> Path:
@@ -35,6 +88,25 @@ def cache_dir() -> Path:
         return Path(env)
     import platformdirs
     return Path(platformdirs.user_cache_dir("mrviewer"))
+
+
+def max_bytes() -> int:
+    """The cache's size limit in bytes: ``$MRVIEWER_CACHE_MAX_GB`` or :data:`DEFAULT_MAX_GB`.
+
+    Raises :class:`~mrviewer.errors.InputError` for a value that is not a positive number.
+    """
+    text = os.environ.get(MAX_GB_ENV, "").strip()
+    if not text:
+        return int(DEFAULT_MAX_GB * 1e9)
+    try:
+        gb = float(text)
+    except ValueError:
+        gb = float("nan")
+    if not (math.isfinite(gb) and gb > 0):
+        raise InputError(f"{MAX_GB_ENV}={os.environ[MAX_GB_ENV]!r} is not a positive number of gigabytes; "
+                         f"set it to e.g. 4 or 0.5, or unset it for the default of {DEFAULT_MAX_GB:g} GB "
+                         "(--no-cache turns the cache off)")
+    return max(1, int(gb * 1e9))
 
 
 def _hash_bytes(buf: memoryview, workers: int = 4) -> bytes:
@@ -67,62 +139,351 @@ def _arrays(pyr: BlockPyramid) -> dict[str, np.ndarray]:
     return arrays
 
 
+def _sha(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a).data).hexdigest()
+
+
+def manifest_digest(manifest: dict) -> str:
+    """SHA-256 of a manifest's fields other than ``manifest_sha256`` (canonical JSON)."""
+    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
 def entry_path(key: str) -> Path:
     return cache_dir() / f"{key[:32]}.npz"
 
 
+def _fmt_bytes(n: float) -> str:
+    for unit, size in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= size:
+            return f"{n / size:.2f} {unit}"
+    return f"{int(n)} B"
+
+
 def save(pyr: BlockPyramid, key: str) -> Path:
-    """Write the pyramid atomically; returns the entry's path."""
+    """Write the pyramid atomically, then evict least recently used entries; returns the entry's path.
+
+    Raises :class:`CacheWriteError` when nothing was written (folder not creatable or not
+    writable, disk full, the entry alone larger than the limit); no temporary file is left.
+    """
+    limit = max_bytes()
     folder = cache_dir()
-    folder.mkdir(parents=True, exist_ok=True)
     arrays = _arrays(pyr)
+    estimate = sum(a.nbytes + _ARRAY_OVERHEAD for a in arrays.values()) + _MANIFEST_ESTIMATE
+    if estimate > limit:  # known before hashing or writing anything
+        raise CacheWriteError(f"the entry ({_fmt_bytes(estimate)}) alone exceeds the cache limit of "
+                              f"{_fmt_bytes(limit)} in {folder}; raise {MAX_GB_ENV} or use --no-cache")
     manifest = {
-        "key": key, "version": FORMAT_VERSION, "block_size": pyr.block_size, "grid": list(pyr.grid),
-        "shape": list(pyr.shape), "dtype": np.dtype(pyr.dtype).str, "pad_value": pyr.pad_value,
-        "value_range": list(pyr.value_range),
-        "sha256": {k: hashlib.sha256(np.ascontiguousarray(a).data).hexdigest() for k, a in arrays.items()},
+        "key": key, "version": FORMAT_VERSION, "block_size": int(pyr.block_size), "grid": [int(g) for g in pyr.grid],
+        "shape": [int(s) for s in pyr.shape], "dtype": np.dtype(pyr.dtype).str,
+        "volume_dtype": np.dtype(pyr.bmin.dtype).str, "pad_value": float(pyr.pad_value),
+        "value_range": [float(v) for v in pyr.value_range],
+        "sha256": {k: _sha(a) for k, a in arrays.items()},
     }
+    manifest["manifest_sha256"] = manifest_digest(manifest)
+    blob = np.frombuffer(json.dumps(manifest).encode(), dtype=np.uint8)
     path = entry_path(key)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
+    tmp = None
     try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=folder)
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, manifest=np.frombuffer(json.dumps(manifest).encode(), dtype=np.uint8), **arrays)
+            np.savez(f, manifest=blob, **arrays)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+        tmp = None
+    except OSError as exc:
+        raise CacheWriteError(f"cannot write a cache entry in {folder} ({exc}); set MRVIEWER_CACHE "
+                              "to a writable folder with free space, or use --no-cache") from exc
+    finally:
+        if tmp is not None:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise CacheWriteError(f"the cache entry {path} vanished right after writing ({exc}); "
+                              "is another process clearing the cache?") from exc
+    if size > limit:  # the estimate above was short: the header overhead is all that differs
+        _remove(path)
+        raise CacheWriteError(f"the entry ({_fmt_bytes(size)}) alone exceeds the cache limit of "
+                              f"{_fmt_bytes(limit)} in {folder}; raise {MAX_GB_ENV} or use --no-cache")
+    try:
+        evict(keep=path, limit=limit)
+    except OSError as exc:  # the entry is written; only the clean-up failed
+        print(f"mrviewer: could not evict old cache entries in {folder} ({exc}); "
+              "check the folder's permissions or run `mrviewer cache clear`", file=sys.stderr)
     return path
 
 
-def load(key: str) -> BlockPyramid | None:
-    """The cached pyramid for ``key``, or None (missing, or corrupt: then the entry is removed)."""
+def _scan(folder: Path):
+    """(entries, temps) of ``folder``: lists of (path, stat), files that vanish meanwhile skipped."""
+    entries, temps = [], []
+    try:
+        names = os.listdir(folder)
+    except (FileNotFoundError, NotADirectoryError):
+        return entries, temps
+    for name in names:
+        kind = entries if _ENTRY_RE.fullmatch(name) else temps if _TEMP_RE.fullmatch(name) else None
+        if kind is None:
+            continue
+        p = folder / name
+        try:
+            st = p.stat()
+        except FileNotFoundError:
+            continue
+        if stat.S_ISREG(st.st_mode):
+            kind.append((p, st))
+    return entries, temps
+
+
+def _remove(path: Path) -> bool:
+    try:
+        path.unlink()
+        return True
+    except FileNotFoundError:
+        return False
+
+
+def evict(keep: Path | None = None, limit: int | None = None) -> list[Path]:
+    """Delete stale temporary files, then entries used longest ago until the total fits ``limit``.
+
+    ``keep`` (the entry just written) is never deleted. Returns the entries deleted.
+    """
+    limit = max_bytes() if limit is None else limit
+    folder = cache_dir()
+    entries, temps = _scan(folder)
+    now = time.time()
+    for p, st in temps:
+        if now - st.st_mtime > STALE_TEMP_SECONDS:
+            try:
+                _remove(p)
+            except OSError:
+                pass
+    total = sum(st.st_size for _, st in entries)
+    removed = []
+    for p, st in sorted(entries, key=lambda e: (e[1].st_mtime_ns, e[0].name)):
+        if total <= limit:
+            break
+        if keep is not None and p == keep:
+            continue
+        try:
+            gone = _remove(p)
+        except OSError as exc:
+            print(f"mrviewer: could not evict cache entry {p} ({exc})", file=sys.stderr)
+            continue
+        total -= st.st_size
+        if gone:
+            removed.append(p)
+    return removed
+
+
+class _BadEntry(ValueError):
+    pass
+
+
+def _check(cond: bool, what: str) -> None:
+    if not cond:
+        raise _BadEntry(what)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _same_float(a: float, b: float) -> bool:
+    return a == b or (math.isnan(a) and math.isnan(b))
+
+
+def _read_manifest(z) -> dict:
+    _check("manifest" in z.files, "no manifest")
+    raw = z["manifest"]
+    _check(raw.dtype == np.uint8 and raw.ndim == 1 and raw.size <= _MAX_MANIFEST_BYTES, "manifest is not JSON bytes")
+    m = json.loads(bytes(raw).decode("utf-8"))
+    _check(isinstance(m, dict), "manifest is not a JSON object")
+    missing, extra = set(_FIELDS) - set(m), set(m) - set(_FIELDS)
+    _check(not missing, f"manifest lacks {sorted(missing)}")
+    _check(not extra, f"manifest has unknown fields {sorted(extra)}")
+    for name, typ in _FIELDS.items():
+        v = m[name]
+        _check(isinstance(v, typ) and not isinstance(v, bool), f"manifest field '{name}' is not a JSON {typ}")
+    return m
+
+
+def _validate(m: dict, files: list[str], key: str, shape, dtype, block_size) -> dict[str, tuple]:
+    """Check the manifest in itself and against the caller's volume; the arrays' expected (shape, dtype)."""
+    _check(m["manifest_sha256"] == manifest_digest(m), "manifest checksum mismatch (the manifest was edited)")
+    _check(m["key"] == key, "key mismatch")
+    _check(m["version"] == FORMAT_VERSION, f"format version {m['version']!r}, expected {FORMAT_VERSION}")
+    bs = m["block_size"]
+    try:
+        check_block_size(bs)
+    except ValueError as exc:
+        raise _BadEntry(str(exc)) from None
+    for name in ("grid", "shape"):
+        v = m[name]
+        _check(len(v) == 3 and all(_is_int(x) and x >= 1 for x in v), f"'{name}' is not 3 positive integers")
+    _check(tuple(m["grid"]) == block_grid(m["shape"], bs),
+           f"grid {m['grid']} does not cover shape {m['shape']} in blocks of {bs}")
+    try:
+        vdt, ldt = np.dtype(m["volume_dtype"]), np.dtype(m["dtype"])
+    except TypeError as exc:
+        raise _BadEntry(f"bad dtype ({exc})") from None
+    _check(vdt.kind in "biuf" and not vdt.hasobject, f"volume dtype {vdt} is not a real scalar")
+    want_ldt = vdt if np.issubdtype(vdt, np.integer) else np.dtype(np.float32)
+    _check(ldt == want_ldt, f"level dtype {ldt} does not follow from the volume dtype {vdt}")
+    if shape is not None:
+        _check(tuple(m["shape"]) == tuple(int(s) for s in shape), f"shape {m['shape']} is not the volume's {tuple(shape)}")
+    if dtype is not None:
+        _check(vdt == np.dtype(dtype), f"volume dtype {vdt} is not the volume's {np.dtype(dtype)}")
+    if block_size is not None:
+        _check(bs == int(block_size), f"block size {bs} is not the requested {block_size}")
+    vr = m["value_range"]
+    _check(len(vr) == 2 and all(_is_num(x) for x in vr), "'value_range' is not two numbers")
+    _check(not vr[0] > vr[1], f"value range {vr} is reversed")
+    _check(_same_float(float(m["pad_value"]), float(vr[0])), "pad value is not the minimum of the value range")
+    nb = math.prod(m["grid"])
+    n_levels = int(np.log2(bs)) + 1
+    want = {"bmin": ((nb,), vdt), "bmax": ((nb,), vdt), "bmean": ((nb,), np.dtype(np.float32)),
+            "hist": ((nb, N_BINS // 8), np.dtype(np.uint8))}
+    want.update({f"level{l}": ((nb,) + (bs >> l,) * 3, ldt) for l in range(1, n_levels)})
+    sha = m["sha256"]
+    _check(set(sha) == set(want), f"manifest lists arrays {sorted(sha)}, block size {bs} needs {sorted(want)}")
+    _check(all(isinstance(v, str) and _HEX64_RE.fullmatch(v) for v in sha.values()), "bad checksum strings")
+    _check(set(files) == set(want) | {"manifest"}, f"entry holds arrays {sorted(files)}, expected {sorted(want)}")
+    return want
+
+
+def load(key: str, *, shape=None, dtype=None, block_size: int | None = None) -> BlockPyramid | None:
+    """The cached pyramid for ``key``, or None (missing, or invalid: then the entry is removed).
+
+    ``shape``, ``dtype`` and ``block_size`` (the volume's, when given) must match the entry
+    as well. A hit marks the entry as used now (its modification time) for the LRU eviction.
+    """
     path = entry_path(key)
+    try:
+        st = path.stat()
+    except OSError:
+        return None
     if not path.is_file():
         return None
     try:
-        with np.load(path, allow_pickle=False) as z:
-            manifest = json.loads(bytes(z["manifest"]).decode())
-            if manifest.get("key") != key or manifest.get("version") != FORMAT_VERSION:
-                raise ValueError("key or version mismatch")
-            arrays = {k: z[k] for k in manifest["sha256"]}
-        for k, a in arrays.items():
-            if hashlib.sha256(np.ascontiguousarray(a).data).hexdigest() != manifest["sha256"][k]:
-                raise ValueError(f"checksum mismatch in '{k}'")
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise _BadEntry("not an .npz archive")
+        with z:
+            m = _read_manifest(z)
+            want = _validate(m, z.files, key, shape, dtype, block_size)
+            arrays = {}
+            for k, (shp, dt) in want.items():
+                a = z[k]
+                _check(a.shape == shp and a.dtype == dt, f"array '{k}' is {a.dtype}{list(a.shape)}, "
+                                                         f"expected {dt}{list(shp)}")
+                _check(_sha(a) == m["sha256"][k], f"checksum mismatch in '{k}'")
+                arrays[k] = a
+        bmin, bmax = arrays["bmin"], arrays["bmax"]
+        vr = m["value_range"]
+        _check(_same_float(float(bmin.min()), float(vr[0])) and _same_float(float(bmax.max()), float(vr[1])),
+               f"value range {vr} is not the blocks' range [{bmin.min()}, {bmax.max()}]")
+        _check(not np.any(bmin > bmax), "a block minimum exceeds its maximum")
         levels = {int(k[5:]): a for k, a in arrays.items() if k.startswith("level")}
-        return BlockPyramid(block_size=int(manifest["block_size"]), grid=tuple(manifest["grid"]),
-                            shape=tuple(manifest["shape"]), dtype=np.dtype(manifest["dtype"]),
-                            pad_value=float(manifest["pad_value"]), value_range=tuple(manifest["value_range"]),
-                            levels=levels, bmin=arrays["bmin"], bmax=arrays["bmax"], bmean=arrays["bmean"],
-                            hist=arrays["hist"])
-    except Exception as exc:  # corrupt / truncated / foreign entry: never trusted
-        print(f"mrviewer: cache entry {path} is unreadable ({exc}); rebuilding it", file=sys.stderr)
-        try:
-            path.unlink()
+        pyr = BlockPyramid(block_size=m["block_size"], grid=tuple(m["grid"]), shape=tuple(m["shape"]),
+                           dtype=np.dtype(m["dtype"]), pad_value=float(m["pad_value"]),
+                           value_range=(float(vr[0]), float(vr[1])), levels=levels, bmin=bmin, bmax=bmax,
+                           bmean=arrays["bmean"], hist=arrays["hist"])
+    except Exception as exc:  # corrupt / truncated / edited / foreign entry: never trusted
+        print(f"mrviewer: cache entry {path} is invalid ({exc}); rebuilding it", file=sys.stderr)
+        try:  # unless a concurrent writer has replaced it meanwhile
+            now = path.stat()
+            if (now.st_ino, now.st_mtime_ns, now.st_size) == (st.st_ino, st.st_mtime_ns, st.st_size):
+                path.unlink()
         except OSError:
             pass
         return None
+    try:
+        os.utime(path)  # LRU: used now
+    except OSError:
+        pass
+    return pyr
+
+
+@dataclass
+class EntryInfo:
+    """One cache entry: ``key`` is the file name's stem (the key's first 32 hex digits)."""
+    key: str
+    path: Path
+    size: int
+    last_used: float  # seconds since the epoch (the file's modification time)
+
+
+@dataclass
+class CacheInfo:
+    """What :func:`info` found; ``entries`` most recently used first."""
+    folder: Path
+    entries: list[EntryInfo] = field(default_factory=list)
+    total_bytes: int = 0
+    limit_bytes: int = 0
+    temp_files: int = 0
+    temp_bytes: int = 0
+
+    @property
+    def n_entries(self) -> int:
+        return len(self.entries)
+
+    def summary(self) -> str:
+        src = "MRVIEWER_CACHE" if os.environ.get("MRVIEWER_CACHE") else "default; MRVIEWER_CACHE changes it"
+        lim = "set by " + MAX_GB_ENV if os.environ.get(MAX_GB_ENV, "").strip() else \
+            f"default; {MAX_GB_ENV} changes it"
+        lines = [f"folder   {self.folder} ({src})",
+                 f"entries  {self.n_entries}, {_fmt_bytes(self.total_bytes)} of a {_fmt_bytes(self.limit_bytes)} "
+                 f"limit ({lim})"]
+        if self.temp_files:
+            lines.append(f"temp     {self.temp_files} temporary file(s), {_fmt_bytes(self.temp_bytes)} "
+                         "(writes in progress, or left by a crash: removed after an hour)")
+        if self.entries:
+            lines.append(f"  {'key':32}  {'size':>10}  last used")
+            for e in self.entries:
+                used = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(e.last_used))
+                lines.append(f"  {e.key:32}  {_fmt_bytes(e.size):>10}  {used}")
+        return "\n".join(lines)
+
+
+def info() -> CacheInfo:
+    """The cache folder's entries, sizes and limit (raises InputError for a bad $MRVIEWER_CACHE_MAX_GB)."""
+    limit = max_bytes()
+    folder = cache_dir()
+    entries, temps = _scan(folder)
+    items = sorted((EntryInfo(p.stem, p, st.st_size, st.st_mtime) for p, st in entries),
+                   key=lambda e: (-e.last_used, e.key))
+    return CacheInfo(folder=folder, entries=items, total_bytes=sum(e.size for e in items), limit_bytes=limit,
+                     temp_files=len(temps), temp_bytes=sum(st.st_size for _, st in temps))
+
+
+def clear() -> tuple[int, int]:
+    """Delete every entry and every stale temporary file; returns (entries removed, bytes freed).
+
+    Temporary files younger than :data:`STALE_TEMP_SECONDS` belong to writers still running and
+    are kept; other files in the folder are never touched. Raises :class:`CacheWriteError`
+    naming the file when one cannot be deleted.
+    """
+    entries, temps = _scan(cache_dir())
+    now = time.time()
+    n, freed = 0, 0
+    stale = [t for t in temps if now - t[1].st_mtime > STALE_TEMP_SECONDS]
+    for is_entry, (p, st) in [(True, e) for e in entries] + [(False, t) for t in stale]:
+        try:
+            gone = _remove(p)
+        except OSError as exc:
+            raise CacheWriteError(f"cannot delete {p} ({exc}); delete it by hand or fix the "
+                                  "folder's permissions") from exc
+        if gone:
+            freed += st.st_size
+            n += is_entry
+    return n, freed

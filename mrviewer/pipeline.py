@@ -2,6 +2,10 @@
 
 Thesis Table 5.1 timings are measured here: ``metadata`` (blocking, pyramid, block
 statistics, histograms, or the cache load), ``pack`` (LOD selection and packing).
+
+Cache outcome (:attr:`Preprocessed.cache_status`): ``"hit"`` (loaded), ``"written"`` (built and
+stored), ``"off"`` (``use_cache=False`` or a pyramid passed in) or ``"not written: <reason>"``
+(built, but storing failed: the pre-processing itself succeeded).
 """
 from __future__ import annotations
 
@@ -25,6 +29,13 @@ class Preprocessed:
     timings: dict = field(default_factory=dict)
     cache_hit: bool = False
     cache_path: str | None = None
+    #: "hit", "written", "off" or "not written: <reason>" (see the module docstring).
+    cache_status: str = "off"
+
+    @property
+    def cache_written(self) -> bool:
+        """True when this run stored a new cache entry."""
+        return self.cache_status == "written"
 
 
 def bytes_per_voxel(dtype) -> int:
@@ -34,25 +45,35 @@ def bytes_per_voxel(dtype) -> int:
 
 def load_or_build_pyramid(volume, block_size: int = 16, *, use_cache: bool = True, progress: bool = True):
     """The volume's BlockPyramid from the fingerprint cache, or built (and cached). Returns (pyramid, hit, path)."""
+    pyr, status, path = load_or_build_pyramid_status(volume, block_size, use_cache=use_cache, progress=progress)
+    return pyr, status == "hit", path
+
+
+def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: bool = True, progress: bool = True):
+    """Like :func:`load_or_build_pyramid`, returning (pyramid, cache_status, path); path None unless stored.
+
+    A failed write is reported on stderr and in the status, never raised; a bad
+    ``$MRVIEWER_CACHE_MAX_GB`` raises InputError before any work.
+    """
     key = None
     if use_cache:
+        _cache.max_bytes()  # a bad limit fails now, not after the build
         key = _cache.fingerprint(volume.voxels, volume.spacing, volume.affine, block_size)
-        pyr = _cache.load(key)
+        pyr = _cache.load(key, shape=volume.voxels.shape, dtype=volume.voxels.dtype, block_size=block_size)
         if pyr is not None:
-            return pyr, True, str(_cache.entry_path(key))
+            return pyr, "hit", str(_cache.entry_path(key))
     from tqdm import tqdm
     nbz = -(-volume.voxels.shape[0] // block_size)
     with tqdm(total=nbz, desc="blocking + pyramid", unit="block row", file=sys.stderr,
               disable=None if progress else True, leave=False) as bar:
         pyr = build_pyramid(volume.voxels, block_size, progress=bar.update)
-    path = None
-    if use_cache:
-        try:
-            path = str(_cache.save(pyr, key))
-        except OSError as exc:
-            print(f"mrviewer: could not write the cache in {_cache.cache_dir()} ({exc}); "
-                  "set MRVIEWER_CACHE to a writable folder or use --no-cache", file=sys.stderr)
-    return pyr, False, path
+    if not use_cache:
+        return pyr, "off", None
+    try:
+        return pyr, "written", str(_cache.save(pyr, key))
+    except OSError as exc:
+        print(f"mrviewer: could not write the cache: {exc}", file=sys.stderr)
+        return pyr, f"not written: {exc}", None
 
 
 def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use_cache: bool = True,
@@ -65,9 +86,10 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
     every block is packed at the given level (an int sets one level for all).
     """
     t0 = time.perf_counter()
-    hit, path = False, None
+    status, path = "off", None
     if pyramid is None:
-        pyramid, hit, path = load_or_build_pyramid(volume, block_size, use_cache=use_cache, progress=progress)
+        pyramid, status, path = load_or_build_pyramid_status(volume, block_size, use_cache=use_cache,
+                                                             progress=progress)
     t1 = time.perf_counter()
     levels_sel, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
                                 max_texture=max_texture, force_level=force_level)
@@ -78,5 +100,6 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
         levels_sel, report = relevel(pyramid, levels_sel, levels, report, max_texture, pack_invisible)
     atlas = pack(volume.voxels, pyramid, levels_sel, report)
     t2 = time.perf_counter()
-    return Preprocessed(pyramid=pyramid, atlas=atlas, report=report, cache_hit=hit, cache_path=path,
+    return Preprocessed(pyramid=pyramid, atlas=atlas, report=report, cache_hit=status == "hit", cache_path=path,
+                        cache_status=status,
                         timings={"metadata": t1 - t0, "pack": t2 - t1})
