@@ -1,4 +1,4 @@
-"""Command line: ``mrviewer info | presets | preprocess | snapshot | view``.
+"""Command line: ``mrviewer info | presets | preprocess | snapshot | view | cache``.
 
 Every user error (:class:`mrviewer.errors.InputError`) ends as one line on stderr,
 ``mrviewer: error: ...``, and exit status 2, without a traceback.
@@ -6,9 +6,15 @@ Every user error (:class:`mrviewer.errors.InputError`) ends as one line on stder
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
 
 from .errors import InputError
+
+#: Voxel spacings outside this range (mm) are refused: 1 nm .. 10 m covers electron microscopy to
+#: whole-body CT; beyond it the physical box overflows or the numbers are a typo.
+SPACING_RANGE_MM = (1e-6, 1e4)
 
 
 def _add_volume_args(p: argparse.ArgumentParser) -> None:
@@ -24,12 +30,14 @@ def _read(args):
     path = args.path if args.path is not None else sample_path()
     spacing = None
     if args.spacing is not None:
+        lo, hi = SPACING_RANGE_MM
         try:
             spacing = tuple(float(s) for s in args.spacing.split(","))
-            if len(spacing) != 3 or min(spacing) <= 0:
+            if len(spacing) != 3 or not all(lo <= s <= hi for s in spacing):   # NaN fails too
                 raise ValueError
         except ValueError:
-            raise InputError(f"--spacing '{args.spacing}': give three positive numbers in mm, e.g. --spacing 0.7,0.7,2.5")
+            raise InputError(f"--spacing '{args.spacing}': give three numbers in mm from {lo:g} to {hi:g}, "
+                             f"e.g. --spacing 0.7,0.7,2.5") from None
     return read_volume(path, series=args.series, spacing=spacing)
 
 
@@ -37,7 +45,26 @@ def cmd_info(args) -> int:
     from .reading import describe
     vol = _read(args)
     print(describe(vol))
+    print(f"render backend: {_auto_backend_words()}")
     return 0
+
+
+def _auto_backend_words() -> str:
+    """What ``--backend auto`` runs here (``info``): the backend and the GL, or why there is no GL."""
+    from .context import create_context
+    from .errors import GLUnavailableError
+    from .raycast import RayCaster
+    try:
+        ctx = create_context()
+    except GLUnavailableError as exc:
+        return f"none ({str(exc).split(';')[0]})"
+    try:
+        rc = RayCaster(ctx)
+        words = _backend_words(rc)
+        rc.release()
+        return words
+    finally:
+        ctx.release()
 
 
 def cmd_presets(args) -> int:
@@ -48,9 +75,17 @@ def cmd_presets(args) -> int:
 
 
 def _tf(args, volume):
+    """The ``--preset`` (default: CT-Bone for data in HU, else MR-Default), with a one-line warning
+    when a preset made for HU meets data that is not in HU."""
     from .transfer import load_preset
-    name = args.preset or ("CT-Bone" if volume.modality == "CT" else "MR-Default")
-    return load_preset(name)
+    name = args.preset or ("CT-Bone" if volume.unit == "HU" else "MR-Default")
+    tf = load_preset(name)
+    if tf.modality == "CT" and volume.unit != "HU":
+        unit = f"in {volume.unit}" if volume.unit else "without a unit"
+        print(f"mrviewer: warning: preset {tf.name} is made for CT values in HU, but {volume.source} is "
+              f"{volume.modality} {unit}: the TF may show nothing or noise; pick a preset for its modality "
+              f"(mrviewer presets)", file=sys.stderr)
+    return tf
 
 
 def _budget(text: str) -> float:
@@ -73,9 +108,19 @@ def _block(text: str) -> int:
     return v
 
 
+def _degrees(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number of degrees") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"'{text}' is not a finite angle; give degrees, e.g. 30 or -20")
+    return v
+
+
 def _add_view_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--azimuth", type=float, default=0.0, help="degrees; 0 = anterior view (default)")
-    p.add_argument("--elevation", type=float, default=0.0, help="degrees; positive looks from above")
+    p.add_argument("--azimuth", type=_degrees, default=0.0, help="degrees; 0 = anterior view (default)")
+    p.add_argument("--elevation", type=_degrees, default=0.0, help="degrees; positive looks from above")
     p.add_argument("--zoom", type=_positive, default=1.0, help="1 fits the volume's bounding sphere")
     p.add_argument("--step", type=_positive, default=0.5, help="ray step in voxels of the smallest spacing (default 0.5)")
 
@@ -83,7 +128,7 @@ def _add_view_args(p: argparse.ArgumentParser) -> None:
 def _add_pre_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=None, help="TF preset name or JSON file (default CT-Bone / MR-Default); see `mrviewer presets`")
     p.add_argument("--budget", type=_budget, default=32.0, help="texture budget in MB of atlas data (default 32)")
-    p.add_argument("--block", type=_block, default=16, help="block edge in voxels, a power of two (default 16)")
+    p.add_argument("--block", type=_block, default=16, help="block edge in voxels, a power of two 2..128 (default 16)")
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the pre-processing cache")
 
 
@@ -101,12 +146,11 @@ def cmd_preprocess(args) -> int:
     total = t_read + pre.timings["metadata"] + pre.timings["pack"]
     nx, ny, nz = vol.shape_xyz
     print(f"volume   {vol.source}: {nx}x{ny}x{nz} {vol.voxels.dtype}, preset {tf.name}, budget {args.budget:g} MB")
-    print(f"cache    {'hit' if pre.cache_hit else ('off' if args.no_cache else 'miss, written')}"
-          + (f" ({pre.cache_path})" if pre.cache_path else ""))
-    print("Table 5.1  read (s)  meta-data (s)  pack (s)  total (s)  reduction")
-    print(f"           {t_read:8.2f}  {pre.timings['metadata']:13.2f}  {pre.timings['pack']:8.2f}  {total:9.2f}"
-          f"  {r.reduction:7.1f}:1")
-    print("Table 5.2  " + r.level_table().replace("\n", "\n           "))
+    print(f"cache    {_cache_status(pre, args.no_cache)}")
+    print("pre-processing times  read (s)  block meta-data (s)  LOD + packing (s)  total (s)  reduction")
+    print(f"                      {t_read:8.2f}  {pre.timings['metadata']:19.2f}  {pre.timings['pack']:17.2f}"
+          f"  {total:9.2f}  {r.reduction:7.1f}:1")
+    print("blocks per level      " + r.level_table().replace("\n", "\n                      "))
     print(r.summary())
     return 0
 
@@ -116,8 +160,8 @@ def _size(text: str):
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"'{text}' is not WxH, e.g. 512x512")
-    if not (1 <= w <= 16384 and 1 <= h <= 16384):
-        raise argparse.ArgumentTypeError("width and height must be 1..16384")
+    if not (1 <= w <= 65536 and 1 <= h <= 65536):       # the GL's own limits are checked later
+        raise argparse.ArgumentTypeError("width and height must be 1..65536")
     return w, h
 
 
@@ -144,33 +188,39 @@ def cmd_snapshot(args) -> int:
     import time
     from .camera import Camera
     from .context import create_context
-    from .images import FORMATS, write_image
+    from .images import check_output_path, write_image
     from .objects import MultiResolutionObject, VolumeRenderObject
     from .raycast import RayCaster
     from pathlib import Path
 
-    out = Path(args.output)
-    if out.suffix.lower() not in FORMATS:
-        raise InputError(f"{out}: unsupported image type '{out.suffix}'; use .png or .exr")
+    out = check_output_path(args.output)          # before any reading or rendering
     ctx = create_context(430 if args.backend == "compute" else 330)   # fail fast without GL
-    vol = _read(args)
-    tf = _tf(args, vol)
-    camera = Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom)
-    t0 = time.perf_counter()
-    if args.mode == "full":
-        obj = VolumeRenderObject(ctx, vol, tf, camera, block_size=args.block)
-    else:
-        obj = MultiResolutionObject(ctx, vol, tf, camera, budget_mb=args.budget, block_size=args.block,
-                                    use_cache=not args.no_cache)
-    t_prep = time.perf_counter() - t0
-    rc = RayCaster(ctx, backend=args.backend)
     try:
+        rc = RayCaster(ctx, backend=args.backend)
+    except ValueError as exc:
+        ctx.release()
+        raise InputError(f"--backend {args.backend}: {exc}") from None
+    obj = None
+    try:
+        rc.allocate(args.size)                    # a size the GL refuses fails before the work
+        _note_slow_size(ctx, args.size)
+        vol = _read(args)
+        tf = _tf(args, vol)
+        camera = Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom)
+        t0 = time.perf_counter()
+        if args.mode == "full":
+            obj = VolumeRenderObject(ctx, vol, tf, camera, block_size=args.block)
+        else:
+            obj = MultiResolutionObject(ctx, vol, tf, camera, budget_mb=args.budget, block_size=args.block,
+                                        use_cache=not args.no_cache)
+        t_prep = time.perf_counter() - t0
         for note in vol.notes:
             print(f"mrviewer: note: {note}", file=sys.stderr)
+        print(f"preset   {tf.name}; mode {args.mode}; backend {_backend_words(rc)}")
         if args.mode != "full":
             for w in obj.report.warnings:
                 print(f"mrviewer: warning: {w}", file=sys.stderr)
-            print("LOD      " + obj.report.level_table().replace("\n", "\n         "))
+            print("blocks per level " + obj.report.level_table().replace("\n", "\n                 "))
             print("         " + obj.report.summary())
         t1 = time.perf_counter()
         img = rc.render(obj, camera, args.size, mode=args.mode, step=args.step, shading=not args.no_shading,
@@ -186,9 +236,37 @@ def cmd_snapshot(args) -> int:
         print(f"wrote    {out}")
     finally:
         rc.release()
-        obj.release()
+        if obj is not None:
+            obj.release()
         ctx.release()
     return 0
+
+
+def _backend_words(rc) -> str:
+    """``compute (GLSL 4.3)`` or ``fragment (GLSL 3.3)``, and the GL it runs on."""
+    glsl = "GLSL 4.3" if rc.backend == "compute" else "GLSL 3.3"
+    return f"{rc.backend} ({glsl}) on {rc.ctx.info.get('GL_RENDERER')}"
+
+
+#: Pixels beyond which a software-GL render gets a note that it will be slow (llvmpipe, 2 cores:
+#: about 2 s per megapixel for II shaded, docs/benchmarks.md).
+SLOW_SOFTWARE_PIXELS = 4096 * 4096
+
+
+def _note_slow_size(ctx, size) -> None:
+    from .raycast import is_software_gl
+    w, h = size
+    if w * h >= SLOW_SOFTWARE_PIXELS and is_software_gl(ctx):
+        print(f"mrviewer: note: {w}x{h} on software GL ({ctx.info.get('GL_RENDERER')}) takes minutes; "
+              f"a GPU or a smaller --size is faster", file=sys.stderr)
+
+
+def _cache_status(pre, no_cache: bool) -> str:
+    """``hit``, ``miss, written``, ``off`` or ``miss, not written: <why>``, and the entry's path."""
+    if no_cache:
+        return "off"
+    status = pre.cache_status if pre.cache_status == "hit" else f"miss, {pre.cache_status}"
+    return status + (f" ({pre.cache_path})" if pre.cache_path else "")
 
 
 def cmd_view(args) -> int:
@@ -202,6 +280,26 @@ def cmd_view(args) -> int:
     vol = _read(args)
     tf = _tf(args, vol)
     return run_viewer(vol, tf, args)
+
+
+def cmd_cache(args) -> int:
+    """``mrviewer cache info`` (folder, entries, size, limit) / ``mrviewer cache clear``."""
+    from . import cache
+    if args.action == "info":
+        print(cache.info().summary())
+        return 0
+    try:
+        n, freed = cache.clear()
+    except OSError as exc:
+        raise InputError(f"cache folder {cache.cache_dir()}: {exc}") from None
+    print(f"removed {n} cache entr{'y' if n == 1 else 'ies'} ({freed / 1e6:.1f} MB) from {cache.cache_dir()}")
+    return 0
+
+
+def _add_backend_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=("auto", "fragment", "compute"), default="auto",
+                   help="auto (default): the GLSL 4.3 compute shader on a GPU, the GLSL 3.3 fragment pass on "
+                        "software GL (llvmpipe) or GL < 4.3, where each is the faster")
 
 
 def _positive(text: str) -> float:
@@ -232,10 +330,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("presets", help="list the transfer-function presets (mrviewer's and 3D Slicer's)")
     p.set_defaults(func=cmd_presets)
 
-    p = sub.add_parser("preprocess", help="blocking, pyramid, LOD and packing; prints thesis Tables 5.1/5.2")
+    p = sub.add_parser("preprocess", help="blocking, pyramid, LOD and packing; prints the times and the blocks per level")
     _add_volume_args(p)
     _add_pre_args(p)
     p.set_defaults(func=cmd_preprocess)
+
+    p = sub.add_parser("cache", help="the pre-processing cache: info (entries, size, limit) or clear")
+    p.add_argument("action", choices=("info", "clear"))
+    p.set_defaults(func=cmd_cache)
 
     p = sub.add_parser("snapshot", help="render one image headless (EGL) to PNG/EXR")
     _add_volume_args(p)
@@ -246,8 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_view_args(p)
     p.add_argument("--background", type=_color, default=(0.0, 0.0, 0.0, 1.0), help="black, white, transparent, #rrggbb, r,g,b[,a]")
     p.add_argument("--no-shading", action="store_true", help="no gradient shading")
-    p.add_argument("--backend", choices=("fragment", "compute"), default="fragment",
-                   help="GLSL 3.3 fragment pass (default) or GLSL 4.3 compute shader")
+    _add_backend_arg(p)
     p.add_argument("--repeat", action="store_true", help="render twice and report the second (warm) frame time")
     p.set_defaults(func=cmd_snapshot)
 
@@ -265,6 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--screenshot-dir", default=".", help="folder for the PNGs of keys s / S (default .)")
     p.add_argument("--script", default=None, metavar="FILE",
                    help="JSON list of timed input actions (tests, demos; see mrviewer.viewer.Script)")
+    _add_backend_arg(p)
     p.set_defaults(func=cmd_view)
     return parser
 
@@ -280,6 +382,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mrviewer: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of stdout went away (``mrviewer presets | head``): no traceback, and no
+        # second error when Python flushes stdout at exit (the Python docs' recipe).
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

@@ -7,8 +7,19 @@ EGL_HINT = ("install Mesa's EGL and software GL (Debian/Ubuntu: apt-get install 
             "libgl1-mesa-dri) or run on a machine with a GPU driver")
 
 
-def create_context(require: int = 330):
-    """A headless moderngl context of at least GL ``require`` (330 for the fragment ray caster)."""
+def create_context(require: int = 330, prefer: int | None = 430):
+    """A headless moderngl context of at least GL ``require`` (330 for the fragment ray caster).
+
+    Asks for GL ``prefer`` first (4.3, for the compute backend: some drivers, NVIDIA's among
+    them, give exactly the version asked for), then for ``require``; ``prefer=None`` asks for
+    ``require`` alone.
+    """
+    if prefer is not None and prefer > require:
+        try:
+            import moderngl
+            return moderngl.create_standalone_context(backend="egl", require=prefer)
+        except Exception:
+            pass                         # fall back to ``require`` (its error is the one reported)
     try:
         import moderngl
     except ImportError as exc:  # pragma: no cover - a dependency

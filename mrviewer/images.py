@@ -20,6 +20,31 @@ def to_uint8(img: np.ndarray) -> np.ndarray:
     return np.rint(np.clip(img, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
+def check_output_path(path) -> Path:
+    """Refuse an output image path that cannot be written, before any work is done.
+
+    The extension must be a known image type, the path must not be a folder, and a file must be
+    creatable in its folder (tried for real: a temporary file is made and removed, so read-only
+    folders, ``/proc`` and full disks are caught too).
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in FORMATS:
+        raise InputError(f"{path}: unsupported image type '{path.suffix}'; use .png, .exr or .tif")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give a file name, e.g. {path / ('image' + ext)}")
+    parent = path.parent
+    if not parent.is_dir():
+        raise InputError(f"{path}: folder {parent} does not exist; create it or choose another -o")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=ext, dir=parent)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write in {parent} ({exc.strerror or exc}); choose another -o") from None
+    return path
+
+
 def write_image(path, img: np.ndarray) -> Path:
     """Write an (H, W, C) float image in [0, 1]; the file type follows the extension."""
     import OpenImageIO as oiio
@@ -37,7 +62,10 @@ def write_image(path, img: np.ndarray) -> Path:
         pixels, fmt = np.rint(np.clip(img, 0, 1) * 65535).astype(np.uint16), oiio.UINT16
     else:
         pixels, fmt = np.ascontiguousarray(img, dtype=np.float32), oiio.FLOAT
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=ext, dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=ext, dir=path.parent)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write in {path.parent} ({exc.strerror or exc}); choose another -o") from None
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
@@ -55,6 +83,8 @@ def write_image(path, img: np.ndarray) -> Path:
         if not ok:
             raise InputError(f"{path}: writing failed ({err})")
         os.replace(tmp, path)
+    except OSError as exc:
+        raise InputError(f"{path}: writing failed ({exc.strerror or exc})") from None
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

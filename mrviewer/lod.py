@@ -62,7 +62,7 @@ class LodReport:
         return (f"blocks {self.n_blocks} ({self.block_size}^3), visible {self.n_blocks - self.invisible}, "
                 f"invisible {self.invisible}; reduction {self.reduction:.1f}:1; "
                 f"atlas {x}x{y}x{z} = {self.atlas_mb:.1f} MB of {self.budget_mb:g} MB budget "
-                f"({100 * self.atlas_use:.0f} % used)")
+                f"({100 * self.atlas_use:.0f} % of its cells filled)")
 
 
 def block_significance(pyramid: BlockPyramid, tf) -> np.ndarray:
@@ -81,8 +81,8 @@ def block_visibility(pyramid: BlockPyramid, tf) -> np.ndarray:
 
 def level_voxels(levels: np.ndarray, block_size: int) -> np.ndarray:
     """Samples per block at the given levels (0 for invisible blocks)."""
-    lv = np.asarray(levels)
-    edge = np.where(lv >= 0, block_size >> np.maximum(lv, 0), 0).astype(np.int64)
+    lv = np.asarray(levels).astype(np.int64)          # int8 levels: block_size >> l must not wrap
+    edge = np.where(lv >= 0, np.int64(block_size) >> np.maximum(lv, 0), 0)
     return edge ** 3
 
 

@@ -14,10 +14,54 @@ import time
 import numpy as np
 
 from .camera import Camera
+from .errors import InputError
 from .shaders import SAMPLING_FILES, raycast_sources
 
 MODES = tuple(SAMPLING_FILES)
 II_CORNERS = {"sparse": (), "dense": ("II_DENSE",)}
+BACKENDS = ("auto", "fragment", "compute")
+
+
+def is_software_gl(ctx) -> bool:
+    """True for Mesa's CPU rasterizers (llvmpipe, softpipe): GL without a GPU."""
+    renderer = str(ctx.info.get("GL_RENDERER", "")).lower()
+    return "llvmpipe" in renderer or "softpipe" in renderer
+
+
+def choose_backend(ctx, backend: str = "auto") -> str:
+    """The backend ``"auto"`` stands for on ``ctx``: ``"compute"`` or ``"fragment"``.
+
+    The GLSL 4.3 compute shader where the GL has compute shaders and runs on a GPU (13-30x the
+    fragment pass on an H100, docs/benchmarks.md); the GLSL 3.3 fragment pass on Mesa's CPU
+    rasterizers, where it is the faster of the two (llvmpipe, docs/benchmarks.md), and on GL
+    below 4.3. An explicit ``"fragment"`` or ``"compute"`` is checked and returned as it is.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)} (got {backend!r})")
+    if backend == "compute" and ctx.version_code < 430:
+        raise ValueError(f"the compute backend needs OpenGL 4.3 (this context: {ctx.version_code}); "
+                         f"use backend 'fragment' or 'auto'")
+    if backend != "auto":
+        return backend
+    return "compute" if ctx.version_code >= 430 and not is_software_gl(ctx) else "fragment"
+
+
+def max_image_size(ctx) -> tuple[int, int]:
+    """The largest (width, height) the GL allows for an image: GL_MAX_TEXTURE_SIZE and
+    GL_MAX_VIEWPORT_DIMS (a driver may still refuse a smaller float target: see :meth:`RayCaster.render`)."""
+    info = ctx.info
+    tex = int(info.get("GL_MAX_TEXTURE_SIZE") or 0) or 1 << 30
+    vw, vh = (tuple(int(v) for v in info.get("GL_MAX_VIEWPORT_DIMS") or (tex, tex)) + (tex,))[:2]
+    return min(tex, vw), min(tex, vh)
+
+
+def check_image_size(ctx, size) -> None:
+    """Refuse an image size beyond the GL's limits (:func:`max_image_size`), naming them."""
+    w, h = (int(v) for v in size)
+    mw, mh = max_image_size(ctx)
+    if w > mw or h > mh:
+        raise InputError(f"image size {w}x{h} exceeds this GL's limit of {mw}x{mh} (GL_MAX_TEXTURE_SIZE, "
+                         f"GL_MAX_VIEWPORT_DIMS of {ctx.info.get('GL_RENDERER')}); choose a smaller --size")
 
 
 @dataclass
@@ -46,20 +90,17 @@ def _mat(m: np.ndarray) -> bytes:
 class RayCaster:
     """GL programs (one per sampling mode, compiled on first use) and the render target."""
 
-    def __init__(self, ctx, backend: str = "fragment", ii_corners: str = "auto"):
-        """``ii_corners``: ``"sparse"`` fetches only the II corners with non-zero weight (best on
-        SIMD CPUs: llvmpipe), ``"dense"`` all eight without branches (best on SIMT GPUs);
-        ``"auto"`` picks by the GL renderer."""
-        if backend not in ("fragment", "compute"):
-            raise ValueError("backend must be 'fragment' or 'compute'")
+    def __init__(self, ctx, backend: str = "auto", ii_corners: str = "auto"):
+        """``backend``: ``"auto"`` (default; :func:`choose_backend`), ``"fragment"`` or ``"compute"``;
+        :attr:`backend` holds the one in use. ``ii_corners``: ``"sparse"`` fetches only the II
+        corners with non-zero weight (best on SIMD CPUs: llvmpipe), ``"dense"`` all eight without
+        branches (best on SIMT GPUs); ``"auto"`` picks by the GL renderer."""
+        backend = choose_backend(ctx, backend)
         if ii_corners == "auto":
-            renderer = str(ctx.info.get("GL_RENDERER", "")).lower()
-            ii_corners = "sparse" if ("llvmpipe" in renderer or "softpipe" in renderer) else "dense"
+            ii_corners = "sparse" if is_software_gl(ctx) else "dense"
         if ii_corners not in II_CORNERS:
             raise ValueError(f"ii_corners must be 'auto' or one of {', '.join(II_CORNERS)}")
         self.ii_corners = ii_corners
-        if backend == "compute" and ctx.version_code < 430:
-            raise ValueError(f"the compute backend needs OpenGL 4.3 (this context: {ctx.version_code})")
         self.ctx = ctx
         self.backend = backend
         self._programs: dict[str, object] = {}
@@ -84,15 +125,28 @@ class RayCaster:
                 self._vao[mode] = self.ctx.vertex_array(prog, [])
         return self._programs[mode]
 
+    def allocate(self, size) -> None:
+        """Make the ``(w, h)`` render target now, so that a size the GL refuses fails before any work."""
+        self._ensure_target(int(size[0]), int(size[1]))
+
     def _ensure_target(self, width: int, height: int):
         if self._target_size == (width, height):
             return
         self._release_target()
-        tex = self.ctx.texture((width, height), 4, dtype="f4")
-        if self.backend == "compute":
-            self._target = (tex, None)
-        else:
-            self._target = (tex, self.ctx.framebuffer(color_attachments=[tex]))
+        check_image_size(self.ctx, (width, height))
+        tex = fbo = None
+        try:
+            tex = self.ctx.texture((width, height), 4, dtype="f4")
+            if self.backend != "compute":
+                fbo = self.ctx.framebuffer(color_attachments=[tex])
+        except Exception as exc:
+            if tex is not None:
+                tex.release()
+            raise InputError(f"the GL cannot make a {width}x{height} float RGBA image "
+                             f"({str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__}; "
+                             f"{width * height * 16 / 2**30:.1f} GiB on {self.ctx.info.get('GL_RENDERER')}); "
+                             f"choose a smaller --size") from None
+        self._target = (tex, fbo)
         self._target_size = (width, height)
 
     @staticmethod
@@ -179,30 +233,79 @@ class RayCaster:
         places it in the framebuffer's pixels (default ``(0, 0, w, h)``); ``scissor`` (x, y, w, h),
         if given, shades only those pixels (the viewer refines a frame in strips this way). The
         output is the same as :meth:`render`'s: composited over ``settings.background``, written
-        without blending (blending, depth test and face culling are switched off). Fragment
-        backend only. With ``finish``, :attr:`last_seconds` is the time up to ``glFinish``.
+        without blending (blending, depth test and face culling are switched off; the scissor
+        is off afterwards). Both backends: the fragment pass shades the framebuffer's pixels
+        directly; the compute backend casts the rays of the viewport's pixels inside the scissor
+        (one dispatch over just that rectangle, with the viewport's size as the image size, so
+        every pixel gets the ray it has in the whole image) into an rgba32f image, then copies
+        them into the framebuffer with one textured pass (``texelFetch``: the floats as they
+        are). With ``finish``, :attr:`last_seconds` is the time up to ``glFinish``.
         """
-        if self.backend != "fragment":
-            raise ValueError("RayCaster.draw needs the fragment backend (the compute backend writes an image: use render)")
         import moderngl
         settings = _settings(settings, overrides)
         camera = camera or obj.camera
         w, h = int(size[0]), int(size[1])
+        vp = tuple(int(v) for v in viewport) if viewport is not None else (0, 0, w, h)
+        sc = tuple(int(v) for v in scissor) if scissor is not None else None
         prog = self._prepare(obj, camera, (w, h), settings)
         self.ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         t0 = time.perf_counter()
-        framebuffer.use()
-        self.ctx.viewport = tuple(int(v) for v in viewport) if viewport is not None else (0, 0, w, h)
-        if scissor is not None:
-            self.ctx.scissor = tuple(int(v) for v in scissor)
-        try:
-            self._vao[settings.mode].render(mode=self.ctx.TRIANGLES, vertices=3)
-        finally:
-            if scissor is not None:
-                self.ctx.scissor = None
+        if self.backend == "compute":
+            self._draw_compute(prog, framebuffer, vp, sc)
+        else:
+            framebuffer.use()
+            self.ctx.viewport = vp
+            if sc is not None:
+                self.ctx.scissor = sc
+            try:
+                self._vao[settings.mode].render(mode=self.ctx.TRIANGLES, vertices=3)
+            finally:
+                if sc is not None:
+                    self.ctx.scissor = None
         if finish:
             self.ctx.finish()
             self.last_seconds = time.perf_counter() - t0
+
+    def _draw_compute(self, prog, framebuffer, vp, sc) -> None:
+        """:meth:`draw`'s compute path: dispatch over the viewport cut to the scissor, then copy."""
+        vx, vy, vw, vh = vp
+        x0, y0, x1, y1 = 0, 0, vw, vh                       # the pixels to shade, in viewport pixels
+        if sc is not None:
+            sx, sy, sw, sh = sc
+            x0, y0 = max(x0, sx - vx), max(y0, sy - vy)
+            x1, y1 = min(x1, sx + sw - vx), min(y1, sy + sh - vy)
+        if x1 <= x0 or y1 <= y0:
+            return
+        tw, th = self._target_size or (0, 0)
+        if tw < vw or th < vh:                               # the image only grows here (strips, lo frames)
+            self._ensure_target(max(tw, vw), max(th, vh))
+        tex = self._target[0]
+        self._set(prog, "u_size", (vw, vh))
+        self._set(prog, "u_rect", (x0, y0, x1 - x0, y1 - y0))
+        tex.bind_to_image(0, read=False, write=True)
+        try:
+            prog.run((x1 - x0 + 7) // 8, (y1 - y0 + 7) // 8, 1)
+        finally:
+            self._set(prog, "u_rect", (0, 0, 0, 0))          # render() shades the whole image
+        self.ctx.memory_barrier()
+        key = ("draw-copy",)
+        if key not in self._programs:                        # released with the ray-cast programs
+            copy_fs = ("#version 330 core\nuniform sampler2D u_image;\nuniform ivec2 u_origin;\nout vec4 frag_color;\n"
+                       "void main() { frag_color = texelFetch(u_image, ivec2(gl_FragCoord.xy) - u_origin, 0); }\n")
+            self._programs[key] = self.ctx.program(vertex_shader=raycast_sources("full")["vertex_shader"],
+                                                   fragment_shader=copy_fs)
+            self._vao[key] = self.ctx.vertex_array(self._programs[key], [])
+        copy = self._programs[key]
+        framebuffer.use()
+        self.ctx.viewport = vp
+        self.ctx.scissor = (vx + x0, vy + y0, x1 - x0, y1 - y0)
+        tex.use(location=0)
+        copy["u_image"].value = 0
+        copy["u_origin"].value = (vx, vy)
+        try:
+            self._vao[key].render(mode=self.ctx.TRIANGLES, vertices=3)
+        finally:
+            self.ctx.scissor = None
 
     def sample_points(self, obj, points: np.ndarray, mode: str = "ii") -> np.ndarray:
         """Values (in the volume's unit) of the sampling mode at texture coordinates ``points``.

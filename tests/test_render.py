@@ -107,6 +107,35 @@ def test_ii_common_level_equals_full_on_averaged_volume(gl_ctx, rc, sample, leve
         multi.release()
 
 
+@pytest.mark.parametrize("block_size", [2, 4, 32, 64, 128])
+def test_every_accepted_block_size_renders_ii_as_full(gl_ctx, rc, sample, block_size):
+    """Every block size the CLI accepts (``--block``, powers of two 2..128) works end to end:
+    II with every block at level 0 equals full (eq. 4.6; ``128 >> 0`` once overflowed an int8
+    level array), and, where the 64 x 64 x 64 crop of the sample is whole blocks (no padding
+    to blend with at the box's faces), at level 1 it equals full on the volume averaged down
+    once. Measured on llvmpipe (Mesa 22.3): max difference < 1e-5, unshaded."""
+    z0, y0, x0 = (max((s - 64) // 2, 0) for s in sample.voxels.shape)
+    vol = Volume(np.ascontiguousarray(sample.voxels[z0:z0 + 64, y0:y0 + 64, x0:x0 + 64]), sample.spacing,
+                 sample.affine, sample.modality, sample.unit, "sample (64^3 crop)")
+    tf = load_preset("skin")
+    cam = CAMERAS[1]
+    for level in (0, 1) if block_size <= 64 else (0,):
+        ref_vol = vol if level == 0 else downsampled_volume(vol, 1)
+        full = VolumeRenderObject(gl_ctx, ref_vol, tf, value_range=vol.value_range)
+        multi = MultiResolutionObject(gl_ctx, vol, tf, levels=level, pack_invisible=True, use_cache=False,
+                                      progress=False, block_size=block_size)
+        try:
+            assert multi.report.counts[level] == multi.report.n_blocks
+            ref = rc.render(full, cam, SIZE, mode="full", shading=False, skip_empty=False, step=0.5 / (1 << level))
+            ii = rc.render(multi, cam, SIZE, mode="ii", shading=False, skip_empty=False)
+            assert ref[..., 3].max() > 0.5
+            diff = np.abs(ii - ref).max()
+            assert diff <= 1 / 255, f"block {block_size}, level {level}: II differs from full by {diff:.5f}"
+        finally:
+            full.release()
+            multi.release()
+
+
 def _seam_slab():
     """A smooth 128 x 16 x 128 slab (one block deep) whose blocks get a checkerboard of levels."""
     nz, ny, nx = 128, 16, 128
@@ -278,7 +307,7 @@ def test_compute_backend_matches_fragment(gl_ctx, sample):
         pytest.fail(f"GL {gl_ctx.version_code} < 4.3: the compute backend cannot be tested here")
     tf = load_preset("CT-Bone")
     multi = MultiResolutionObject(gl_ctx, sample, tf, budget_mb=1.5, use_cache=False, progress=False)
-    frag, comp = RayCaster(gl_ctx), RayCaster(gl_ctx, backend="compute")
+    frag, comp = RayCaster(gl_ctx, backend="fragment"), RayCaster(gl_ctx, backend="compute")
     try:
         for mode in ("full", "nb", "ii"):
             a = frag.render(multi, Camera(azimuth=20), (80, 72), mode=mode)
@@ -289,6 +318,44 @@ def test_compute_backend_matches_fragment(gl_ctx, sample):
         frag.release()
         comp.release()
         multi.release()
+
+
+class _FakeContext:
+    """What choose_backend reads of a moderngl context: the GL version and renderer."""
+
+    def __init__(self, version_code, renderer):
+        self.version_code, self.info = version_code, {"GL_RENDERER": renderer}
+
+
+@pytest.mark.parametrize("version, renderer, expect", [
+    (460, "NVIDIA H100 80GB HBM3/PCIe/SSE2", "compute"),
+    (450, "llvmpipe (LLVM 15.0.6, 256 bits)", "fragment"),
+    (450, "softpipe", "fragment"),
+    (410, "Apple M2", "fragment"),
+])
+def test_auto_backend_is_compute_on_gpus_and_fragment_on_software_gl(version, renderer, expect):
+    """``--backend auto``: compute where GL >= 4.3 runs on a GPU (13-30x the fragment pass on an
+    H100), fragment on llvmpipe/softpipe (the faster there, docs/benchmarks.md) and below 4.3."""
+    from mrviewer.raycast import choose_backend
+    ctx = _FakeContext(version, renderer)
+    assert choose_backend(ctx) == expect
+    assert choose_backend(ctx, "fragment") == "fragment"
+    if version >= 430:
+        assert choose_backend(ctx, "compute") == "compute"
+    else:
+        with pytest.raises(ValueError, match="4.3"):
+            choose_backend(ctx, "compute")
+    with pytest.raises(ValueError):
+        choose_backend(ctx, "vulkan")
+
+
+def test_auto_backend_on_this_gl(gl_ctx):
+    rc = RayCaster(gl_ctx)
+    try:
+        soft = "llvmpipe" in str(gl_ctx.info.get("GL_RENDERER")).lower()
+        assert rc.backend == ("fragment" if soft or gl_ctx.version_code < 430 else "compute")
+    finally:
+        rc.release()
 
 
 @pytest.fixture(scope="module")
