@@ -3,7 +3,11 @@
 The volume is drawn by the same :class:`~mrviewer.raycast.RayCaster` as the snapshots
 (:meth:`RayCaster.draw` into the viewer's own colour targets, then one textured pass into the
 window), next to a fixed panel on the right (Dear ImGui through imgui-bundle and
-``moderngl_window.integrations.imgui_bundle``).
+``moderngl_window.integrations.imgui_bundle``). Either backend draws: ``--backend auto`` (the
+default) is :func:`mrviewer.raycast.choose_backend`'s pick on the window's GL, the GLSL 4.3
+compute shader (cast into an image, then copied into the target) on a GPU, the GLSL 3.3 fragment
+pass on llvmpipe or GL < 4.3; the window asks for GL 4.3 where compute may run, else 3.3, and
+the panel says which backend runs.
 
 Rendering policy (interaction LOD, as the thesis proposes):
 
@@ -79,20 +83,35 @@ def check_display() -> None:
         raise InputError(NO_DISPLAY)
 
 
-def open_window(size, title: str):
-    """A moderngl-window (pyglet) window with a GL 3.3 core context, made current."""
+def window_gl_versions(backend: str = "auto") -> tuple:
+    """The GL versions to ask the window for, in order: 4.3 where the backend may be compute
+    (``auto`` falls back to 3.3, ``compute`` needs 4.3), 3.3 for ``fragment``."""
+    return {"auto": ((4, 3), (3, 3)), "compute": ((4, 3),), "fragment": ((3, 3),)}[backend]
+
+
+def open_window(size, title: str, gl_versions=((3, 3),)):
+    """A moderngl-window (pyglet) window with a core context of the first of ``gl_versions``
+    that can be made, made current."""
     where = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or "the default display"
+    errors = []
     try:
         import moderngl_window as mglw
         cls = mglw.get_local_window_cls("pyglet")
-        wnd = cls(title=title, size=tuple(int(v) for v in size), gl_version=(3, 3), vsync=False,
-                  resizable=True, aspect_ratio=None, samples=0, cursor=True)
-    except Exception as exc:  # no X server, no GLX, no GL 3.3...
-        detail = str(exc).splitlines()[0] if str(exc) else "no detail"
-        raise GLUnavailableError(f"cannot open an OpenGL 3.3 window on {where} ({type(exc).__name__}: {detail}); "
-                                 "render images headless with `mrviewer snapshot [PATH] -o OUT.png`") from None
-    mglw.activate_context(window=wnd)
-    return wnd
+    except Exception as exc:  # pragma: no cover - a dependency
+        raise GLUnavailableError(f"cannot load moderngl-window's pyglet window ({type(exc).__name__}: {exc})") from None
+    for version in gl_versions:
+        try:
+            wnd = cls(title=title, size=tuple(int(v) for v in size), gl_version=tuple(version), vsync=False,
+                      resizable=True, aspect_ratio=None, samples=0, cursor=True)
+        except Exception as exc:  # no X server, no GLX, no GL of this version...
+            errors.append(f"{version[0]}.{version[1]}: {type(exc).__name__}: "
+                          f"{str(exc).splitlines()[0] if str(exc) else 'no detail'}")
+            continue
+        mglw.activate_context(window=wnd)
+        return wnd
+    asked = " or ".join(f"{a}.{b}" for a, b in gl_versions)
+    raise GLUnavailableError(f"cannot open an OpenGL {asked} window on {where} ({'; '.join(errors)}); "
+                             "render images headless with `mrviewer snapshot [PATH] -o OUT.png`")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -106,10 +125,12 @@ class Script:
     ``{"zoom": clicks}`` (wheel), ``{"key": "s"}`` (a typed character, or a key name such as
     "PAGE_DOWN", "ESCAPE", "LEFT"), ``{"budget": MB | "up" | "down"}``, ``{"shading": bool}``,
     ``{"step": voxels}``, ``{"interaction_lod": bool}``, ``{"reset": true}``,
-    ``{"screenshot": "vol.png"}``, ``{"screenshot_window": "win.png"}`` (GL back buffer),
+    ``{"screenshot": "vol.png"}``, ``{"screenshot_window": "win.png"}`` (GL back buffer; a relative
+    path is inside ``--screenshot-dir``, an absolute one as it is),
     ``{"tf_drag": [[v0, a0], [v1, a1]]}`` (press at (value, opacity) in the TF editor, drag,
     release: moves a point or adds one), ``{"tf_add": [v, a]}``, ``{"tf_move": [i, v, a]}``,
     ``{"tf_remove": i}``, ``{"tf_target": "opacity" | "color"}``, ``{"resize": [w, h]}``,
+    ``{"keys_help": bool}`` (open or close the panel's Keys section),
     ``{"wait": seconds}``, ``{"frames": n}``, ``{"settle": true}`` (until the refined image is
     on screen), ``{"pause": "tag"}`` (settle, then print ``mrviewer: script: paused TAG ...``
     with the window id and the viewer's state as JSON on stdout and wait for a line on stdin,
@@ -119,7 +140,7 @@ class Script:
 
     KEYS = {"preset", "mode", "rotate", "pan", "zoom", "key", "budget", "shading", "step", "interaction_lod",
             "reset", "screenshot", "screenshot_window", "tf_drag", "tf_add", "tf_move", "tf_remove", "tf_target",
-            "resize", "wait", "frames", "settle", "pause", "print", "quit"}
+            "resize", "keys_help", "wait", "frames", "settle", "pause", "print", "quit"}
 
     def __init__(self, actions, source: str = "script"):
         if not isinstance(actions, list):
@@ -275,6 +296,11 @@ class Script:
         for _ in range(3):
             yield
 
+    def _do_keys_help(self, v, arg):
+        v.show_key_help(bool(arg))
+        yield
+        yield
+
     def _do_wait(self, v, arg):
         t_end = time.perf_counter() + float(arg)
         while time.perf_counter() < t_end:
@@ -330,6 +356,18 @@ in vec2 v_uv;
 out vec4 frag_color;
 void main() { frag_color = vec4(texture(u_image, v_uv).rgb, 1.0); }
 """
+
+
+def imgui_overflow() -> tuple[float, float, float]:
+    """In the imgui window being drawn: how far its items so far reach past the right edge of its
+    content region (px, <= 0 when every one fits; imgui's own extent of the items laid out, so
+    text, rows of buttons and labels count as drawn, before clipping), the widest extent and the
+    content width (the window less its padding and scrollbar)."""
+    from imgui_bundle import imgui
+    win = imgui.internal.get_current_window()
+    right, left = float(win.work_rect.max.x), float(win.work_rect.min.x)
+    reach = float(win.dc.cursor_max_pos.x)
+    return reach - right, reach - left, right - left
 
 
 def _gui_renderer(wnd):
@@ -395,12 +433,14 @@ class Viewer:
 
     def __init__(self, wnd, volume, tf, *, mode="ii", budget_mb=32.0, block_size=16, use_cache=True,
                  step=0.5, shading=True, background=(0.10, 0.10, 0.12, 1.0), camera=None,
-                 interaction_lod=True, screenshot_dir=".", script: Script | None = None):
+                 interaction_lod=True, screenshot_dir=".", script: Script | None = None, backend="auto"):
+        """``backend``: the ray caster's, ``"auto"`` (:func:`mrviewer.raycast.choose_backend`: compute
+        on a GPU with GL 4.3, fragment on llvmpipe or GL < 4.3), ``"fragment"`` or ``"compute"``."""
         import moderngl
         from imgui_bundle import imgui
         from .camera import Camera
         from .objects import MultiResolutionObject
-        from .raycast import RayCaster
+        from .raycast import RayCaster, choose_backend
         from .tf_editor import Histogram, TFCanvas, TFEditModel
         from .transfer import list_presets
 
@@ -408,6 +448,10 @@ class Viewer:
             raise InputError(f"unknown mode '{mode}'; use nb, ii or full")
         self.wnd = wnd
         self.ctx = wnd.ctx
+        try:
+            self.backend = choose_backend(self.ctx, backend)
+        except ValueError as exc:
+            raise InputError(f"--backend {backend}: {exc}") from None
         self.volume = volume
         self.script = script
         self.screenshot_dir = Path(screenshot_dir)
@@ -437,7 +481,7 @@ class Viewer:
                                          use_cache=use_cache, incremental=True)
         self.prep_seconds = time.perf_counter() - t0
         self._packed = (tf, self.budget)
-        self.rc = RayCaster(self.ctx, backend="fragment")
+        self.rc = RayCaster(self.ctx, backend=self.backend)
         self._blit_prog = self.ctx.program(vertex_shader=_BLIT_VS, fragment_shader=_BLIT_FS)
         self._blit_vao = self.ctx.vertex_array(self._blit_prog, [])
         self._moderngl = moderngl
@@ -469,6 +513,10 @@ class Viewer:
         self.last_repack = None            # (what, seconds)
         self._window_shot = None
         self._status = ("", 0.0)
+        self._keys_open = None             # open (True) / close (False) the panel's Keys section next frame
+        self._fit_frame = None
+        self.panel_fit = None              # this frame's panel layout against its width (see _fit_check)
+        self.panel_fit_worst = None        # the frame whose panel reached furthest past its width
         # timing
         self.frames = 0
         self._t_last = time.perf_counter()
@@ -720,6 +768,10 @@ class Viewer:
         self.interaction_lod = not self.interaction_lod
         self.status("interaction LOD " + ("on" if self.interaction_lod else "off"))
 
+    def show_key_help(self, on: bool = True) -> None:
+        """Open (or close) the panel's Keys section on the next frame."""
+        self._keys_open = bool(on)
+
     def _toggle_panel(self):
         self.show_panel = not self.show_panel
 
@@ -846,10 +898,23 @@ class Viewer:
         stem = Path(self.volume.source or "volume").name.split(".")[0] or "volume"
         return self.screenshot_dir / f"mrviewer-{stem}-{what}-{time.strftime('%Y%m%d-%H%M%S')}.png"
 
+    def screenshot_path(self, path=None, what: str = "volume") -> Path:
+        """Where a screenshot goes: a relative ``path`` inside ``--screenshot-dir`` (its sub-folders
+        made), an absolute one as it is, none a timestamped name in ``--screenshot-dir``."""
+        if not path:
+            return self._default_path(what)
+        path = Path(path).expanduser()
+        if path.is_absolute():
+            return path
+        path = self.screenshot_dir / path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path
+
     def save_screenshot(self, path=None) -> Path:
-        """The volume at refined quality (the cached image when current, else rendered now) as PNG."""
+        """The volume at refined quality (the cached image when current, else rendered now) as PNG
+        (``path``: see :meth:`screenshot_path`)."""
         from .images import write_image
-        path = Path(path) if path else self._default_path("volume")
+        path = self.screenshot_path(path, "volume")
         lo_key, hi_key = self._keys()
         aw, ah = self.area_px()
         if self._shown_key == hi_key:
@@ -864,8 +929,9 @@ class Viewer:
         return path
 
     def request_window_screenshot(self, path=None) -> None:
-        """The whole window (volume and panel) from the GL back buffer, at the end of this frame."""
-        self._window_shot = Path(path) if path else self._default_path("window")
+        """The whole window (volume and panel) from the GL back buffer, at the end of this frame
+        (``path``: see :meth:`screenshot_path`)."""
+        self._window_shot = self.screenshot_path(path, "window")
 
     def _take_window_screenshot(self) -> None:
         from .images import write_image
@@ -892,6 +958,8 @@ class Viewer:
         c = self.camera
         return {
             "preset": self.tf.name, "mode": self.mode, "step": self.step, "shading": self.shading,
+            "backend": self.rc.backend, "backend_label": self.backend_label(), "gl_version": int(self.ctx.version_code),
+            "gl_renderer": str(self.ctx.info.get("GL_RENDERER", "")),
             "budget_mb": self.budget, "camera": [c.azimuth, c.elevation, c.zoom, list(c.pan)],
             "blocks_per_level": list(map(int, r.counts)), "invisible": int(r.invisible),
             "reduction": float(r.reduction), "atlas_mb": float(r.atlas_mb),
@@ -903,13 +971,72 @@ class Viewer:
             "tf_points": len(self.tf.opacity), "interaction_lod": self.interaction_lod,
             "tf_canvas": {"rect": None if self.canvas.rect is None else [float(v) for v in self.canvas.rect],
                           "range": [self.canvas.lo, self.canvas.hi]},
+            "panel_fit": self.panel_fit, "panel_fit_worst": self.panel_fit_worst,
         }
+
+    def backend_label(self) -> str:
+        """The ray caster's backend and its GLSL: ``compute (GLSL 4.3)`` or ``fragment (GLSL 3.3)``."""
+        return f"{self.rc.backend} (GLSL {'4.3' if self.rc.backend == 'compute' else '3.3'})"
 
     def canvas_tolerances(self):
         w = max(100.0, self.panel_width() - 20.0)
         return 7.0 / w * (self.canvas.hi - self.canvas.lo), 7.0 / 130.0
 
     # -- the panel -------------------------------------------------------------------------------
+    # Every line of the panel fits its content width (checked in tests/test_viewer.py at 800 px):
+    # text that can grow (file names, timings, counts, the GL renderer) wraps, rows of buttons flow
+    # onto a new line when the next one does not fit, and labelled widgets leave room for the label.
+    # ``panel_fit`` measures it each frame from imgui's own layout (the right-most extent of the
+    # items drawn against the content region's right edge).
+    @staticmethod
+    def _wrapped(text: str, disabled: bool = False) -> None:
+        from imgui_bundle import imgui
+        imgui.push_text_wrap_pos(0.0)
+        (imgui.text_disabled if disabled else imgui.text)(text)
+        imgui.pop_text_wrap_pos()
+
+    @staticmethod
+    def _flow(width: float) -> None:
+        """Put the next item (``width`` px) on the line of the previous one if it fits there."""
+        from imgui_bundle import imgui
+        right = imgui.internal.get_current_window().work_rect.max.x
+        if imgui.get_item_rect_max().x + imgui.get_style().item_spacing.x + width <= right:
+            imgui.same_line()
+
+    @staticmethod
+    def _button_w(label: str) -> float:
+        from imgui_bundle import imgui
+        return imgui.calc_text_size(label).x + 2 * imgui.get_style().frame_padding.x
+
+    @staticmethod
+    def _toggle_w(label: str) -> float:
+        """A checkbox's or radio button's width: the box, the inner spacing, the label."""
+        from imgui_bundle import imgui
+        return imgui.get_frame_height() + imgui.get_style().item_inner_spacing.x + imgui.calc_text_size(label).x
+
+    @staticmethod
+    def _room_for_label(label: str) -> None:
+        """Size the next labelled widget so that it and its label fill the content width."""
+        from imgui_bundle import imgui
+        imgui.set_next_item_width(-(imgui.calc_text_size(label).x + imgui.get_style().item_inner_spacing.x))
+
+    def _timing_lines(self, what: str, info: str) -> None:
+        """``refined: ii 890x800 step 0.5`` and, indented below it, ``2086 ms in 25 strip(s)``."""
+        head, _, tail = (info or "-").partition(": ")
+        self._wrapped(f"{what}: {head}")
+        if tail:
+            self._wrapped(f"  {tail}")
+
+    def _fit_check(self, section: str) -> None:
+        """Note how far the items drawn so far reach past the content region's right edge."""
+        over, widest, _ = imgui_overflow()
+        fit = self._fit_frame
+        fit["widest_px"] = max(fit["widest_px"], widest)
+        if over > fit["overflow_px"]:
+            fit["overflow_px"] = over
+            if over > 0 and fit["section"] is None:
+                fit["section"] = section
+
     def _draw_panel(self) -> None:
         from imgui_bundle import imgui
         W, H = self.wnd.size
@@ -920,7 +1047,8 @@ class Viewer:
             flags = (imgui.WindowFlags_.no_decoration | imgui.WindowFlags_.always_auto_resize
                      | imgui.WindowFlags_.no_inputs | imgui.WindowFlags_.no_saved_settings)
             imgui.begin("hud", None, flags)
-            imgui.text(f"{self._fps:5.1f} fps  {self._frame_ms:5.1f} ms   {self.mode}   {self.tf.name}   (h: panel)")
+            imgui.text(f"{self._fps:5.1f} fps  {self._frame_ms:5.1f} ms   {self.mode}   {self.tf.name}   "
+                       f"{self.rc.backend}   (h: panel)")
             imgui.end()
             return
         imgui.set_next_window_pos(imgui.ImVec2(W - pw, 0), imgui.Cond_.always)
@@ -928,22 +1056,26 @@ class Viewer:
         flags = (imgui.WindowFlags_.no_move | imgui.WindowFlags_.no_resize | imgui.WindowFlags_.no_collapse
                  | imgui.WindowFlags_.no_saved_settings)
         imgui.begin("mrviewer", None, flags)
+        self._fit_frame = {"content_px": imgui_overflow()[2], "widest_px": 0.0,
+                           "overflow_px": -float("inf"), "section": None}
         v = self.volume
         nx, ny, nz = v.shape_xyz
         sx, sy, sz = v.spacing
-        imgui.text(f"{Path(v.source).name if v.source else 'volume'}")
-        imgui.text(f"{nx} x {ny} x {nz} {v.voxels.dtype}, {v.modality} {v.unit}".rstrip())
-        imgui.text(f"spacing {sx:.3f} x {sy:.3f} x {sz:.3f} mm")
+        self._wrapped(f"{Path(v.source).name if v.source else 'volume'}")
+        self._wrapped(f"{nx} x {ny} x {nz} {v.voxels.dtype}, {v.modality} {v.unit}".rstrip())
+        self._wrapped(f"spacing {sx:.3f} x {sy:.3f} x {sz:.3f} mm")
         imgui.text(f"{self._fps:5.1f} fps   frame {self._frame_ms:5.1f} ms")
+        self._wrapped(f"backend {self.backend_label()}")
         if self._refine is not None:
             frac = self._refine.row / max(1, self._refine.size[1])
             imgui.progress_bar(frac, imgui.ImVec2(-1, 0), f"refining {self.mode} {100 * frac:.0f} %")
         else:
-            imgui.text(f"refined: {self._refined_info or '-'}")
-        imgui.text(f"interactive: {self._lo_info or '-'}")
+            self._timing_lines("refined", self._refined_info)
+        self._timing_lines("interactive", self._lo_info)
+        self._fit_check("volume and timing")
 
         imgui.separator_text("Transfer function")
-        imgui.set_next_item_width(-40)
+        self._room_for_label("preset")
         if imgui.begin_combo("preset", self.tf.name):
             cur = self.preset_index()
             for i, name in enumerate(self.presets):
@@ -953,24 +1085,25 @@ class Viewer:
             imgui.end_combo()
         if imgui.button("< prev"):
             self.next_preset(-1)
-        imgui.same_line()
+        self._flow(self._button_w("next >"))
         if imgui.button("next >"):
             self.next_preset(1)
-        imgui.same_line()
+        self._flow(self._toggle_w("shading (l)"))
         changed, on = imgui.checkbox("shading (l)", self.shading)
         if changed:
             self.set_shading(on)
+        self._fit_check("Transfer function")
 
         if imgui.collapsing_header("TF editor", imgui.TreeNodeFlags_.default_open):
             e = self.editor
             if imgui.radio_button("opacity points", e.target == "opacity"):
                 e.target, e.selected = "opacity", None
-            imgui.same_line()
+            self._flow(self._toggle_w("colour points"))
             if imgui.radio_button("colour points", e.target == "color"):
                 e.target, e.selected = "color", None
             avail = imgui.get_content_region_avail().x
             self.canvas.draw(max(100.0, avail), 130.0)
-            imgui.set_next_item_width(-50)
+            self._room_for_label("range")
             lo, hi = self.canvas.full_range
             changed, a, b = imgui.drag_float_range2("range", self.canvas.lo, self.canvas.hi,
                                                     max(1.0, (hi - lo) / 500), lo, hi, "%.0f", "%.0f")
@@ -980,75 +1113,91 @@ class Viewer:
                 pts = e.points()
                 if e.selected < len(pts):
                     if e.target == "opacity":
-                        imgui.text(f"point {e.selected}: value {pts[e.selected, 0]:.0f}, opacity {pts[e.selected, 1]:.3f}")
+                        self._wrapped(f"point {e.selected}: value {pts[e.selected, 0]:.0f}, "
+                                      f"opacity {pts[e.selected, 1]:.3f}")
                     else:
                         col = list(np.asarray(self.tf.color)[e.selected, 1:4])
-                        changed, col = imgui.color_edit3(f"value {pts[e.selected, 0]:.0f}", col)
+                        label = f"value {pts[e.selected, 0]:.0f}"
+                        self._room_for_label(label)
+                        changed, col = imgui.color_edit3(label, col)
                         if changed:
                             e.set_color(e.selected, col)
-            imgui.text_disabled("drag: move  click: add  right-click: remove")
+            self._wrapped("drag: move  click: add", disabled=True)
+            self._wrapped("right-click: remove", disabled=True)
+        self._fit_check("TF editor")
 
         imgui.separator_text("Sampling")
-        for m in MODES:
+        for k, m in enumerate(MODES):
+            if k:
+                self._flow(self._toggle_w(m))
             if imgui.radio_button(m, self.mode == m):
                 self.set_mode(m)
-            imgui.same_line()
+        self._flow(self._toggle_w("interaction LOD"))
         changed, lod = imgui.checkbox("interaction LOD", self.interaction_lod)
         if changed:
             self.interaction_lod = lod
-        imgui.set_next_item_width(-60)
+        self._room_for_label("step")
         changed, step = imgui.slider_float("step", self.step, 0.1, 2.0, "%.2f vox")
         if changed:
             self.set_step(step)
+        self._fit_check("Sampling")
 
         imgui.separator_text("Texture budget")
         if imgui.button(" - "):
             self.change_budget(0.5)
-        imgui.same_line()
-        imgui.text(f"{self.budget:g} MB")
-        imgui.same_line()
+        budget = f"{self.budget:g} MB"
+        self._flow(imgui.calc_text_size(budget).x)
+        imgui.text(budget)
+        self._flow(self._button_w(" + "))
         if imgui.button(" + "):
             self.change_budget(2.0)
         if self._job is not None:
-            imgui.same_line()
+            self._flow(imgui.calc_text_size("re-packing...").x)
             imgui.text_colored(imgui.ImVec4(1.0, 0.8, 0.2, 1.0), "re-packing...")
         elif self.last_repack is not None:
-            imgui.same_line()
-            imgui.text(f"re-packed in {self.last_repack[1] * 1000:.0f} ms")
             info = self.obj.last_repack
+            what = ""
             if info:
-                imgui.text_disabled(("incremental: " if info.get("incremental") else "full: ")
-                                    + f"{info.get('written', 0)} blocks written and uploaded")
+                what = (", incremental: " if info.get("incremental") else ", full: ") \
+                    + f"{info.get('written', 0)} blocks written and uploaded"
+            self._wrapped(f"re-packed in {self.last_repack[1] * 1000:.0f} ms{what}", disabled=True)
         r = self.obj.report
-        imgui.text("  ".join(f"B{i} {c}" for i, c in enumerate(r.counts)))
-        imgui.text(f"invisible {r.invisible} of {r.n_blocks} blocks ({r.block_size}^3)")
+        self._wrapped("  ".join(f"B{i} {c}" for i, c in enumerate(r.counts)))
+        self._wrapped(f"invisible {r.invisible} of {r.n_blocks} blocks ({r.block_size}^3)")
         ax, ay, az = r.atlas_shape
-        imgui.text(f"reduction {r.reduction:.1f}:1   atlas {r.atlas_mb:.1f} MB ({100 * r.atlas_use:.0f} %)")
-        imgui.text(f"atlas {ax}x{ay}x{az} texels")
+        self._wrapped(f"reduction {r.reduction:.1f}:1")
+        self._wrapped(f"atlas {r.atlas_mb:.1f} MB ({100 * r.atlas_use:.0f} %), {ax}x{ay}x{az} texels")
         for w in r.warnings:
-            imgui.text_wrapped(f"warning: {w}")
+            self._wrapped(f"warning: {w}")
+        self._fit_check("Texture budget")
 
         imgui.separator_text("View")
         c = self.camera
-        imgui.text(f"azimuth {c.azimuth:.0f}  elevation {c.elevation:.0f}  zoom {c.zoom:.2f}")
-        if imgui.button("reset (r)"):
-            self.reset_view()
-        imgui.same_line()
-        if imgui.button("PNG (s)"):
-            self.save_screenshot()
-        imgui.same_line()
-        if imgui.button("window (S)"):
-            self.request_window_screenshot()
-        imgui.same_line()
-        if imgui.button("quit (q)"):
-            self.quit()
+        imgui.text(f"azimuth {c.azimuth:.0f}  elevation {c.elevation:.0f}")
+        imgui.text(f"zoom {c.zoom:.2f}")
+        for k, (label, fn) in enumerate((("reset (r)", self.reset_view), ("PNG (s)", self.save_screenshot),
+                                         ("window (S)", self.request_window_screenshot), ("quit (q)", self.quit))):
+            if k:
+                self._flow(self._button_w(label))
+            if imgui.button(label):
+                fn()
         text, t = self._status
         if text and time.perf_counter() - t < 6.0:
-            imgui.text_wrapped(text)
+            self._wrapped(text)
+        if self._keys_open is not None:
+            imgui.set_next_item_open(self._keys_open)
+            self._keys_open = None
         if imgui.collapsing_header("Keys"):
             for k, what in KEY_HELP:
-                imgui.text(f"{k}: {what}")
-        imgui.text_disabled(f"GL: {self.ctx.info.get('GL_RENDERER', '?')}")
+                self._wrapped(f"{k}: {what}")
+        self._wrapped(f"GL {self.ctx.version_code // 100}.{self.ctx.version_code % 100 // 10}: "
+                      f"{self.ctx.info.get('GL_RENDERER', '?')}", disabled=True)
+        self._fit_check("View")
+        fit = self._fit_frame
+        worst = self.panel_fit_worst
+        if worst is None or fit["overflow_px"] > worst["overflow_px"]:
+            self.panel_fit_worst = dict(fit, frame=self.frames, window=list(self.wnd.size))
+        self.panel_fit = fit
         imgui.end()
 
     # -- the frame loop -------------------------------------------------------------------------
@@ -1122,16 +1271,19 @@ def run_viewer(volume, tf, args) -> int:
     """``mrviewer view``: open the window, run until quit, release everything. Returns 0."""
     from .camera import Camera
     script = Script.load(args.script) if getattr(args, "script", None) else None
+    backend = getattr(args, "backend", "auto")
+    if backend not in ("auto", "fragment", "compute"):
+        raise InputError(f"--backend {backend}: use auto, fragment or compute")
     check_display()
     title = f"mrviewer: {Path(volume.source).name if volume.source else 'volume'}"
-    wnd = open_window(args.size, title)
+    wnd = open_window(args.size, title, window_gl_versions(backend))
     try:
         viewer = Viewer(wnd, volume, tf, mode=args.mode, budget_mb=args.budget, block_size=args.block,
                         use_cache=not args.no_cache, step=args.step, shading=not args.no_shading,
                         background=args.background,
                         camera=Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom),
                         interaction_lod=not args.no_interaction_lod, screenshot_dir=args.screenshot_dir,
-                        script=script)
+                        script=script, backend=backend)
         for note in volume.notes + viewer.obj.report.warnings:
             print(f"mrviewer: note: {note}", file=sys.stderr)
         viewer.run()

@@ -107,6 +107,30 @@ def test_view_bad_script_is_one_line_exit_2(tmp_path, xvfb):
     assert "action 0" in r.stderr
 
 
+def test_open_window_falls_back_to_the_next_gl_version(tmp_path, xvfb):
+    """The window asks for GL 4.3 first where the backend may be compute; a version the GL cannot
+    give (9.9 here) falls through to the next one, and none left is one clear error."""
+    code = ("import sys\n"
+            "from mrviewer.viewer import open_window, window_gl_versions\n"
+            "from mrviewer.errors import GLUnavailableError\n"
+            "assert window_gl_versions('auto') == ((4, 3), (3, 3)) and window_gl_versions('compute') == ((4, 3),)\n"
+            "assert window_gl_versions('fragment') == ((3, 3),)\n"
+            "w = open_window((64, 48), 't', ((9, 9), (3, 3)))\n"
+            "print('version', w.ctx.version_code, flush=True)\n"
+            "w.close(); w.destroy()\n"
+            "try:\n"
+            "    open_window((64, 48), 't', ((9, 9),))\n"
+            "except GLUnavailableError as exc:\n"
+            "    print('error', exc, flush=True)\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=_env(DISPLAY=xvfb), capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert len(lines) == 2 and lines[0].startswith("version ") and int(lines[0].split()[1]) >= 330, r.stdout
+    assert lines[1].startswith("error cannot open an OpenGL 9.9 window on ") and "9.9: " in lines[1], lines[1]
+    assert "mrviewer snapshot" in lines[1]
+
+
 class _Viewer:
     """The viewer subprocess: its stdout lines through a queue, stdin to resume a pause."""
 
@@ -218,6 +242,11 @@ def test_viewer_under_xvfb(tmp_path, xvfb):
         write_image(tmp_path / f"{tag}.png", img.astype(np.float32) / 255.0)
     bone = shots["bone"]
     assert bone.shape == (480, 640, 3), bone.shape
+    # no --backend: auto, the fragment pass on software GL or GL < 4.3, else the compute shader
+    st = states["bone"]
+    soft = "llvmpipe" in st["gl_renderer"].lower() or "softpipe" in st["gl_renderer"].lower()
+    assert st["backend"] == ("fragment" if soft or st["gl_version"] < 430 else "compute"), st
+    assert st["backend_label"] == {"fragment": "fragment (GLSL 3.3)", "compute": "compute (GLSL 4.3)"}[st["backend"]]
     area_w = states["bone"]["area_px"][0]
     assert 300 <= area_w < 640 and states["bone"]["panel_px"] == 640 - area_w
 
@@ -268,6 +297,170 @@ def test_viewer_under_xvfb(tmp_path, xvfb):
     assert elapsed < 120, elapsed
 
 
+def _run_script(args, script, display, cwd, on_pause=None):
+    """Run the viewer on ``script`` (written to cwd/script.json); at each pause an xwd screenshot.
+
+    Returns ({tag: (H, W, 3) uint8}, {tag: state}, stdout lines); ``on_pause(tag, wid, state)``
+    runs while the viewer waits."""
+    xwd = _need("xwd", "x11-apps")
+    (cwd / "script.json").write_text(json.dumps(script))
+    v = _Viewer([*args, "--script", "script.json"], display, cwd)
+    shots, states = {}, {}
+    try:
+        while True:
+            line = v.next_line().strip()
+            if "GL resources released" in line:
+                break
+            m = re.match(r"mrviewer: script: state (\S+) (.*)$", line)
+            if m:
+                states[m.group(1)] = json.loads(m.group(2))
+            m = re.match(r"mrviewer: script: paused (\S+) window=(0x[0-9a-f]+) state=(.*)$", line)
+            if not m:
+                continue
+            tag, wid, state = m.group(1), m.group(2), json.loads(m.group(3))
+            out = cwd / f"{tag}.xwd"
+            subprocess.run([xwd, "-silent", "-id", wid, "-out", str(out)], env=_env(DISPLAY=display), check=True,
+                           timeout=30)
+            shots[tag], states[tag] = read_xwd(out), state
+            if on_pause is not None:
+                on_pause(tag, wid, state)
+            v.resume()
+        assert v.proc.wait(30) == 0
+    finally:
+        v.close()
+    from mrviewer.images import write_image
+    for tag, img in shots.items():              # kept in cwd for a person to look at
+        write_image(cwd / f"{tag}.png", img.astype(np.float32) / 255.0)
+    return shots, states, v.out
+
+
+def test_viewer_compute_backend_matches_fragment(tmp_path, xvfb):
+    """``--backend compute`` (the compute shader into an image, copied into the viewer's targets,
+    refined in strips) shows the fragment backend's picture; the panel says which one runs."""
+    script = [{"rotate": [30, 10]}, {"pause": "view"}, {"quit": True}]
+    shots, states = {}, {}
+    for backend in ("fragment", "compute"):
+        cwd = tmp_path / backend
+        cwd.mkdir()
+        sh, st, _ = _run_script(["--size", "480x360", "--background", ",".join(map(str, BACKGROUND)),
+                                 "--backend", backend], script, xvfb, cwd)
+        shots[backend], states[backend] = sh["view"], st["view"]
+    for backend, st in states.items():
+        assert st["backend"] == backend, st
+        assert st["backend_label"] == f"{backend} (GLSL {'4.3' if backend == 'compute' else '3.3'})"
+        assert st["camera"][:2] == [pytest.approx(30.0), pytest.approx(10.0)]
+        # refined in strips (the first refine starts with 16 rows): the compute path's scissored dispatches
+        assert st["refined"].startswith("ii ") and int(re.search(r"in (\d+) strip", st["refined"]).group(1)) >= 2, st
+    assert states["compute"]["gl_version"] >= 430
+    same = ("camera", "area_px", "blocks_per_level", "invisible", "reduction", "atlas_mb", "mode", "step", "shading")
+    assert {k: states["fragment"][k] for k in same} == {k: states["compute"][k] for k in same}, states
+    aw = states["fragment"]["area_px"][0]
+    a, b = shots["fragment"][:, :aw].astype(int), shots["compute"][:, :aw].astype(int)
+    fg = np.abs(a - BG8).max(axis=-1) > 40
+    assert 0.08 < fg.mean() < 0.9, fg.mean()                  # the head is in the picture
+    # the two backends' floats differ in the last bits (<= 1/255 in test_render; 1.2e-4 measured
+    # on llvmpipe), so an 8-bit value may round the other way: at most 1 level, on few pixels
+    # (measured: 29 of 187200 channels at 390x480, 0.015 %; bound 0.5 %)
+    d = np.abs(a - b)
+    assert d.max() <= 1 and (d > 0).mean() < 0.005, (d.max(), (d > 0).mean(), (d > 1).mean(), states)
+
+
+def test_script_screenshots_go_to_screenshot_dir(tmp_path, xvfb):
+    """A relative path in a script's screenshot actions is inside --screenshot-dir (sub-folders
+    made), an absolute one stays as given; key s names its file in --screenshot-dir too."""
+    cwd, shots_dir, elsewhere = tmp_path / "cwd", tmp_path / "shots", tmp_path / "elsewhere"
+    for d in (cwd, shots_dir, elsewhere):
+        d.mkdir()
+    script = [{"settle": True}, {"screenshot": "vol.png"}, {"screenshot": "sub/dir/vol2.png"},
+              {"screenshot_window": "win.png"}, {"screenshot": str(elsewhere / "vol3.png")},
+              {"screenshot_window": str(elsewhere / "win3.png")}, {"key": "s"}, {"frames": 2}, {"quit": True}]
+    _, _, out = _run_script(["--size", "400x300", "--mode", "nb", "--screenshot-dir", str(shots_dir)],
+                            script, xvfb, cwd)
+    wrote = [line.split("mrviewer: wrote ", 1)[1].strip() for line in out if line.startswith("mrviewer: wrote ")]
+    expected = [shots_dir / "vol.png", shots_dir / "sub" / "dir" / "vol2.png", shots_dir / "win.png",
+                elsewhere / "vol3.png", elsewhere / "win3.png"]
+    assert [Path(w) for w in wrote[:5]] == expected, wrote
+    assert len(wrote) == 6 and Path(wrote[5]).parent == shots_dir, wrote        # key s
+    assert re.fullmatch(r"mrviewer-head_ct_small-volume-\d{8}-\d{6}\.png", Path(wrote[5]).name), wrote[5]
+    from mrviewer.images import read_image
+    vols = [read_image(p) for p in (expected[0], expected[1], expected[3], Path(wrote[5]))]
+    assert vols[0].shape[:2] == (300, 400 - 250)                  # the render area (the panel is 250 px)
+    for img in vols[1:]:
+        assert np.array_equal(img, vols[0])                       # the same settled view each time
+    for p in (expected[2], expected[4]):
+        assert read_image(p).shape[:2] == (300, 400)
+    # nothing landed in the working folder
+    assert sorted(p.name for p in cwd.iterdir() if p.suffix == ".png") == [], list(cwd.iterdir())
+
+
+def test_imgui_overflow_measures_what_does_not_fit():
+    """The panel-fit measure (imgui's layout extent against the content width) sees a line that
+    is cut off and passes wrapped text, flowed buttons and label-sized widgets."""
+    from imgui_bundle import imgui
+    from mrviewer.viewer import Viewer, imgui_overflow
+    ctx = imgui.create_context()
+    try:
+        io = imgui.get_io()
+        io.set_ini_filename("")
+        io.display_size = imgui.ImVec2(800, 600)
+        io.delta_time = 1 / 60
+        io.fonts.get_tex_data_as_rgba32()
+        long_line = "reduction 6.9:1   atlas 1.0 MB (100 %)   64x64x128 texels"
+        results = {}
+        for frame in range(2):                    # imgui lays a window out fully from its second frame
+            imgui.new_frame()
+            imgui.set_next_window_pos(imgui.ImVec2(512, 0))
+            imgui.set_next_window_size(imgui.ImVec2(288, 600))
+            imgui.begin("panel", None, imgui.WindowFlags_.no_saved_settings)
+            Viewer._wrapped(long_line)
+            Viewer._wrapped("a_file_name_without_any_space_that_is_longer_than_the_panel.nii.gz")
+            for k, label in enumerate(("reset (r)", "PNG (s)", "window (S)", "quit (q)")):
+                if k:
+                    Viewer._flow(Viewer._button_w(label))
+                imgui.button(label)
+            Viewer._room_for_label("preset")
+            imgui.slider_float("preset", 0.5, 0.0, 1.0)
+            results["fits"] = imgui_overflow()
+            imgui.text(long_line)                     # one line, cut off at the panel's edge
+            results["cut"] = imgui_overflow()
+            imgui.end()
+            imgui.render()
+        over, widest, content = results["fits"]
+        assert content == pytest.approx(288 - 2 * imgui.get_style().window_padding.x)
+        assert -0.5 < over <= 0.0, results                   # the slider and its label reach the edge
+        over, widest, content = results["cut"]
+        assert over == pytest.approx(imgui.calc_text_size(long_line).x - content, abs=1.0), results
+        assert over > 100
+    finally:
+        imgui.destroy_context(ctx)
+
+
+def test_panel_text_fits_at_800px(tmp_path, xvfb):
+    """At a window width of 800 px no line of the panel reaches past its content width, in any frame:
+    with a long file name, the Keys section open, an opacity and a colour point selected, after a
+    re-pack, while refining."""
+    from mrviewer.reading import sample_path
+    src = sample_path()
+    name = "cptac-gbm_c3n-01192_head_ct_series_3_thin_bone_kernel_1mm.nii.gz"
+    shutil.copyfile(src, tmp_path / name)
+    script = [{"pause": "start"}, {"keys_help": True}, {"tf_drag": [[-750.0, 0.0], [-700.0, 0.06]]},
+              {"pause": "opacity_point"}, {"tf_target": "color"}, {"tf_add": [500.0, 0.0]}, {"pause": "colour_point"},
+              {"budget": 1}, {"pause": "repacked"}, {"rotate": [-40, 20]}, {"frames": 3}, {"print": "moved"},
+              {"pause": "end"}, {"quit": True}]
+    shots, states, _ = _run_script([name, "--size", "800x600", "--mode", "nb"], script, xvfb, tmp_path)
+    assert shots["start"].shape == (600, 800, 3)
+    assert states["start"]["panel_px"] == 288                   # 0.36 x 800
+    for tag in ("start", "opacity_point", "colour_point", "repacked", "moved", "end"):
+        fit = states[tag]["panel_fit"]
+        # the measure is live: the content width is the panel less padding and scrollbar, and the
+        # widgets that fill the width (progress bar, sliders with their labels) reach its edge
+        assert 230 < fit["content_px"] < 288 and fit["widest_px"] >= fit["content_px"] - 0.5, (tag, fit)
+        # imgui lays items out at whole pixels; less than half a pixel past the edge is no cut
+        assert fit["overflow_px"] < 0.5 and fit["section"] is None, (tag, fit)
+    worst = states["end"]["panel_fit_worst"]
+    assert worst["overflow_px"] < 0.5 and worst["section"] is None, worst     # every frame, not only these
+
+
 # --------------------------------------------------------------------------------------------
 # headless parts of the viewer: RayCaster.draw, incremental re-packing, the TF editor's model
 # --------------------------------------------------------------------------------------------
@@ -277,33 +470,85 @@ def sample():
     return read_volume(sample_path())
 
 
-def test_draw_into_framebuffer_matches_render(gl_ctx, sample):
-    """RayCaster.draw (the window path) gives render()'s image, also when refined in scissored strips."""
+@pytest.mark.parametrize("backend", ["fragment", "compute"])
+def test_draw_into_framebuffer_matches_render(gl_ctx, sample, backend):
+    """RayCaster.draw (the window path) gives render()'s image, also when refined in scissored strips
+    and placed at an offset viewport; the compute backend casts into its image and copies it over."""
     from mrviewer.camera import Camera
     from mrviewer.objects import MultiResolutionObject
     from mrviewer.raycast import RayCaster
     from mrviewer.transfer import load_preset
+    if backend == "compute":
+        assert gl_ctx.version_code >= 430, f"GL {gl_ctx.version_code} < 4.3: the compute backend cannot be tested"
     w, h = 72, 56
+    W, H, x0, y0 = 100, 90, 17, 23                            # a bigger framebuffer, the image at (x0, y0)
+    clear = (0.25, 0.5, 0.75, 0.125)
     with MultiResolutionObject(gl_ctx, sample, load_preset("skin"), budget_mb=2, progress=False) as obj, \
-            RayCaster(gl_ctx) as rc:
-        cam = Camera(azimuth=30, elevation=10)
+            RayCaster(gl_ctx, backend=backend) as rc:
+        assert rc.backend == backend
+        cam, cam2 = Camera(azimuth=30, elevation=10), Camera(azimuth=-100, elevation=40)
         tex = gl_ctx.texture((w, h), 4, dtype="f4")
         fbo = gl_ctx.framebuffer(color_attachments=[tex])
+        big = gl_ctx.texture((W, H), 4, dtype="f4")
+        big_fbo = gl_ctx.framebuffer(color_attachments=[big])
+        tex8 = gl_ctx.texture((w, h), 4, dtype="f1")
+        fbo8 = gl_ctx.framebuffer(color_attachments=[tex8])
+
+        def read(t, width, height, dtype=np.float32):
+            return np.frombuffer(t.read(), dtype).reshape(height, width, 4)[::-1]
+
         try:
             for mode in ("nb", "ii"):
-                ref = rc.render(obj, cam, (w, h), mode=mode)
+                kw = {"mode": mode, "background": (0.0, 0.0, 0.0, 0.0)}     # alpha: where the head is
+                ref = rc.render(obj, cam, (w, h), **kw)
+                assert 0.1 < (ref[..., 3] > 0.5).mean() < 0.9, "the head covers part of the image"
+                # another view, rendered before each draw below: the compute backend's image then
+                # holds other pixels, which a strip must not show (nor render() after strips)
+                other = rc.render(obj, cam2, (w, h), **kw)
+                assert np.abs(other - ref).max() > 0.5
                 fbo.clear(0.0, 0.0, 0.0, 0.0)
-                rc.draw(obj, cam, (w, h), fbo, mode=mode)
-                got = np.frombuffer(tex.read(), np.float32).reshape(h, w, 4)[::-1]
-                assert np.array_equal(got, ref), mode
+                rc.draw(obj, cam, (w, h), fbo, **kw)
+                assert np.array_equal(read(tex, w, h), ref), mode
+                rc.render(obj, cam2, (w, h), **kw)
                 fbo.clear(0.0, 0.0, 0.0, 0.0)
-                for y0 in range(0, h, 10):                    # strips, as the viewer refines
-                    rc.draw(obj, cam, (w, h), fbo, mode=mode, scissor=(0, y0, w, min(10, h - y0)))
-                got = np.frombuffer(tex.read(), np.float32).reshape(h, w, 4)[::-1]
-                assert np.array_equal(got, ref), mode
+                for ys in range(0, h, 10):                    # strips, as the viewer refines
+                    rc.draw(obj, cam, (w, h), fbo, **kw, scissor=(0, ys, w, min(10, h - ys)))
+                assert np.array_equal(read(tex, w, h), ref), mode
+                # render() after strip draws (of the other view) is the whole image again
+                for ys in range(0, h, 10):
+                    rc.draw(obj, cam2, (w, h), fbo, **kw, scissor=(0, ys, w, min(10, h - ys)))
+                assert np.array_equal(read(tex, w, h), other), mode
+                assert np.array_equal(rc.render(obj, cam, (w, h), **kw), ref), mode
+                rc.render(obj, cam2, (w, h), **kw)
+                # at an offset viewport, in strips of 7 rows whose scissor also covers pixels outside
+                # the viewport (left of it, below and above it): only the viewport's pixels change
+                big_fbo.clear(*clear)
+                for ys in range(y0 - 5, y0 + h + 5, 7):
+                    rc.draw(obj, cam, (w, h), big_fbo, **kw, viewport=(x0, y0, w, h), scissor=(0, ys, W, 7))
+                got = read(big, W, H)[::-1]                   # bottom row first, as GL's y
+                placed = got[y0:y0 + h, x0:x0 + w][::-1]
+                if backend == "compute":                      # the same rays by construction
+                    assert np.array_equal(placed, ref), mode
+                else:   # v_ndc is interpolated at other window positions: the last float bits of the
+                    # rays differ (measured <= 3.9e-5 on llvmpipe); bound: a quarter of an 8-bit level
+                    assert np.abs(placed - ref).max() <= 1e-3, mode
+                outside = np.ones((H, W), bool)
+                outside[y0:y0 + h, x0:x0 + w] = False
+                assert np.all(got[outside] == np.float32(clear)), mode
+                rc.render(obj, cam2, (w, h), **kw)
+                # into an RGBA8 target (the viewer's): whole and in strips the same bytes, render()'s
+                # floats rounded to 8 bits (GL's float-to-unorm conversion: at most 1 level off)
+                fbo8.clear(0.0, 0.0, 0.0, 0.0)
+                rc.draw(obj, cam, (w, h), fbo8, **kw)
+                whole8 = read(tex8, w, h, np.uint8).copy()
+                fbo8.clear(0.0, 0.0, 0.0, 0.0)
+                for ys in range(0, h, 9):
+                    rc.draw(obj, cam, (w, h), fbo8, **kw, scissor=(0, ys, w, 9))
+                assert np.array_equal(read(tex8, w, h, np.uint8), whole8), mode
+                assert np.abs(whole8.astype(int) - np.rint(np.clip(ref, 0, 1) * 255)).max() <= 1, mode
         finally:
-            fbo.release()
-            tex.release()
+            for o in (fbo, tex, big_fbo, big, fbo8, tex8):
+                o.release()
 
 
 def test_incremental_repack_matches_full_repack(gl_ctx, sample):
