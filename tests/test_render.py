@@ -88,20 +88,26 @@ def test_ii_common_level_equals_full_on_averaged_volume(gl_ctx, rc, sample, leve
     off: the reference has coarser blocks. Measured max difference on llvmpipe: < 1e-5.
     """
     vol = crop16(sample)
-    tf = load_preset("CT-Bone")
-    ref_vol = downsampled_volume(vol, level)
+    _assert_ii_at_one_level_equals_full(gl_ctx, rc, vol, load_preset("CT-Bone"), level, CAMERAS)
+
+
+def _assert_ii_at_one_level_equals_full(gl_ctx, rc, vol, tf, level, cameras, block_size=16):
+    """II with every block of ``vol`` at ``level`` against full on ``vol`` averaged down ``level``
+    times (the same TF table, the step scaled), unshaded, no empty-space skipping: max abs
+    difference at most one 8-bit step."""
+    ref_vol = downsampled_volume(vol, level) if level else vol
     full = VolumeRenderObject(gl_ctx, ref_vol, tf, value_range=vol.value_range)  # same TF table
     multi = MultiResolutionObject(gl_ctx, vol, tf, levels=level, pack_invisible=True, use_cache=False,
-                                  progress=False)
+                                  progress=False, block_size=block_size)
     try:
         assert multi.report.counts[level] == multi.report.n_blocks
-        for cam in CAMERAS:
+        for cam in cameras:
             ref = rc.render(full, cam, SIZE, mode="full", shading=False, skip_empty=False,
                             step=0.5 / (1 << level))
             ii = rc.render(multi, cam, SIZE, mode="ii", shading=False, skip_empty=False)
             assert ref[..., 3].max() > 0.5
             diff = np.abs(ii - ref).max()
-            assert diff <= 1 / 255, f"II at level {level} differs from the averaged volume by {diff:.5f}"
+            assert diff <= 1 / 255, f"block {block_size}, level {level}: II differs from full by {diff:.5f}"
     finally:
         full.release()
         multi.release()
@@ -117,23 +123,8 @@ def test_every_accepted_block_size_renders_ii_as_full(gl_ctx, rc, sample, block_
     z0, y0, x0 = (max((s - 64) // 2, 0) for s in sample.voxels.shape)
     vol = Volume(np.ascontiguousarray(sample.voxels[z0:z0 + 64, y0:y0 + 64, x0:x0 + 64]), sample.spacing,
                  sample.affine, sample.modality, sample.unit, "sample (64^3 crop)")
-    tf = load_preset("skin")
-    cam = CAMERAS[1]
     for level in (0, 1) if block_size <= 64 else (0,):
-        ref_vol = vol if level == 0 else downsampled_volume(vol, 1)
-        full = VolumeRenderObject(gl_ctx, ref_vol, tf, value_range=vol.value_range)
-        multi = MultiResolutionObject(gl_ctx, vol, tf, levels=level, pack_invisible=True, use_cache=False,
-                                      progress=False, block_size=block_size)
-        try:
-            assert multi.report.counts[level] == multi.report.n_blocks
-            ref = rc.render(full, cam, SIZE, mode="full", shading=False, skip_empty=False, step=0.5 / (1 << level))
-            ii = rc.render(multi, cam, SIZE, mode="ii", shading=False, skip_empty=False)
-            assert ref[..., 3].max() > 0.5
-            diff = np.abs(ii - ref).max()
-            assert diff <= 1 / 255, f"block {block_size}, level {level}: II differs from full by {diff:.5f}"
-        finally:
-            full.release()
-            multi.release()
+        _assert_ii_at_one_level_equals_full(gl_ctx, rc, vol, load_preset("skin"), level, CAMERAS[1:], block_size)
 
 
 def _seam_slab():
