@@ -33,6 +33,20 @@ Rules worth knowing
   slices), else the smallest gap that is at least half the median (so a single
   overlapping pair does not blow up the slice count). Integer data is rounded back to its
   integer type. Every such step is reported in ``Volume.notes``.
+* **Misplaced DICOM slices.** A gap along the normal of 10 or more times the typical gap is
+  no run of missing slices: when a single end slice lies beyond it, that slice is dropped
+  (a note names it); a jump with more than one slice on each side, or positions spanning
+  more than 3 m, is refused (ImagePositionPatient is wrong, or the folder holds separate
+  stacks). In-plane drift wider than the field of view is refused too.
+* **Bad input costs no memory** (:mod:`mrviewer.limits`). Before anything is allocated,
+  a declared size is checked against the file (uncompressed data must fit past its offset)
+  and against the memory this process may still use (MemAvailable, RLIMIT_AS/RLIMIT_DATA
+  minus what is mapped, the cgroup limit); compressed data (gzip, zlib, bzip2) is
+  decompressed into a buffer of exactly the declared size, never beyond; devices, FIFOs and
+  sockets are refused up front. A ``.vti`` file's XML header (extents, DataArray types,
+  components, block headers) is checked before VTK reads it, since VTK aborts the process on
+  absurd sizes. Library warnings and log lines become notes, never stderr; messages escape
+  control characters (:func:`mrviewer.errors.printable`).
 * **Modality of non-DICOM files** (:func:`guess_modality`): "CT" with unit "HU" when the
   minimum value is HU-like air (``-3100 <= min < -500``); "CT" without a unit when only the
   file name says CT (a token ``ct``); "MR" when the file name holds an MR token (``mr``,
@@ -43,6 +57,8 @@ Rules worth knowing
 """
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import re
 import sys
@@ -52,7 +68,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from . import limits
+from .errors import InputError, printable
 from .volume import MAX_EDGE, MAX_VOXELS, Volume
 
 __all__ = ["read_volume", "describe", "sample_path", "sample_dicom_path", "guess_modality", "SAMPLE_NAME"]
@@ -135,6 +152,8 @@ def read_volume(source, *, series: str | None = None,
     src = str(path)
     if not path.exists():
         raise InputError(f"{src}: no such file or directory")
+    if not path.is_dir():
+        limits.check_regular_file(path)
     notes: list[str] = []
     if series is not None and not path.is_dir():
         notes.append("--series ignored: not a DICOM folder")
@@ -153,12 +172,15 @@ def read_volume(source, *, series: str | None = None,
 
 
 def _guarded(src: str, kind: str, reader) -> Volume:
-    """Run a reader: library warnings become notes, any exception becomes one InputError line."""
+    """Run a reader: library warnings and log lines become notes (never stderr), any exception
+    becomes one InputError line."""
     try:
-        with warnings.catch_warnings(record=True) as caught:
+        records: list[logging.LogRecord] = []
+        with warnings.catch_warnings(record=True) as caught, _library_logs_captured(records):
             warnings.simplefilter("always")
             vol = reader()
         _warnings_to_notes(caught, vol.notes)
+        _logs_to_notes(records, vol.notes)
         return vol
     except InputError:
         raise
@@ -179,7 +201,7 @@ def describe(volume: Volume) -> str:
     unit = f" {volume.unit}" if volume.unit else ""
     origin = volume.affine[:3, 3]
     lines = [
-        f"source:       {volume.source}",
+        f"source:       {printable(volume.source)}",
         f"dims:         {nx} x {ny} x {nz} (x, y, z), {volume.voxels.size:,} voxels, "
         f"{volume.voxels.nbytes / 2**20:.1f} MiB",
         f"spacing:      {sx:.4g} x {sy:.4g} x {sz:.4g} mm",
@@ -194,7 +216,7 @@ def describe(volume: Volume) -> str:
     ]
     if volume.notes:
         lines.append("notes:")
-        lines.extend(f"  - {n}" for n in volume.notes)
+        lines.extend(f"  - {printable(n)}" for n in volume.notes)  # notes may quote file bytes
     return "\n".join(lines)
 
 
@@ -227,6 +249,81 @@ def _warnings_to_notes(caught, notes: list[str], limit: int = 3) -> None:
         notes.append(f"reader warning: {msg[:300]}")
     if len(seen) > limit:
         notes.append(f"... and {len(seen) - limit} more reader warning(s)")
+
+
+#: Loggers of the reader libraries: during a read their records are kept, never printed.
+#: ("nibabel.global" gets its own stderr handler when nibabel is imported.)
+_LIBRARY_LOGGERS = ("nibabel", "nibabel.global", "pydicom", "nrrd", "pyvista", "vtkmodules", "PIL")
+
+
+class _KeepRecords(logging.Handler):
+    """A handler that keeps each record in a list."""
+
+    def __init__(self, records: list) -> None:
+        super().__init__(logging.DEBUG)
+        self.records = records
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+
+class _KeepAndStop(logging.Filter):
+    """A logger filter that keeps each record in a list and stops it there (no handler runs)."""
+
+    def __init__(self, records: list) -> None:
+        super().__init__()
+        self.records = records
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        self.records.append(record)
+        return False
+
+
+@contextlib.contextmanager
+def _library_logs_captured(records: list):
+    """Route the reader libraries' log records into ``records`` instead of stderr.
+
+    nibabel logs header problems ("data code 9999 not recognized") through a stderr handler
+    of its own (added when nibabel is first imported, possibly during this read). Each library
+    logger gets this context's handler instead of its own and a filter that keeps and stops
+    what it logs; records reaching the root logger are kept too. Handlers a library adds
+    meanwhile are kept for after the read.
+    """
+    keep, stop = _KeepRecords(records), _KeepAndStop(records)
+    names = {n for n in list(logging.root.manager.loggerDict) if n.split(".")[0] in _LIBRARY_LOGGERS}
+    saved = []
+    for name in sorted(names | set(_LIBRARY_LOGGERS)):
+        lg = logging.getLogger(name)
+        saved.append((lg, lg.handlers[:], lg.propagate))
+        lg.handlers, lg.propagate = [keep], False
+        lg.addFilter(stop)  # also stops what goes to a handler the library adds meanwhile
+    root = logging.getLogger()
+    root.addHandler(keep)
+    try:
+        yield records
+    finally:
+        root.removeHandler(keep)
+        for lg, handlers, propagate in saved:
+            added = [h for h in lg.handlers if h is not keep and h not in handlers]
+            lg.handlers, lg.propagate = handlers + added, propagate
+            lg.removeFilter(stop)
+
+
+def _logs_to_notes(records, notes: list[str], limit: int = 3) -> None:
+    """Library log lines of WARNING and above become notes of a volume that was read."""
+    seen: list[str] = []
+    for r in records:
+        if r.levelno < logging.WARNING:
+            continue
+        try:
+            msg = f"{r.name}: {_one_line(r.getMessage())}"
+        except Exception:  # a library's malformed log call
+            msg = f"{r.name}: {_one_line(r.msg)}"
+        if msg not in seen:
+            seen.append(msg)
+    notes.extend(f"reader log: {m[:300]}" for m in seen[:limit])
+    if len(seen) > limit:
+        notes.append(f"... and {len(seen) - limit} more reader log line(s)")
 
 
 def _one_line(e) -> str:
@@ -270,6 +367,8 @@ def _check_dims(src: str, dims_xyz, what: str = "header declares") -> None:
     """Refuse absurd sizes before anything is allocated."""
     dims = [int(d) for d in dims_xyz]
     txt = " x ".join(str(d) for d in dims)
+    if not dims:
+        raise InputError(f"{src}: {what} no dims at all (NDims 0?); the file is corrupt")
     if any(d <= 0 for d in dims):
         raise InputError(f"{src}: {what} dims {txt}: a zero or negative size; the file is corrupt")
     n = int(np.prod(np.array(dims, dtype=object)))
@@ -283,6 +382,20 @@ def _refuse_2d(src: str, dims_xyz) -> None:
     if len(dims) < 3 or min(dims[:3]) < 2:
         txt = " x ".join(str(d) for d in dims)
         raise InputError(f"{src}: a 2-D image ({txt}); a volume needs at least 2 slices along each axis")
+
+
+#: Largest voxel spacing accepted (mm): beyond it the header's geometry is corrupt.
+_MAX_SPACING_MM = 1e5
+
+
+def _check_spacing_physical(src: str, affine: np.ndarray) -> None:
+    """Refuse a voxel size no scanner makes (its squares would overflow in every later norm)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        sp = np.sqrt((affine[:3, :3] ** 2).sum(axis=0))
+    if not np.isfinite(sp).all() or sp.max() > _MAX_SPACING_MM:
+        txt = " x ".join(f"{v:.4g}" for v in sp)
+        raise InputError(f"{src}: voxel spacing {txt} mm from the header (spacing/direction fields) is not "
+                         f"physical (more than {_MAX_SPACING_MM:g} mm per voxel); the header is corrupt")
 
 
 def _spacing_of(affine: np.ndarray) -> tuple[float, float, float]:
@@ -315,6 +428,7 @@ def _finish(arr: np.ndarray, affine: np.ndarray, src: str, notes: list[str], *,
     affine = np.array(affine, dtype=np.float64)
     if affine.shape != (4, 4) or not np.isfinite(affine).all():
         raise InputError(f"{src}: the voxel-to-patient transform is not finite; the header is corrupt")
+    _check_spacing_physical(src, affine)
     if abs(np.linalg.det(affine[:3, :3])) < 1e-12:
         raise InputError(f"{src}: degenerate geometry (zero spacing or parallel axes); the header is corrupt")
     affine[3] = (0.0, 0.0, 0.0, 1.0)
@@ -409,7 +523,7 @@ def _read_npy(path: Path, spacing, notes: list[str]) -> Volume:
     src = str(path)
     if spacing is None:
         raise InputError(f"{src}: a .npy file has no geometry; give --spacing sx,sy,sz (mm)")
-    with open(path, "rb") as fh:
+    with limits.CappedReader(path) as fh:  # a corrupt header length costs no memory
         try:
             version = np.lib.format.read_magic(fh)
             if version == (1, 0):
@@ -428,6 +542,7 @@ def _read_npy(path: Path, spacing, notes: list[str]) -> Volume:
     have = path.stat().st_size
     if have < need:
         raise InputError(f"{src}: truncated: the header declares {need} bytes, the file has {have}")
+    limits.check_memory(src, need - data_start, f"shape {tuple(shape)} of {dtype}")
     arr = np.load(path, allow_pickle=False)
     return _from_array(arr, spacing, src, notes, name_hint=src)
 
@@ -454,20 +569,263 @@ def _from_imagedata(img, src: str, notes: list[str]) -> Volume:
     return _finish(arr, affine, src, notes, name_hint=src)
 
 
+# --- VTK XML header, checked before VTK reads the file ------------------------------
+# VTK allocates what the header declares and aborts the process (std::bad_alloc,
+# std::length_error) on absurd values, so every size is checked here first.
+
+_VTK_TYPES = {"Int8": 1, "UInt8": 1, "Int16": 2, "UInt16": 2, "Int32": 4, "UInt32": 4,
+              "Int64": 8, "UInt64": 8, "Float32": 4, "Float64": 8}
+_VTK_COMPRESSORS = ("vtkZLibDataCompressor", "vtkLZ4DataCompressor", "vtkLZMADataCompressor")
+_VTI_TAG = re.compile(rb"<(/?)([A-Za-z_][\w.:-]*)((?:[^<>\"']|\"[^\"]*\"|'[^']*')*)>")
+_VTI_MAX_TAGS = 10000
+
+
+def _xml_attrs(tag: bytes, src: str, at: int) -> dict:
+    import xml.etree.ElementTree as ET
+
+    text = tag if tag.endswith(b"/>") else tag[:-1] + b"/>"
+    try:
+        return dict(ET.fromstring(text).attrib)
+    except ET.ParseError:
+        raise InputError(f"{src}: malformed XML tag {tag[:80]!r} at byte {at}; not a VTK XML file")
+
+
+def _vti_scan(fh, src: str) -> tuple[list[tuple], int | None]:
+    """The tags of a VTK XML file up to ``<AppendedData>``: ``[(name, attrs or None for an
+    end tag, start byte, end byte, empty-element tag?)]`` and where the appended data starts
+    (after its ``_``).
+    Read in chunks; the text between tags (inline array data) is skipped, never kept."""
+    tags: list[tuple] = []
+    buf, base = b"", 0
+    while True:
+        chunk = fh.read(limits.CHUNK)
+        buf += chunk
+        pos = 0
+        for m in _VTI_TAG.finditer(buf):
+            name, at = m.group(2).decode("latin-1"), base + m.start()
+            attrs = None if m.group(1) else _xml_attrs(m.group(0), src, at)
+            tags.append((name, attrs, at, base + m.end(), m.group(3).rstrip().endswith(b"/")))
+            pos = m.end()
+            if name == "AppendedData" and attrs is not None:
+                return tags, _vti_underscore(fh, src, base + pos)
+            if len(tags) > _VTI_MAX_TAGS:
+                raise InputError(f"{src}: more than {_VTI_MAX_TAGS} XML tags; not a VTK image file")
+        cut = buf.rfind(b"<", pos)
+        cut = len(buf) if cut < 0 else cut
+        base, buf = base + cut, buf[cut:]
+        if len(buf) > 65536:
+            raise InputError(f"{src}: an XML tag longer than 64 KiB at byte {base}; the file is corrupt")
+        if not chunk:
+            return tags, None
+
+
+def _vti_underscore(fh, src: str, pos: int) -> int:
+    fh.seek(pos)
+    head = fh.read(4096)
+    k = len(head) - len(head.lstrip())
+    if head[k:k + 1] != b"_":
+        raise InputError(f"{src}: <AppendedData> without the '_' that starts its data; the file is corrupt")
+    return pos + k + 1
+
+
+def _vti_extent(src: str, tag: str, attrs: dict, key: str) -> list[int]:
+    text = attrs.get(key)
+    try:
+        ext = [int(v) for v in (text or "").split()]
+    except ValueError:
+        ext = []
+    if len(ext) != 6 or any(ext[2 * i + 1] < ext[2 * i] for i in range(3)):
+        raise InputError(f"{src}: unreadable {tag} {key} '{text}': expected 6 integers x0 x1 y0 y1 z0 z1 "
+                         f"with x0 <= x1, y0 <= y1, z0 <= z1")
+    return ext
+
+
+def _vti_file_attrs(src: str, tags: list[tuple]) -> dict:
+    """The <VTKFile> attributes, checked: type ImageData, header type, compressor, byte order."""
+    f = next((a for n, a, *_ in tags if n == "VTKFile" and a is not None), None)
+    if f is None:
+        raise InputError(f"{src}: not a VTK XML file (no <VTKFile> tag)")
+    if f.get("type") != "ImageData":
+        raise InputError(f"{src}: VTKFile type '{f.get('type')}', not ImageData; mrviewer reads image volumes")
+    checks = (("header_type", ("UInt32", "UInt64"), "UInt32"), ("byte_order", ("LittleEndian", "BigEndian"),
+              "LittleEndian"), ("compressor", _VTK_COMPRESSORS + ("",), ""))
+    for key, allowed, default in checks:
+        f.setdefault(key, default)
+        if f[key] not in allowed:
+            raise InputError(f"{src}: VTKFile {key} '{f[key]}' is not one of {', '.join(a for a in allowed if a)}")
+    return f
+
+
+def _vti_arrays(src: str, tags: list[tuple], whole: list[int], size: int) -> list[dict]:
+    """Each <DataArray> with its section, its tuple count and where its inline text lies."""
+    arrays, section, piece, covered = [], None, None, 0
+    for i, (name, attrs, start, end, empty) in enumerate(tags):
+        if attrs is None:
+            section = None if name in ("PointData", "CellData", "FieldData") else section
+            continue
+        if name == "Piece":
+            piece = _vti_extent(src, "Piece", attrs, "Extent")
+            if any(piece[2 * k] < whole[2 * k] or piece[2 * k + 1] > whole[2 * k + 1] for k in range(3)):
+                raise InputError(f"{src}: Piece Extent '{attrs['Extent']}' lies outside WholeExtent")
+            covered += _extent_count(piece)
+        elif name in ("PointData", "CellData", "FieldData"):
+            section = name
+        elif name == "DataArray" and section is not None:
+            text = (end, end if empty else tags[i + 1][2] if i + 1 < len(tags) else size)  # to the next tag
+            arrays.append(_vti_array(src, attrs, section, piece, whole, text))
+    if piece is None:
+        raise InputError(f"{src}: no <Piece> in the ImageData; the file holds no image data")
+    if covered < _extent_count(whole):  # VTK allocates the whole extent, pieces fill it
+        raise InputError(f"{src}: its Piece Extent(s) cover {covered:,} of the {_extent_count(whole):,} points of "
+                         f"WholeExtent '{' '.join(str(v) for v in whole)}'; wrong WholeExtent or missing pieces")
+    return arrays
+
+
+def _extent_count(ext, cells: bool = False) -> int:
+    """Points (or cells) of a VTK extent x0 x1 y0 y1 z0 z1, as an exact Python int."""
+    dims = [ext[2 * k + 1] - ext[2 * k] + 1 for k in range(3)]
+    if cells:
+        dims = [max(d - 1, 1) for d in dims]
+    return int(np.prod(np.array(dims, dtype=object)))
+
+
+def _vti_array(src: str, attrs: dict, section: str, piece, whole, text) -> dict:
+    name = attrs.get("Name", "(unnamed)")
+    what = f"{section} DataArray '{name}'"
+    vtype, fmt = attrs.get("type", ""), attrs.get("format", "ascii")
+    try:
+        ncomp = int(attrs.get("NumberOfComponents", "1"))
+        offset = int(attrs.get("offset", "0"))
+        tuples = int(attrs.get("NumberOfTuples", "0"))
+    except ValueError:
+        raise InputError(f"{src}: {what}: NumberOfComponents/offset/NumberOfTuples are not integers")
+    if vtype not in _VTK_TYPES:
+        raise InputError(f"{src}: {what}: type '{vtype}' is not a VTK numeric type "
+                         f"({', '.join(_VTK_TYPES)}); mrviewer reads numeric volumes")
+    if ncomp < 1:
+        raise InputError(f"{src}: {what}: NumberOfComponents {ncomp}; must be a positive integer")
+    if fmt not in ("ascii", "binary", "appended") or offset < 0 or tuples < 0:
+        raise InputError(f"{src}: {what}: format '{fmt}' offset {offset} NumberOfTuples {tuples}; expected "
+                         f"format ascii, binary or appended and non-negative numbers")
+    if section == "FieldData":
+        count = out = tuples
+    elif piece is None:
+        raise InputError(f"{src}: {what} outside a <Piece>; the file is corrupt")
+    else:
+        count = _extent_count(piece, section == "CellData")
+        out = _extent_count(whole, section == "CellData")  # what VTK allocates for it
+    size = ncomp * _VTK_TYPES[vtype]
+    return {"what": what, "fmt": fmt, "offset": offset, "text": text,
+            "nbytes": count * size, "values": count * ncomp, "out_bytes": out * size}
+
+
+def _vti_read_stored(fh, src: str, what: str, pos: int, nbytes: int, b64: bool) -> bytes:
+    """The first ``nbytes`` bytes of stored data at ``pos`` (decoded when base64)."""
+    import base64
+    import binascii
+
+    fh.seek(pos)
+    if not b64:
+        out = fh.read(nbytes)
+    else:
+        nchar = 4 * -(-nbytes // 3)
+        raw = fh.read(nchar + 256).lstrip()[:nchar]
+        try:
+            out = base64.b64decode(raw, validate=True)[:nbytes]
+        except (binascii.Error, ValueError):
+            raise InputError(f"{src}: {what}: its base64 data header is not base64; the file is corrupt")
+    if len(out) < nbytes:
+        raise InputError(f"{src}: {what}: the file ends inside its data header; truncated file")
+    return out
+
+
+def _vti_check_array(fh, src: str, a: dict, fmt: dict, appended: int | None, size: int) -> int:
+    """The array's stored block header must declare exactly its extent's bytes, and the stored
+    data must fit where it lies (its inline text or the rest of the file). Returns its
+    compression block size (VTK allocates one such block to decompress), 0 when uncompressed."""
+    what, n = a["what"], a["nbytes"]
+    if a["fmt"] == "ascii":
+        have = a["text"][1] - a["text"][0]
+        if have < 2 * a["values"] - 1:
+            raise InputError(f"{src}: {what}: {have} bytes of ASCII text cannot hold the {a['values']:,} values "
+                             f"its extent needs; truncated file or wrong Extent")
+        return 0
+    if a["fmt"] == "appended":
+        if appended is None:
+            raise InputError(f"{src}: {what} is format appended but the file has no <AppendedData>")
+        pos, b64 = appended + a["offset"], fmt["appended_encoding"] != "raw"
+        have = size - pos
+    else:
+        pos, b64 = a["text"][0], True
+        have = a["text"][1] - a["text"][0]
+    w = 8 if fmt["header_type"] == "UInt64" else 4
+    dt = np.dtype(("<" if fmt["byte_order"] == "LittleEndian" else ">") + f"u{w}")
+    block = 0
+    if not fmt["compressor"]:
+        declared = np.frombuffer(_vti_read_stored(fh, src, what, pos, w, b64), dt)[0]
+        stored = w + int(declared)
+        if int(declared) != n:
+            raise InputError(f"{src}: {what}: its data block declares {int(declared):,} bytes, the extent x "
+                             f"NumberOfComponents x type needs {n:,}; wrong Extent or corrupt data")
+    else:
+        stored, block = _vti_compressed_size(fh, src, what, pos, b64, w, dt, n, have)
+    need = 4 * -(-stored // 3) if b64 else stored
+    if need > have:
+        raise InputError(f"{src}: {what}: needs {need:,} bytes of stored data, only {max(have, 0):,} are in "
+                         f"the file; truncated file or wrong Extent")
+    return block
+
+
+def _vti_compressed_size(fh, src, what, pos, b64, w, dt, n, have) -> tuple[int, int]:
+    """(stored size, block size) of a compressed array, its block header checked against ``n`` bytes."""
+    head = np.frombuffer(_vti_read_stored(fh, src, what, pos, 3 * w, b64), dt).astype(object)
+    nblocks, bsize, last = (int(v) for v in head)
+    total = 0 if nblocks == 0 else (nblocks - 1) * bsize + (last or bsize)
+    if total != n or (nblocks and bsize == 0):
+        raise InputError(f"{src}: {what}: its compressed blocks hold {total:,} bytes, the extent x "
+                         f"NumberOfComponents x type needs {n:,}; wrong Extent or corrupt data")
+    if last > bsize:  # VTK would size a buffer by bsize - last: std::bad_alloc
+        raise InputError(f"{src}: {what}: its last compressed block ({last:,} bytes) is larger than the block "
+                         f"size ({bsize:,} bytes) of its header; corrupt data")
+    hlen = (3 + nblocks) * w
+    if (4 * -(-hlen // 3) if b64 else hlen) > have:
+        raise InputError(f"{src}: {what}: its header of {nblocks:,} compressed blocks does not fit in the "
+                         f"file; truncated file or corrupt data")
+    sizes = np.frombuffer(_vti_read_stored(fh, src, what, pos, hlen, b64), dt)[3:]
+    body = int(sizes.sum(dtype=np.uint64))
+    if b64:  # header and blocks are base64-encoded separately
+        return 3 * -(-hlen // 3) + 3 * -(-body // 3), bsize
+    return hlen + body, bsize
+
+
+def _check_vti_header(path: Path, src: str) -> list[int]:
+    """Check a .vti file's XML header before VTK reads it; return its WholeExtent."""
+    with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        tags, appended = _vti_scan(fh, src)
+        fmt = _vti_file_attrs(src, tags)
+        image = next((a for n, a, *_ in tags if n == "ImageData" and a is not None), None)
+        if image is None:
+            raise InputError(f"{src}: not a VTK XML ImageData file (no <ImageData> tag)")
+        whole = _vti_extent(src, "ImageData", image, "WholeExtent")
+        _check_dims(src, [whole[1] - whole[0] + 1, whole[3] - whole[2] + 1, whole[5] - whole[4] + 1],
+                    "ImageData WholeExtent declares")
+        if appended is None and not any(n == "VTKFile" and a is None for n, a, *_ in tags):
+            raise InputError(f"{src}: truncated: the file ends before </VTKFile>")
+        arrays = _vti_arrays(src, tags, whole, size)
+        app = next((a for n, a, *_ in tags if n == "AppendedData" and a is not None), {})
+        fmt["appended_encoding"] = app.get("encoding", "raw")
+        block = max([_vti_check_array(fh, src, a, fmt, appended, size) for a in arrays] + [0])
+        total = sum(a["out_bytes"] for a in arrays)
+        blocks = f" in compressed blocks of {limits.fmt_bytes(block)}" if block else ""
+        limits.check_memory(src, total + block, f"WholeExtent '{image['WholeExtent']}' with {len(arrays)} "
+                            f"DataArray(s){blocks}")
+    return whole
+
+
 def _read_vti(path: Path, notes: list[str]) -> Volume:
     src = str(path)
-    with open(path, "rb") as fh:
-        head = fh.read(65536).decode("latin-1")
-    m = re.search(r"<ImageData[^>]*WholeExtent\s*=\s*\"([^\"]*)\"", head)
-    if "<VTKFile" not in head or m is None:
-        raise InputError(f"{src}: not a VTK XML ImageData file (no <VTKFile>/<ImageData WholeExtent>)")
-    try:
-        ext = [int(v) for v in m.group(1).split()]
-    except ValueError:
-        raise InputError(f"{src}: unreadable WholeExtent '{m.group(1)}'")
-    if len(ext) != 6:
-        raise InputError(f"{src}: unreadable WholeExtent '{m.group(1)}'")
-    _check_dims(src, [ext[1] - ext[0] + 1, ext[3] - ext[2] + 1, ext[5] - ext[4] + 1])
+    ext = _check_vti_header(path, src)
     import pyvista as pv
     from vtkmodules.vtkCommonCore import vtkObject
     from vtkmodules.vtkIOXML import vtkXMLImageDataReader
@@ -518,22 +876,15 @@ def _read_nifti(path: Path, notes: list[str]) -> Volume:
     dtype = hdr.get_data_dtype()
     if dtype.fields is not None or dtype.kind not in "iuf":
         raise InputError(f"{src}: voxel type {dtype} (RGB or complex) is not supported; mrviewer reads scalar volumes")
-    if not src.lower().endswith(".gz"):
-        need = int(hdr.get_data_offset()) + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-        have = path.stat().st_size
-        if have < need:
-            raise InputError(f"{src}: truncated: the header declares {need} bytes of data, the file has {have}")
-    try:
-        raw = np.asanyarray(img.dataobj.get_unscaled())
-    except (EOFError, zlib.error, OSError, ValueError) as e:
-        raise InputError(f"{src}: truncated or corrupt data ({type(e).__name__}: {_one_line(e)})")
-    raw = raw.reshape(raw.shape[:3] + (-1,))[..., 0] if raw.ndim > 3 else raw
     slope = float(img.dataobj.slope) if img.dataobj.slope is not None else 1.0
     inter = float(img.dataobj.inter) if img.dataobj.inter is not None else 0.0
     if not np.isfinite(slope) or slope == 0.0:
         slope = 1.0
     if not np.isfinite(inter):
         inter = 0.0
+    out_item = 4 if (slope, inter) != (1.0, 0.0) else dtype.itemsize
+    offset = int(img.dataobj.offset)  # img.header's vox_offset is reset to 0 by nibabel
+    raw = _nifti_first_volume(path, src, offset, shape, dtype, copies=1 + 2 * max(out_item / dtype.itemsize, 1))
     data = _rescale(raw, slope, inter)
     del raw
     if slope != 1.0 or inter != 0.0:
@@ -547,6 +898,25 @@ def _read_nifti(path: Path, notes: list[str]) -> Volume:
     return _finish(arr, affine, src, notes, name_hint=src)
 
 
+def _nifti_first_volume(path: Path, src: str, offset: int, shape, dtype, copies: float) -> np.ndarray:
+    """The stored values [x, y, z] of the first 3-D volume, read without trusting the header:
+    the declared size is checked against the file (uncompressed) and the memory available,
+    and a gzip stream is decompressed into a buffer of exactly that size, never beyond."""
+    n3 = int(np.prod(shape[:3], dtype=np.int64))
+    nbytes = n3 * dtype.itemsize
+    what = f"dim {' x '.join(str(d) for d in shape)} of {dtype.name} at vox_offset {offset}"
+    if src.lower().endswith(".gz"):
+        limits.check_memory(src, nbytes, what, copies=copies)
+        with open(path, "rb") as fh:
+            buf, _ = limits.inflate_exact(fh, src, nbytes, f"the header ({what})", skip=offset)
+        return buf.view(dtype).reshape(shape[:3], order="F")
+    total = offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    limits.check_fits_file(src, total, path.stat().st_size, f"the header ({what})")
+    limits.check_memory(src, nbytes, what, copies=copies)
+    flat = np.fromfile(path, dtype=dtype, count=n3, offset=offset)
+    return flat.reshape(shape[:3], order="F")
+
+
 # --------------------------------------------------------------------------------------
 # NRRD
 # --------------------------------------------------------------------------------------
@@ -558,14 +928,120 @@ _NRRD_SPACES = {
 }
 
 
-def _read_nrrd(path: Path, notes: list[str]) -> Volume:
+#: Longest NRRD header read (the header ends at the first blank line).
+_NRRD_HEAD_LIMIT = 1 << 20
+
+
+def _nrrd_header(path: Path, src: str) -> tuple[dict, int]:
+    """(header fields, byte offset of attached data), reading at most 1 MiB of the file."""
+    import io
+
     import nrrd
 
-    src = str(path)
+    with open(path, "rb") as fh:
+        head = fh.read(_NRRD_HEAD_LIMIT)
+        more = bool(fh.read(1))
+    m = re.search(rb"\r?\n\r?\n", head)  # the first blank line ends the header
+    if m:
+        head = head[:m.end()]
+    elif more:
+        raise InputError(f"{src}: no end of the NRRD header (a blank line) in its first 1 MiB; "
+                         f"not a NRRD file, or a corrupt one")
+    cut = "" if m else "; truncated? no blank line ends the header"
     try:
-        hdr = nrrd.read_header(src)
+        hdr = nrrd.read_header(io.BytesIO(head))
     except Exception as e:
-        raise InputError(f"{src}: not a readable NRRD header ({type(e).__name__}: {_one_line(e)})")
+        raise InputError(f"{src}: not a readable NRRD header ({type(e).__name__}: {_one_line(e)}){cut}")
+    if not m and "datafile" not in hdr and "data file" not in hdr:
+        raise InputError(f"{src}: truncated: the NRRD header ends without the blank line before its data")
+    return hdr, len(head)
+
+
+def _nrrd_data_file(path: Path, src: str, hdr: dict) -> Path | None:
+    name = hdr.get("datafile", hdr.get("data file"))
+    if name is None:
+        return None
+    name = str(name)
+    if name.upper().startswith("LIST") or "%" in name:
+        raise InputError(f"{src}: NRRD 'data file: {name}' (one file per slice) is not supported; "
+                         f"save the volume as one .nrrd")
+    dpath = Path(name) if os.path.isabs(name) else path.parent / name
+    limits.check_regular_file(dpath, f"the 'data file' of {src}")
+    return dpath
+
+
+def _nrrd_data(path: Path, src: str, hdr: dict, data_start: int, sizes: list[int]) -> np.ndarray:
+    """Voxels in C order (the header axes reversed), read without trusting 'sizes': checked
+    against the memory available and the file, and decompressed into a buffer of exactly
+    that size (pynrrd would decompress all of a gzip stream first)."""
+    import nrrd
+
+    try:
+        dtype = nrrd.reader._determine_datatype(hdr)
+    except KeyError:
+        raise InputError(f"{src}: NRRD 'type: {hdr.get('type')}' is not a NRRD scalar type; the header is corrupt")
+    n = int(np.prod(sizes, dtype=np.int64))
+    nbytes = n * dtype.itemsize
+    what = f"'sizes: {' '.join(str(v) for v in sizes)}' of type {hdr.get('type')}"
+    limits.check_memory(src, nbytes, what)
+    enc = str(hdr.get("encoding", "")).lower()
+    skip = int(hdr.get("byteskip", hdr.get("byte skip", 0)))
+    lines = int(hdr.get("lineskip", hdr.get("line skip", 0)))
+    dpath = _nrrd_data_file(path, src, hdr)
+    if enc not in ("raw", "gzip", "gz", "bzip2", "bz2") or (skip < 0 and enc != "raw") or lines < 0:
+        with open(path, "rb") as fh:  # ASCII text (bounded by the file's size): pynrrd
+            fh.seek(data_start)
+            flat = nrrd.read_data(hdr, fh, src, index_order="C").reshape(-1)
+        return flat.reshape(sizes[::-1])
+    dsrc = str(dpath or path)
+    with open(dpath or path, "rb") as fh:
+        fh.seek(0 if dpath else data_start)
+        for _ in range(lines):
+            fh.readline(_NRRD_HEAD_LIMIT)
+        flat = _nrrd_stored(fh, dsrc, enc, skip, dtype, n, what)
+    return flat.reshape(sizes[::-1])
+
+
+def _nrrd_stored(fh, dsrc: str, enc: str, skip: int, dtype: np.dtype, n: int, what: str) -> np.ndarray:
+    nbytes = n * dtype.itemsize
+    if enc == "raw":
+        size = os.fstat(fh.fileno()).st_size
+        start = size - nbytes if skip == -1 else fh.tell() + skip  # byte skip -1: the data ends the file
+        limits.check_fits_file(dsrc, nbytes, size if skip == -1 else size - start, what)
+        fh.seek(start)
+        return np.fromfile(fh, dtype=dtype, count=n)
+    if enc in ("gzip", "gz"):
+        buf, more = limits.inflate_exact(fh, dsrc, nbytes, what, skip=skip)
+    else:
+        import bz2
+
+        buf = limits.empty_bytes(nbytes)
+        stream = bz2.BZ2File(fh)
+        if skip:
+            limits.read_into(stream, limits.empty_bytes(skip))
+        filled, more = limits.read_into(stream, buf)
+        if filled < nbytes:
+            raise InputError(f"{dsrc}: truncated: the {enc} data holds {filled:,} bytes, {what} needs {nbytes:,}")
+    if more:
+        raise InputError(f"{dsrc}: the {enc} data holds more than the {nbytes:,} bytes {what} declares; "
+                         f"the 'sizes' or 'type' field is wrong")
+    return buf.view(dtype)
+
+
+def _check_nrrd_vectors(src: str, hdr: dict, dirs: np.ndarray, sizes: list[int]) -> None:
+    """'space directions': one 3-D vector (or none) per axis; 'space origin': one 3-D point."""
+    if dirs.ndim != 2 or dirs.shape != (len(sizes), 3):
+        raise InputError(f"{src}: NRRD 'space directions' of shape {dirs.shape} for {len(sizes)} axes ('sizes'); "
+                         f"mrviewer needs one 3-D vector (or none) per axis")
+    origin = hdr.get("space origin")
+    if origin is not None and np.asarray(origin).size != 3:
+        raise InputError(f"{src}: NRRD 'space origin' has {np.asarray(origin).size} value(s); mrviewer needs a "
+                         f"3-D point")
+
+
+def _read_nrrd(path: Path, notes: list[str]) -> Volume:
+    src = str(path)
+    hdr, data_start = _nrrd_header(path, src)
     sizes = [int(s) for s in np.atleast_1d(hdr.get("sizes", []))]
     if not sizes:
         raise InputError(f"{src}: NRRD header without 'sizes'")
@@ -573,6 +1049,7 @@ def _read_nrrd(path: Path, notes: list[str]) -> Volume:
     dirs = hdr.get("space directions")
     if dirs is not None:
         dirs = np.asarray(dirs, dtype=np.float64)
+        _check_nrrd_vectors(src, hdr, dirs, sizes)
         spatial = [i for i in range(len(sizes)) if np.all(np.isfinite(dirs[i]))]
     else:
         kinds = [str(k).lower() for k in hdr.get("kinds", ["domain"] * len(sizes))]
@@ -586,10 +1063,11 @@ def _read_nrrd(path: Path, notes: list[str]) -> Volume:
     if len(spatial) > 3:
         raise InputError(f"{src}: {len(spatial)}-D NRRD; mrviewer reads 3-D scalar volumes")
     try:
-        data, _ = nrrd.read(src, index_order="C")
+        data = _nrrd_data(path, src, hdr, data_start, sizes)
+    except (InputError, MemoryError):
+        raise
     except Exception as e:
         raise InputError(f"{src}: truncated or corrupt NRRD data ({type(e).__name__}: {_one_line(e)})")
-    data = np.asarray(data)
     # C order: data axes are the header axes reversed; drop size-1 non-spatial axes.
     keep = [len(sizes) - 1 - i for i in spatial]
     drop = tuple(a for a in range(data.ndim) if a not in keep)
@@ -608,7 +1086,9 @@ def _read_nrrd(path: Path, notes: list[str]) -> Volume:
         affine[:3, :3] = flip @ D
         affine[:3, 3] = flip @ origin
     else:
-        sp = np.asarray(hdr.get("spacings", [1.0] * len(sizes)), dtype=np.float64)
+        sp = np.asarray(hdr.get("spacings", [1.0] * len(sizes)), dtype=np.float64).reshape(-1)
+        if sp.size != len(sizes):
+            raise InputError(f"{src}: NRRD 'spacings' has {sp.size} value(s) for {len(sizes)} axes ('sizes')")
         sp = np.where(np.isfinite(sp), sp, 1.0)
         affine[:3, :3] = np.diag(np.abs(sp[spatial]))
         notes.append("NRRD without space directions: orientation unknown, axes taken as LPS")
@@ -666,11 +1146,45 @@ def _met_floats(src: str, fields: dict, key: str, n: int, default=None) -> np.nd
     return vals
 
 
+def _met_int(src: str, fields: dict, name: str, default: int) -> int:
+    text = fields.get(name.upper(), "").strip()
+    try:
+        return int(text) if text else default
+    except ValueError:
+        raise InputError(f"{src}: unreadable MetaImage {name} '{text[:40]}': expected an integer")
+
+
 def _met_bool(fields: dict, *keys: str) -> bool:
     for k in keys:
         if k in fields:
             return fields[k].strip().lower() in ("true", "1", "yes")
     return False
+
+
+def _met_ascii(fh, dsrc: str, have: int, nvox: int, dtype: np.dtype) -> np.ndarray:
+    """ASCII voxel values (BinaryData = False), parsed by numpy in one go."""
+    limits.check_memory(dsrc, max(have, 0), "the ASCII voxel text", copies=5)
+    try:
+        vals = np.fromstring(fh.read().decode("latin-1"), dtype=np.float64, sep=" ")
+    except ValueError:  # numpy >= 2.3: text that is no number
+        raise InputError(f"{dsrc}: the ASCII voxel data (BinaryData = False) holds text that is not a number; "
+                         f"corrupt file or wrong BinaryData")
+    if vals.size < nvox:
+        raise InputError(f"{dsrc}: truncated: {vals.size} readable ASCII values, DimSize needs {nvox}")
+    return vals[:nvox].astype(dtype)
+
+
+def _met_compressed(fh, dsrc: str, fields: dict, have: int, nbytes: int, what: str) -> np.ndarray:
+    """zlib/gzip voxel data, decompressed into a buffer of exactly the declared size."""
+    field = fields.get("COMPRESSEDDATASIZE", "").strip()
+    try:
+        csize = int(field or 0) or have
+    except ValueError:
+        raise InputError(f"{dsrc}: unreadable MetaImage CompressedDataSize '{field}'")
+    if csize < 0 or csize > have:
+        raise InputError(f"{dsrc}: CompressedDataSize {csize} does not fit: the file holds {max(have, 0):,} bytes "
+                         f"of data past the header; truncated file or wrong CompressedDataSize")
+    return limits.inflate_exact(fh, dsrc, nbytes, what, max_in=csize)[0]
 
 
 def _read_metaimage(path: Path, notes: list[str]) -> Volume:
@@ -688,7 +1202,7 @@ def _read_metaimage(path: Path, notes: list[str]) -> Volume:
         raise InputError(f"{src}: unreadable MetaImage DimSize '{fields.get('DIMSIZE')}'")
     if len(dims) != ndims:
         raise InputError(f"{src}: MetaImage DimSize '{fields.get('DIMSIZE', '')}' does not match NDims {ndims}")
-    channels = int(fields.get("ELEMENTNUMBEROFCHANNELS", "1") or 1)
+    channels = _met_int(src, fields, "ElementNumberOfChannels", 1)
     _check_dims(src, dims + ([channels] if channels != 1 else []))
     if ndims < 3:
         _refuse_2d(src, dims)
@@ -714,13 +1228,15 @@ def _read_metaimage(path: Path, notes: list[str]) -> Volume:
                          f"supported; merge the slices into one .mha")
     else:
         data_path = (path.parent / datafile)
-        if not data_path.is_file():
+        if not data_path.exists():
             raise InputError(f"{src}: its data file {data_path} (ElementDataFile) does not exist")
+        limits.check_regular_file(data_path, f"ElementDataFile of {src}")
         offset = 0
     binary = fields.get("BINARYDATA", "True").strip().lower() in ("true", "1", "yes")
     compressed = _met_bool(fields, "COMPRESSEDDATA")
-    hsize = int(fields.get("HEADERSIZE", "0") or 0)
-    dsrc = str(data_path)
+    hsize = _met_int(src, fields, "HeaderSize", 0)
+    what = f"DimSize {' '.join(str(d) for d in dims)} of {etype}"
+    limits.check_memory(src, nbytes, what)
 
     with open(data_path, "rb") as fh:
         size = os.fstat(fh.fileno()).st_size
@@ -730,28 +1246,11 @@ def _read_metaimage(path: Path, notes: list[str]) -> Volume:
             offset = max(size - nbytes, 0)
         fh.seek(offset)
         if not binary:
-            text = fh.read().decode("latin-1").split()
-            if len(text) < nvox:
-                raise InputError(f"{dsrc}: truncated: {len(text)} ASCII values, DimSize needs {nvox}")
-            flat = np.array(text[:nvox], dtype=np.float64).astype(dtype)
+            flat = _met_ascii(fh, str(data_path), size - offset, nvox, dtype)
         elif compressed:
-            csize = int(fields.get("COMPRESSEDDATASIZE", "0") or 0) or (size - offset)
-            comp = fh.read(csize)
-            if len(comp) < csize:
-                raise InputError(f"{dsrc}: truncated: CompressedDataSize {csize}, only {len(comp)} bytes present")
-            try:
-                d = zlib.decompressobj(32 + 15)  # zlib or gzip wrapper
-                raw = d.decompress(comp, nbytes)
-            except zlib.error as e:
-                raise InputError(f"{dsrc}: corrupt compressed voxel data (zlib: {e})")
-            if len(raw) < nbytes:
-                raise InputError(f"{dsrc}: truncated: {len(raw)} bytes of voxel data after decompression, "
-                                 f"DimSize x {etype} needs {nbytes}")
-            flat = np.frombuffer(raw, dtype=dtype, count=nvox)
+            flat = _met_compressed(fh, str(data_path), fields, size - offset, nbytes, what).view(dtype)
         else:
-            if size - offset < nbytes:
-                raise InputError(f"{dsrc}: truncated: {size - offset} bytes of voxel data, "
-                                 f"DimSize x {etype} needs {nbytes}")
+            limits.check_fits_file(str(data_path), nbytes, size - offset, what)
             flat = np.fromfile(fh, dtype=dtype, count=nvox)
     arr = flat.reshape(dims[2], dims[1], dims[0]).astype(dtype.newbyteorder("="))  # x fastest
 
@@ -799,7 +1298,8 @@ def _dcm_header(f: Path):
     magic = _has_dicm_magic(f)
     forced = not magic and f.suffix.lower() in _FORCE_SUFFIXES  # old files without the preamble
     try:
-        ds = pydicom.dcmread(str(f), stop_before_pixels=True, force=forced)
+        with limits.CappedReader(f) as fh:  # a corrupt element length costs no memory
+            ds = pydicom.dcmread(fh, stop_before_pixels=True, force=forced)
     except InvalidDicomError:
         return None
     except PermissionError:
@@ -862,6 +1362,7 @@ def _slice_record(f: Path, ds) -> dict | None:
             "desc": str(ds.get("SeriesDescription", "") or ""),
             "tilt": ds.get("GantryDetectorTilt"),
             "spp": int(ds.get("SamplesPerPixel", 1) or 1),
+            "bits": int(ds.get("BitsAllocated", 16) or 16),
         }
     except Exception as e:
         raise InputError(f"{f}: unreadable DICOM header values ({type(e).__name__}: {_one_line(e)})")
@@ -925,9 +1426,36 @@ def _read_dicom_dir(path: Path, series: str | None, notes: list[str]) -> Volume:
     return _read_dicom_series(src, uid, groups[uid], notes)
 
 
-def _read_dicom_series(src: str, uid: str, recs: list[dict], notes: list[str]) -> Volume:
-    import pydicom
+#: A gap along the slice normal this many times the typical gap is no run of missing slices:
+#: the slice beyond it is misplaced (dropped, with a note, when it is a single end slice) or,
+#: when that is ambiguous, the series is refused.
+_OUTLIER_GAP = 10.0
+#: Slice positions spread over more than this along the normal (mm) fit no patient.
+_MAX_SPAN_MM = 3000.0
 
+
+def _read_dicom_series(src: str, uid: str, recs: list[dict], notes: list[str]) -> Volume:
+    first = recs[0]
+    _check_series_slices(src, uid, recs)
+    row, col, normal, dr, dc = _series_axes(src, uid, recs, notes)
+    recs, ipp, t, med = _sorted_slices(src, uid, recs, normal, notes)
+    affine, plan = _series_grid(src, uid, recs, ipp, t, med, (row, col, normal, dr, dc), notes)
+    _check_series_memory(src, uid, recs, plan)
+    raw, lo, hi = _read_slice_pixels(recs, first["rows"], first["cols"])
+    vox = _rescale_slices(raw, recs, lo, hi)
+    del raw
+    modality = first["modality"].upper()
+    modality = modality if modality in ("CT", "MR") else "OT"
+    unit = "HU" if modality == "CT" else ""
+    if plan is not None:
+        nz, ny, nx, step, oy, ox = plan
+        fill = float(vox.min())
+        vox = _resample_slices(vox, t, oy, ox, step, nz, ny, nx, fill)
+    return _finish(vox, affine, src, notes, modality=modality, unit=unit)
+
+
+def _check_series_slices(src: str, uid: str, recs: list[dict]) -> None:
+    """One stackable grey-scale series: single-frame, same size, positions and orientations known."""
     first = recs[0]
     if any(r["frames"] > 1 for r in recs):
         raise InputError(f"{src}: series {uid} is multi-frame (enhanced) DICOM, not supported; "
@@ -941,19 +1469,26 @@ def _read_dicom_series(src: str, uid: str, recs: list[dict], notes: list[str]) -
     if len(sizes) > 1:
         txt = ", ".join(f"{c}x{r}" for c, r in sizes)
         raise InputError(f"{src}: series {uid} mixes slice sizes ({txt}); cannot stack them into one volume")
-    rows, cols = first["rows"], first["cols"]
-    _check_dims(src, (cols, rows, len(recs)), f"series {uid} has")
+    _check_dims(src, (first["cols"], first["rows"], len(recs)), f"series {uid} has")
     bad = [r["path"].name for r in recs if r["ipp"] is None or r["iop"] is None
            or len(r["ipp"]) != 3 or len(r["iop"]) != 6]
     if bad:
         raise InputError(f"{src}: series {uid}: {len(bad)} slice(s) lack ImagePositionPatient/"
                          f"ImageOrientationPatient (e.g. {bad[0]}); cannot place them in space")
+    if not all(np.isfinite(r["ipp"]).all() and np.isfinite(r["iop"]).all() for r in recs):
+        raise InputError(f"{src}: series {uid}: ImagePositionPatient/ImageOrientationPatient values that are "
+                         f"not finite numbers; the headers are corrupt")
     iops = np.array([r["iop"] for r in recs])
     if np.abs(iops - iops[0]).max() > 1e-3:
         raise InputError(f"{src}: series {uid} mixes slice orientations (ImageOrientationPatient differs); "
                          f"cannot stack them into one volume")
+
+
+def _series_axes(src: str, uid: str, recs: list[dict], notes: list[str]):
+    """(row, column, normal) unit vectors and the (row, column) pixel spacing of a series."""
+    first = recs[0]
     ps = first["ps"]
-    if ps is None or len(ps) != 2 or min(ps) <= 0:
+    if ps is None or len(ps) != 2 or not np.isfinite(ps).all() or min(ps) <= 0:
         ps = [1.0, 1.0]
         notes.append("no PixelSpacing in the headers: assumed 1 x 1 mm")
     elif any(r["ps"] is None or np.abs(np.subtract(r["ps"], ps)).max() > 1e-4 for r in recs):
@@ -968,12 +1503,23 @@ def _read_dicom_series(src: str, uid: str, recs: list[dict], notes: list[str]) -
     col /= np.linalg.norm(col)
     normal = np.cross(row, col)
     normal /= np.linalg.norm(normal)
+    return row, col, normal, dr, dc
 
+
+def _sorted_slices(src: str, uid: str, recs: list[dict], normal, notes: list[str]):
+    """Slices sorted along the normal, a single misplaced end slice dropped: (recs, ipp, t, median gap)."""
     ipp = np.array([r["ipp"] for r in recs])
     t = ipp @ normal
     order = np.argsort(t, kind="stable")
-    recs = [recs[i] for i in order]
-    ipp, t = ipp[order], t[order]
+    recs, ipp, t = [recs[i] for i in order], ipp[order], t[order]
+    keep = _misplaced_slice(src, uid, recs, t, notes)
+    if keep is not None:
+        recs, ipp, t = [recs[i] for i in keep], ipp[keep], t[keep]
+    span = float(t[-1] - t[0])
+    if span > _MAX_SPAN_MM:
+        raise InputError(f"{src}: series {uid}: slice positions span {span / 1000:.2f} m along the slice normal "
+                         f"(from {recs[0]['path'].name} to {recs[-1]['path'].name}), more than any patient: "
+                         f"ImagePositionPatient is wrong in some slices")
     gaps = np.diff(t)
     pos_gaps = gaps[gaps > 1e-3]
     med = float(np.median(pos_gaps)) if pos_gaps.size else 0.0
@@ -983,10 +1529,127 @@ def _read_dicom_series(src: str, uid: str, recs: list[dict], notes: list[str]) -
         raise InputError(f"{src}: series {uid} has slices at the same position ({int(dup.sum())} duplicate(s), "
                          f"e.g. {recs[i]['path'].name} and {recs[i + 1]['path'].name} at {t[i]:.2f} mm along "
                          f"the normal): several echoes/phases/time points in one series are not supported")
+    return recs, ipp, t, med
 
-    # --- pixel data, the chosen series only -------------------------------------------
-    slopes = np.array([r["slope"] for r in recs])
-    inters = np.array([r["inter"] for r in recs])
+
+def _misplaced_slice(src: str, uid: str, recs: list[dict], t: np.ndarray, notes: list[str]):
+    """Indices of the slices to keep when one end slice lies far beyond the others (with a note);
+    None when all is well; refuses a jump that leaves more than one slice on each side."""
+    gaps = np.diff(t)
+    pos = np.sort(gaps[gaps > 1e-3])
+    if len(t) < 3 or pos.size < 2:
+        return None
+    ref = float(np.median(pos[:-1]))  # the typical gap, the largest one left out
+    big = np.nonzero(gaps > _OUTLIER_GAP * ref)[0]
+    if big.size == 0:
+        return None
+    i = int(big[0])
+    if big.size == 1 and i in (0, len(gaps) - 1):
+        k = 0 if i == 0 else len(t) - 1
+        notes.append(f"dropped slice {recs[k]['path'].name}: its ImagePositionPatient lies {gaps[i]:.1f} mm "
+                     f"along the slice normal from the next slice, {gaps[i] / ref:.0f} times the typical gap "
+                     f"of {ref:.3g} mm (a misplaced slice)")
+        return np.delete(np.arange(len(t)), k)
+    raise InputError(f"{src}: series {uid}: slice positions jump by {gaps[i]:.1f} mm between "
+                     f"{recs[i]['path'].name} and {recs[i + 1]['path'].name} ({big.size} such jump(s), the "
+                     f"typical gap is {ref:.3g} mm): ImagePositionPatient is wrong in some slices or the series "
+                     f"holds separate stacks; give a folder with one contiguous stack")
+
+
+def _series_grid(src: str, uid: str, recs, ipp, t, med, axes, notes: list[str]):
+    """(affine, resampling plan or None): a regular untilted series is used as it is; else the
+    plan (nz, ny, nx, step, row offsets, column offsets) of a regular orthogonal grid."""
+    row, col, normal, dr, dc = axes
+    rows, cols = recs[0]["rows"], recs[0]["cols"]
+    gaps = np.diff(t)
+    inplane = (ipp - ipp[0]) - (t - t[0])[:, None] * normal
+    u = inplane @ row  # in-plane drift along the row direction (mm)
+    v = inplane @ col  # ... along the column direction (mm)
+    drift = float(np.hypot(u, v).max())
+    tilted = drift > 0.05 * min(dr, dc)
+    tol = max(1e-3, 0.02 * med)
+    regular = bool(np.abs(gaps - med).max() <= tol)
+    affine = np.eye(4)
+    affine[:3, 0] = row * dc
+    affine[:3, 1] = col * dr
+    affine[:3, 3] = ipp[0]
+    if regular and not tilted:
+        affine[:3, 2] = normal * float((t[-1] - t[0]) / (len(t) - 1))
+        return affine, None
+    step = _resampled_step(gaps, med, tol, regular, t, notes)
+    if not tilted:
+        u = np.zeros_like(u)
+        v = np.zeros_like(v)
+    _check_drift(src, uid, recs, t, u, v, cols * dc, rows * dr)
+    umin, umax, vmin, vmax = float(u.min()), float(u.max()), float(v.min()), float(v.max())
+    nx = cols + int(np.ceil((umax - umin) / dc - 0.01))
+    ny = rows + int(np.ceil((vmax - vmin) / dr - 0.01))
+    nz = int(np.floor((t[-1] - t[0]) / step + 1e-3)) + 1
+    _check_dims(src, (nx, ny, nz), "resampling would give")
+    if tilted:
+        stack_dir = ipp[-1] - ipp[0]
+        cosang = abs(float(stack_dir @ normal)) / float(np.linalg.norm(stack_dir))
+        angle = float(np.degrees(np.arccos(min(1.0, cosang))))
+        tag = recs[0]["tilt"]
+        tagtxt = f", GantryDetectorTilt {float(tag):g} deg" if tag not in (None, "") else ""
+        notes.append(f"resampled gantry tilt {angle:.1f} deg{tagtxt} onto a regular grid: slices shifted "
+                     f"in-plane by up to {drift:.1f} mm, grid widened to {nx} x {ny} to keep all data")
+    affine[:3, 2] = normal * step
+    affine[:3, 3] = ipp[0] + umin * row + vmin * col
+    return affine, (nz, ny, nx, step, (vmin - v) / dr, (umin - u) / dc)
+
+
+def _resampled_step(gaps, med, tol, regular, t, notes: list[str]) -> float:
+    """Slice spacing of the regular grid (see the module doc), with a note on why it is needed."""
+    ratio = gaps / med
+    whole = np.abs(ratio - np.round(ratio)) <= max(0.05, tol / med)
+    if not regular and whole.all():
+        where = np.nonzero(np.round(ratio) >= 2)[0]
+        listed = ", ".join(f"{gaps[i]:.2f} mm between {t[i]:.2f} and {t[i + 1]:.2f}" for i in where[:5])
+        more = f" and {where.size - 5} more" if where.size > 5 else ""
+        notes.append(f"missing slice(s): {int(np.round(ratio[where]).sum() - where.size)} slice(s) absent, "
+                     f"gap of {listed}{more} mm along the slice normal (spacing {med:.3g} mm); filled by "
+                     f"linear interpolation")
+        return med
+    if not regular:
+        step = float(gaps[gaps >= 0.5 * med].min())
+        notes.append(f"uneven slice gaps ({gaps.min():.3g}-{gaps.max():.3g} mm); resampled onto a regular "
+                     f"{step:.3g} mm grid by linear interpolation along the slice normal")
+        return step
+    return float((t[-1] - t[0]) / (len(t) - 1))
+
+
+def _check_drift(src: str, uid: str, recs, t, u, v, width: float, height: float) -> None:
+    """In-plane drift (gantry tilt) wider than the field of view: some slice's position is wrong."""
+    if float(np.ptp(u)) <= width and float(np.ptp(v)) <= height:
+        return
+    fit = lambda a: np.polyval(np.polyfit(t - t[0], a, 1), t - t[0])  # noqa: E731 - a tilt drifts linearly
+    k = int(np.argmax(np.hypot(u - fit(u), v - fit(v))))
+    raise InputError(f"{src}: series {uid}: slice positions drift in-plane by {float(np.ptp(u)):.1f} x "
+                     f"{float(np.ptp(v)):.1f} mm, more than the {width:.0f} x {height:.0f} mm field of view "
+                     f"(e.g. {recs[k]['path'].name}): ImagePositionPatient is wrong in some slices")
+
+
+def _check_series_memory(src: str, uid: str, recs: list[dict], plan) -> None:
+    """The stacked slices (and the resampled grid) must fit in memory, checked before any pixel read."""
+    n, rows, cols = len(recs), recs[0]["rows"], recs[0]["cols"]
+    item_in = max(1, max(r["bits"] for r in recs) // 8)
+    exact = all(float(r["slope"]).is_integer() and float(r["inter"]).is_integer() for r in recs)
+    item_out = max(item_in, 2) if exact else 4
+    stack = n * rows * cols
+    need = stack * (item_in + item_out)
+    what = f"series {uid} of {n} slices of {cols} x {rows} (Rows/Columns)"
+    if plan is not None:
+        nz, ny, nx = plan[:3]
+        need = max(need, stack * item_out + nz * ny * nx * item_out)
+        what += f", resampled onto {nz} slices of {nx} x {ny} (from ImagePositionPatient),"
+    limits.check_memory(src, stack * item_in, what, copies=need / (stack * item_in))
+
+
+def _read_slice_pixels(recs: list[dict], rows: int, cols: int):
+    """The slices' stored pixels stacked [slice, row, column], with each slice's min and max."""
+    import pydicom
+
     raw = None
     lo = np.empty(len(recs))
     hi = np.empty(len(recs))
@@ -994,15 +1657,13 @@ def _read_dicom_series(src: str, uid: str, recs: list[dict], notes: list[str]) -
         f = r["path"]
         ds = None
         try:
-            ds = pydicom.dcmread(str(f), force=not _has_dicm_magic(f))
+            with limits.CappedReader(f) as fh:  # a corrupt element length costs no memory
+                ds = pydicom.dcmread(fh, force=not _has_dicm_magic(f))
             a = ds.pixel_array
         except MemoryError:
             raise
         except Exception as e:
-            ts = getattr(getattr(ds, "file_meta", None), "TransferSyntaxUID", None)
-            hint = ""
-            if ts is not None and getattr(ts, "is_compressed", False):
-                hint = f"; compressed transfer syntax {ts.name}: install pylibjpeg/pylibjpeg-libjpeg or gdcm"
+            hint = _decoder_hint(ds)
             raise InputError(f"{f}: cannot decode the pixel data (truncated or corrupt?) "
                              f"({type(e).__name__}: {_one_line(e)}){hint}")
         if a.shape != (rows, cols):
@@ -1014,8 +1675,24 @@ def _read_dicom_series(src: str, uid: str, recs: list[dict], notes: list[str]) -
         raw[k] = a
         lo[k], hi[k] = a.min(), a.max()
         del ds, a
+    return raw, lo, hi
 
-    # --- rescale to the modality unit ---------------------------------------------------
+
+def _decoder_hint(ds) -> str:
+    """What to install when a slice's transfer syntax is compressed; '' when not (or unknown)."""
+    try:
+        ts = ds.file_meta.TransferSyntaxUID
+        if ts.is_compressed:
+            return f"; compressed transfer syntax {ts.name}: install pylibjpeg/pylibjpeg-libjpeg or gdcm"
+    except Exception:  # no file meta, or a UID that is no transfer syntax (pydicom raises ValueError)
+        pass
+    return ""
+
+
+def _rescale_slices(raw: np.ndarray, recs: list[dict], lo, hi) -> np.ndarray:
+    """Per-slice RescaleSlope/Intercept to the modality unit (see the module doc for the dtype)."""
+    slopes = np.array([r["slope"] for r in recs])
+    inters = np.array([r["inter"] for r in recs])
     exact = raw.dtype.kind in "iu" and all(float(s).is_integer() for s in slopes) and \
         all(float(i).is_integer() for i in inters)
     out_lo = float((np.minimum(lo * slopes, hi * slopes) + inters).min())
@@ -1025,81 +1702,16 @@ def _read_dicom_series(src: str, uid: str, recs: list[dict], notes: list[str]) -
     if dt is None:
         dt = np.dtype(np.float32)
     if identity and dt == raw.dtype:
-        vox = raw
-    else:
-        vox = raw if dt == raw.dtype else np.empty(raw.shape, dtype=dt)
-        for k in range(len(recs)):
-            if dt.kind == "f":
-                vox[k] = raw[k].astype(np.float32) * np.float32(slopes[k]) + np.float32(inters[k])
-            elif slopes[k] == 1.0:
-                vox[k] = raw[k].astype(np.int32) + int(inters[k])
-            else:
-                vox[k] = raw[k].astype(np.int64) * int(slopes[k]) + int(inters[k])
-    del raw
-
-    modality = first["modality"].upper()
-    modality = modality if modality in ("CT", "MR") else "OT"
-    unit = "HU" if modality == "CT" else ""
-
-    # --- geometry ---------------------------------------------------------------------
-    offs = ipp - ipp[0]
-    along = t - t[0]
-    inplane = offs - along[:, None] * normal
-    u = inplane @ row  # in-plane drift along the row direction (mm)
-    v = inplane @ col  # ... along the column direction (mm)
-    drift = float(np.hypot(u, v).max())
-    tilted = drift > 0.05 * min(dr, dc)
-    tol = max(1e-3, 0.02 * med)
-    regular = bool(np.abs(gaps - med).max() <= tol)
-
-    affine = np.eye(4)
-    affine[:3, 0] = row * dc
-    affine[:3, 1] = col * dr
-    affine[:3, 3] = ipp[0]
-    if regular and not tilted:
-        dz = float((t[-1] - t[0]) / (len(t) - 1))
-        affine[:3, 2] = normal * dz
-        return _finish(vox, affine, src, notes, modality=modality, unit=unit)
-
-    # --- irregular: resample onto a regular orthogonal grid ----------------------------
-    ratio = gaps / med
-    whole = np.abs(ratio - np.round(ratio)) <= max(0.05, tol / med)
-    if not regular and whole.all():
-        step = med
-        where = np.nonzero(np.round(ratio) >= 2)[0]
-        listed = ", ".join(f"{gaps[i]:.2f} mm between {t[i]:.2f} and {t[i + 1]:.2f}" for i in where[:5])
-        more = f" and {where.size - 5} more" if where.size > 5 else ""
-        notes.append(f"missing slice(s): {int(np.round(ratio[where]).sum() - where.size)} slice(s) absent, "
-                     f"gap of {listed}{more} mm along the slice normal (spacing {med:.3g} mm); filled by "
-                     f"linear interpolation")
-    elif not regular:
-        step = float(gaps[gaps >= 0.5 * med].min())
-        notes.append(f"uneven slice gaps ({gaps.min():.3g}-{gaps.max():.3g} mm); resampled onto a regular "
-                     f"{step:.3g} mm grid by linear interpolation along the slice normal")
-    else:
-        step = float((t[-1] - t[0]) / (len(t) - 1))
-    if not tilted:
-        u = np.zeros_like(u)
-        v = np.zeros_like(v)
-    umin, umax, vmin, vmax = float(u.min()), float(u.max()), float(v.min()), float(v.max())
-    nx = cols + int(np.ceil((umax - umin) / dc - 0.01))
-    ny = rows + int(np.ceil((vmax - vmin) / dr - 0.01))
-    nz = int(np.floor((t[-1] - t[0]) / step + 1e-3)) + 1
-    _check_dims(src, (nx, ny, nz), "resampling would give")
-    if tilted:
-        stack_dir = ipp[-1] - ipp[0]
-        cosang = abs(float(stack_dir @ normal)) / float(np.linalg.norm(stack_dir))
-        angle = float(np.degrees(np.arccos(min(1.0, cosang))))
-        tag = first["tilt"]
-        tagtxt = f", GantryDetectorTilt {float(tag):g} deg" if tag not in (None, "") else ""
-        notes.append(f"resampled gantry tilt {angle:.1f} deg{tagtxt} onto a regular grid: slices shifted "
-                     f"in-plane by up to {drift:.1f} mm, grid widened to {nx} x {ny} to keep all data")
-    fill = float(vox.min())
-    out = _resample_slices(vox, t, (vmin - v) / dr, (umin - u) / dc, step, nz, ny, nx, fill)
-    del vox
-    affine[:3, 2] = normal * step
-    affine[:3, 3] = ipp[0] + umin * row + vmin * col
-    return _finish(out, affine, src, notes, modality=modality, unit=unit)
+        return raw
+    vox = raw if dt == raw.dtype else np.empty(raw.shape, dtype=dt)
+    for k in range(len(recs)):
+        if dt.kind == "f":
+            vox[k] = raw[k].astype(np.float32) * np.float32(slopes[k]) + np.float32(inters[k])
+        elif slopes[k] == 1.0:
+            vox[k] = raw[k].astype(np.int32) + int(inters[k])
+        else:
+            vox[k] = raw[k].astype(np.int64) * int(slopes[k]) + int(inters[k])
+    return vox
 
 
 def _interp_axis(a: np.ndarray, pos: np.ndarray, axis: int):

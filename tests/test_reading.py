@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import gzip
+import os
 import shutil
 import subprocess
 import sys
@@ -479,14 +480,37 @@ def _nifti_header_only(path: Path, shape) -> None:
     path.write_bytes(hdr.binaryblock + b"\x00" * 4)
 
 
-def _bad_cases(tmp: Path, shared: Path) -> dict:
-    """name -> (path given to mrviewer info, text the message must name)."""
-    chest = sorted((shared / "lidc-idri-0001_chest_ct").glob("*.dcm"))
+def _small_series(folder: Path, n: int = 4, shape=(32, 32), zs=None, series_uid="1.2.3.4") -> list[Path]:
+    """n synthetic CT slices (random HU, 1 mm pixels, 2.5 mm apart unless zs), sorted by position."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(7)
+    zs = [2.5 * i for i in range(n)] if zs is None else zs
+    files = []
+    for i, z in enumerate(zs):
+        f = folder / f"s{i:03d}.dcm"
+        _write_slice(f, rng.integers(-1000, 1500, size=shape).astype(float), [-16.0, -16.0, z],
+                     [1, 0, 0, 0, 1, 0], [1.0, 1.0], inter=-1024, instance=i + 1, series_uid=series_uid)
+        files.append(f)
+    return files
+
+
+def _write_mha(path: Path, arr: np.ndarray, extra: str = "") -> None:
+    """A MetaImage with its int16 voxels [z, y, x] after the header (ElementDataFile = LOCAL)."""
+    nz, ny, nx = arr.shape
+    path.write_bytes(("ObjectType = Image\nNDims = 3\nBinaryData = True\nBinaryDataByteOrderMSB = False\n"
+                      f"ElementSpacing = 1 1 2\nDimSize = {nx} {ny} {nz}\nElementType = MET_SHORT\n{extra}"
+                      "ElementDataFile = LOCAL\n").encode() + arr.astype("<i2").tobytes())
+
+
+def _bad_cases(tmp: Path) -> dict:
+    """name -> (path given to mrviewer info, text the message must name). Every input is made
+    here (synthetic or from the embedded sample): no ../shared/data needed."""
+    slices = _small_series(tmp / "series", n=4)
     cases = {}
     p = tmp / "missing.nii.gz"
     cases["nonexistent"] = (p, p)
 
-    blob = (shared / "formats" / "CT_pitch.nii.gz").read_bytes()
+    blob = sample_path().read_bytes()  # a real CT .nii.gz
     p = tmp / "half.nii.gz"
     p.write_bytes(blob[: len(blob) // 2])
     cases["truncated nii.gz"] = (p, p)
@@ -496,13 +520,13 @@ def _bad_cases(tmp: Path, shared: Path) -> dict:
     p.write_bytes(raw[: len(raw) // 2])
     cases["truncated nii"] = (p, p)
 
-    d = _copy(chest[:3], tmp / "dicom_trunc_pixels")
-    data = chest[3].read_bytes()
+    d = _copy(slices[:3], tmp / "dicom_trunc_pixels")
+    data = slices[3].read_bytes()
     bad = d / "cut.dcm"
     bad.write_bytes(data[: int(len(data) * 0.6)])
     cases["truncated DICOM pixels"] = (d, bad)
 
-    d = _copy(chest[:3], tmp / "dicom_trunc_header")
+    d = _copy(slices[:3], tmp / "dicom_trunc_header")
     bad = d / "cut.dcm"
     bad.write_bytes(data[:400])
     cases["truncated DICOM header"] = (d, bad)
@@ -514,7 +538,8 @@ def _bad_cases(tmp: Path, shared: Path) -> dict:
     d = tmp / "not_dicom"
     d.mkdir()
     (d / "readme.txt").write_text("hello\n")
-    shutil.copyfile(shared / "lidc-idri-0001_chest_ct" / "069.xml", d / "069.xml")
+    (d / "069.xml").write_text('<?xml version="1.0" encoding="UTF-8"?>\n<LidcReadMessage uid="1.2.3">'
+                               '<ResponseHeader><Version>1.8.1</Version></ResponseHeader></LidcReadMessage>\n')
     (d / "x.dcm").write_bytes(b"\x00" * 50)
     cases["no DICOM in directory"] = (d, d)
 
@@ -541,9 +566,9 @@ def _bad_cases(tmp: Path, shared: Path) -> dict:
     nib.save(nib.Nifti1Image(np.zeros((10, 12, 1), np.int16), np.eye(4)), p)
     cases["2-D nifti"] = (p, p)
 
-    cases["single DICOM slice"] = (chest[0], chest[0])
+    cases["single DICOM slice"] = (slices[0], slices[0])
 
-    d = _copy(chest[:1], tmp / "one_slice")
+    d = _copy(slices[:1], tmp / "one_slice")
     cases["folder with one slice"] = (d, d)
 
     p = tmp / "picture.png"
@@ -560,12 +585,16 @@ def _bad_cases(tmp: Path, shared: Path) -> dict:
         _write_slice(d / f"{i}.dcm", np.zeros(shape), [0, 0, 2.0 * i], [1, 0, 0, 0, 1, 0], [1, 1])
     cases["mixed Rows/Columns"] = (d, d)
 
-    mha = (shared / "formats" / "mha.mha").read_bytes()
+    _write_mha(tmp / "ok.mha", np.random.default_rng(3).integers(-1000, 1000, (37, 64, 64)))
+    mha = (tmp / "ok.mha").read_bytes()
     p = tmp / "cut.mha"
     p.write_bytes(mha[: len(mha) // 2])
     cases["truncated mha"] = (p, p)
 
-    nr = (shared / "formats" / "FLAIR.nrrd").read_bytes()
+    noise = np.random.default_rng(4).integers(0, 4000, (64, 60, 40)).astype(np.int16)  # [x, y, z]
+    nrrd.write(str(tmp / "ok.nrrd"), noise, {"encoding": "gzip", "space": "left-posterior-superior",
+                                             "space directions": np.diag([0.9, 0.9, 3.0])})
+    nr = (tmp / "ok.nrrd").read_bytes()
     p = tmp / "cut.nrrd"
     p.write_bytes(nr[: len(nr) // 2])
     cases["truncated nrrd"] = (p, p)
@@ -581,19 +610,59 @@ def _bad_cases(tmp: Path, shared: Path) -> dict:
     p = tmp / "cut.vti"
     p.write_bytes(vti[: len(vti) * 2 // 3])
     cases["truncated vti"] = (p, p)
+
+    _nifti_header_only(tmp / "huge_gz.nii", (1024, 1024, 1024))  # 2 GiB of int16 declared...
+    p = tmp / "huge.nii.gz"
+    p.write_bytes(gzip.compress((tmp / "huge_gz.nii").read_bytes()))  # ... in a file of ~130 bytes
+    cases["nii.gz declaring 1024^3"] = (p, p)
+
+    p = tmp / "csize.mha"
+    _write_mha(p, np.zeros((4, 5, 6)), "CompressedData = True\nCompressedDataSize = 99999999999\n")
+    cases["mha CompressedDataSize beyond the file"] = (p, p)
+
+    p = tmp / "zero.nrrd"
+    p.symlink_to("/dev/zero")
+    cases["character device as .nrrd"] = (p, p)
+
+    p = tmp / "pipe.nii"
+    os.mkfifo(p)
+    cases["FIFO as .nii"] = (p, p)
+
+    p = tmp / "bomb.nrrd"
+    p.write_bytes(b"NRRD0004\ntype: short\ndimension: 3\nsizes: 8 8 8\nencoding: gzip\nendian: little\n\n"
+                  + gzip.compress(b"\0" * 50_000_000))
+    cases["nrrd gzip bomb"] = (p, p)
+
+    d = tmp / "dicom_jump"
+    _small_series(d, zs=[0.0, 2.5, 5.0, 7505.0, 7507.5], shape=(16, 16))
+    cases["DICOM slice positions jump"] = (d, d)
+
+    p = tmp / "dt9999.nii"
+    _nifti_header_only(p, (4, 4, 4))
+    raw = bytearray(p.read_bytes() + b"\0" * 128)
+    raw[70:72] = np.int16(9999).tobytes()  # datatype
+    p.write_bytes(bytes(raw))
+    cases["NIfTI datatype 9999"] = (p, p)
+
+    p = tmp / "ctrl.mha"
+    p.write_bytes(b"ObjectType = Image\nNDims = 3\nDimSize = 4 4 4\nElementType = MET_\x1b[31mEVIL\x00X\n"
+                  b"ElementDataFile = LOCAL\n" + b"\0" * 128)
+    cases["control bytes in a header"] = (p, p)
     return cases
 
 
 @pytest.fixture(scope="module")
-def bad_cases(tmp_path_factory, shared_data):
-    return _bad_cases(tmp_path_factory.mktemp("bad"), shared_data)
+def bad_cases(tmp_path_factory):
+    return _bad_cases(tmp_path_factory.mktemp("bad"))
 
 
 BAD = ["nonexistent", "truncated nii.gz", "truncated nii", "truncated DICOM pixels", "truncated DICOM header",
        "empty directory", "no DICOM in directory", "absurd mha dims", "absurd nifti dims", "NaN nifti",
        "inf npy", "2-D nifti", "single DICOM slice", "folder with one slice", "unsupported extension",
        "npy without spacing", "mixed Rows/Columns", "truncated mha", "truncated nrrd", "garbage nii",
-       "truncated vti"]
+       "truncated vti", "nii.gz declaring 1024^3", "mha CompressedDataSize beyond the file",
+       "character device as .nrrd", "FIFO as .nii", "nrrd gzip bomb", "DICOM slice positions jump",
+       "NIfTI datatype 9999", "control bytes in a header"]
 
 
 @pytest.mark.parametrize("case", BAD)
@@ -613,7 +682,12 @@ def test_bad_input_specific_messages(bad_cases, capfd):
               "single DICOM slice": "at least 2 slices", "folder with one slice": "at least 2 slices",
               "empty directory": "empty", "mixed Rows/Columns": "mixes slice sizes",
               "unsupported extension": "unsupported file type", "nonexistent": "no such file",
-              "truncated nii": "truncated", "truncated mha": "truncated"}
+              "truncated nii": "truncated", "truncated mha": "truncated",
+              "nii.gz declaring 1024^3": "dim 1024 x 1024 x 1024", "nrrd gzip bomb": "'sizes' or 'type'",
+              "mha CompressedDataSize beyond the file": "CompressedDataSize 99999999999",
+              "character device as .nrrd": "character device", "FIFO as .nii": "FIFO",
+              "DICOM slice positions jump": "ImagePositionPatient", "NIfTI datatype 9999": "9999",
+              "control bytes in a header": "MET_\\x1b[31MEVIL\\x00X"}
     for case, text in expect.items():
         args = bad_cases[case][0]
         rc, _, err = _run_info(capfd, *(args if isinstance(args, list) else [args]))
@@ -638,3 +712,387 @@ def test_bad_python_inputs():
         read_volume(np.zeros((3, 4)), spacing=(1, 1, 1))
     with pytest.raises(InputError):
         read_volume(np.zeros((3, 4, 5)), spacing=(1, 0, 1))
+
+
+# --------------------------------------------------------------------------------------
+# bad headers found by fuzzing: checked before anything is allocated (4 GB address space)
+# --------------------------------------------------------------------------------------
+
+_LIMITED_INFO = """
+import resource, sys
+limit = int(sys.argv[1])
+if limit:
+    resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+from mrviewer.cli import main
+rc = main(["info", *sys.argv[2:]])
+try:  # this process's own peak (ru_maxrss would also count the parent's memory at fork)
+    peak = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")][0]
+except (OSError, IndexError):
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+sys.stdout.write("\\nmaxrss_kib %d\\n" % peak)
+sys.exit(rc)
+"""
+
+
+def _info_limited(*args, limit: int = 4_000_000_000):
+    """``mrviewer info ARGS`` in a child limited to ``limit`` bytes of address space (as
+    ``ulimit -v 4000000``): (completed process, the child's peak resident memory in MiB)."""
+    r = subprocess.run([sys.executable, "-c", _LIMITED_INFO, str(limit), *(str(a) for a in args)],
+                       capture_output=True, text=True, timeout=300)
+    rss = int(r.stdout.rsplit("maxrss_kib", 1)[1]) / 1024 if "maxrss_kib" in r.stdout else None
+    return r, rss
+
+
+def _assert_one_error_line(r, named, *texts) -> str:
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])  # a VTK abort is -6 (SIGABRT)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mrviewer: error: "), r.stderr
+    assert "Traceback" not in r.stderr and str(named) in lines[0]
+    for t in texts:
+        assert t in lines[0], (t, lines[0])
+    return lines[0]
+
+
+def _vti_text(tmp: Path, **writer) -> str:
+    """A small valid .vti (5 x 6 x 7 int16) as text; writer: 'appended' / 'raw' / 'compress'."""
+    from vtkmodules.vtkIOXML import vtkXMLImageDataWriter
+
+    img = pv.ImageData(dimensions=(5, 6, 7))
+    img.point_data["v"] = _asymmetric().ravel()
+    w = vtkXMLImageDataWriter()
+    w.SetInputData(img)
+    f = tmp / "src.vti"
+    w.SetFileName(str(f))
+    w.SetDataModeToAppended() if writer.get("appended") else w.SetDataModeToBinary()
+    w.SetEncodeAppendedData(not writer.get("raw", False))
+    if not writer.get("compress", True):
+        w.SetCompressorTypeToNone()
+    w.Write()
+    return f.read_bytes().decode("latin-1")
+
+
+def _with_extent(text: str, ext: str) -> str:
+    import re
+    text = re.sub(r'WholeExtent="[^"]*"', f'WholeExtent="{ext}"', text)
+    return re.sub(r'Piece Extent="[^"]*"', f'Piece Extent="{ext}"', text)
+
+
+@pytest.mark.parametrize("writer", [{}, {"compress": False}, {"appended": True, "raw": True},
+                                    {"appended": True, "raw": True, "compress": False}, {"appended": True}])
+@pytest.mark.parametrize("edit,texts", [
+    ("ncomp", ("NumberOfComponents -1", "positive integer")),  # VTK: std::length_error, SIGABRT
+    ("0 2047 0 2047 0 1023", ("DataArray 'v'",)),                # VTK: std::bad_alloc, SIGABRT
+    ("0 4095 0 4095 0 4095", ("DataArray 'v'",)),
+])
+def test_vti_header_checked_before_vtk(tmp_path, writer, edit, texts):
+    text = _vti_text(tmp_path, **writer)
+    if edit == "ncomp":
+        text = text.replace('<DataArray type="Int16"', '<DataArray NumberOfComponents="-1" type="Int16"', 1)
+    else:
+        text = _with_extent(text, edit)
+    p = tmp_path / "bad.vti"
+    p.write_bytes(text.encode("latin-1"))
+    r, rss = _info_limited(p)
+    _assert_one_error_line(r, p, *texts)
+    assert rss < 1024, rss
+    with pytest.raises(InputError, match="DataArray 'v'"):  # in-process too, whatever the memory
+        read_volume(p)
+
+
+def test_vti_valid_variants_still_read(tmp_path):
+    for writer in ({}, {"compress": False}, {"appended": True, "raw": True}, {"appended": True}):
+        p = tmp_path / "ok.vti"
+        p.write_bytes(_vti_text(tmp_path, **writer).encode("latin-1"))
+        assert np.array_equal(read_volume(p).voxels, _asymmetric()), writer
+
+
+def test_vti_sizes_checked_against_file_and_memory(tmp_path, monkeypatch):
+    from mrviewer import limits
+
+    p = tmp_path / "raw.vti"
+    text = _vti_text(tmp_path, appended=True, raw=True, compress=False)
+    p.write_bytes(text.encode("latin-1"))
+    data = p.read_bytes()
+    cut = tmp_path / "cut.vti"
+    cut.write_bytes(data[:data.index(b"_", data.index(b"<AppendedData")) + 300])  # its data cut short
+    with pytest.raises(InputError, match=r"DataArray 'v': needs 424 bytes of stored data, only 299 are in"):
+        read_volume(cut)
+    monkeypatch.setattr(limits, "available_memory", lambda: {"address-space limit": 100})
+    with pytest.raises(InputError, match=r"WholeExtent '0 4 0 5 0 6'.*100 bytes available \(address-space"):
+        read_volume(p)
+
+
+def test_nifti_gz_declared_size_never_allocated(tmp_path, monkeypatch):
+    """132 bytes that declare 1024^3 int16: refused before 2 GiB are allocated."""
+    from mrviewer import limits
+
+    _nifti_header_only(tmp_path / "h.nii", (1024, 1024, 1024))
+    p = tmp_path / "huge.nii.gz"
+    p.write_bytes(gzip.compress((tmp_path / "h.nii").read_bytes()))
+    assert p.stat().st_size < 200
+    r, rss = _info_limited(p)
+    _assert_one_error_line(r, p, "dim 1024 x 1024 x 1024 of int16", "available (address-space limit)")
+    assert rss < 1024, rss
+    r, rss = _info_limited(p, limit=0)  # no limit: the stream is read, never the declared size allocated
+    _assert_one_error_line(r, p, "dim 1024 x 1024 x 1024")
+    assert rss < 1024, rss
+    monkeypatch.setattr(limits, "available_memory", lambda: {"free memory": 64 << 40})
+    with pytest.raises(InputError, match=r"truncated: the compressed data holds 0 bytes of voxels.*2,147,483,648"):
+        read_volume(p)
+
+
+def test_nifti_uncompressed_declared_size_fits_the_file(tmp_path):
+    p = tmp_path / "big.nii"
+    _nifti_header_only(p, (1024, 1024, 512))
+    with pytest.raises(InputError, match=r"dim 1024 x 1024 x 512 of int16 at vox_offset 352\) declares "
+                                         r"1,073,742,176 bytes of data, the file holds 352"):
+        read_volume(p)
+
+
+def test_metaimage_sizes(tmp_path, monkeypatch):
+    from mrviewer import limits
+
+    p = tmp_path / "csize.mha"
+    _write_mha(p, np.zeros((4, 5, 6)), "CompressedData = True\nCompressedDataSize = 99999999999\n")
+    r, rss = _info_limited(p)
+    _assert_one_error_line(r, p, "CompressedDataSize 99999999999", "does not fit")
+    assert rss < 1024, rss
+    import zlib
+    vox = np.arange(4 * 5 * 6, dtype="<i2").reshape(4, 5, 6)
+    comp = zlib.compress(vox.tobytes())
+    head = ("ObjectType = Image\nNDims = 3\nDimSize = 6 5 4\nElementType = MET_SHORT\nCompressedData = True\n"
+            f"CompressedDataSize = {len(comp)}\nElementDataFile = LOCAL\n").encode()
+    (tmp_path / "z.mha").write_bytes(head + comp + b"trailing bytes are not data")
+    assert np.array_equal(read_volume(tmp_path / "z.mha").voxels, vox)
+    (tmp_path / "bomb.mha").write_bytes(head.replace(b"6 5 4", b"6 5 40") + zlib.compress(b"\0" * 10**8))
+    monkeypatch.setattr(limits, "available_memory", lambda: {"free memory": 3000})
+    with pytest.raises(InputError, match=r"DimSize 6 5 40 of MET_SHORT declares 2.3 KiB of voxel data; reading it "
+                                         r"needs about 4.7 KiB, more than the 2.9 KiB available \(free memory\)"):
+        read_volume(tmp_path / "bomb.mha")
+    raw = tmp_path / "zero.raw"
+    raw.symlink_to("/dev/zero")
+    (tmp_path / "dev.mhd").write_text("ObjectType = Image\nNDims = 3\nDimSize = 6 5 4\nElementType = MET_SHORT\n"
+                                      "ElementDataFile = zero.raw\n")
+    with pytest.raises(InputError, match=r"zero.raw \(ElementDataFile of .*dev.mhd\): a character device"):
+        read_volume(tmp_path / "dev.mhd")
+
+
+def test_non_regular_files_refused_up_front(tmp_path):
+    p = tmp_path / "zero.nrrd"
+    p.symlink_to("/dev/zero")
+    r, rss = _info_limited(p)
+    _assert_one_error_line(r, p, "a character device, not a regular file")
+    assert rss < 1024, rss
+    fifo = tmp_path / "pipe.nii.gz"
+    os.mkfifo(fifo)  # reading it would block for ever
+    r, _ = _info_limited(fifo)
+    _assert_one_error_line(r, fifo, "a FIFO (named pipe), not a regular file")
+
+
+def test_nrrd_data_read_bounded(tmp_path):
+    data = np.random.default_rng(5).integers(-1000, 3000, (9, 8, 7)).astype(np.int16)  # [x, y, z]
+    hdr = {"space": "left-posterior-superior", "space directions": np.diag([0.5, 0.6, 2.0])}
+    for enc in ("raw", "gzip", "bzip2", "ascii"):
+        for detached in (False, True):
+            f = tmp_path / f"{enc}.{'nhdr' if detached else 'nrrd'}"
+            nrrd.write(str(f), data, dict(hdr, encoding=enc), detached_header=detached)
+            assert np.array_equal(read_volume(f).voxels, data.transpose(2, 1, 0)), (enc, detached)
+    head = b"NRRD0004\ntype: short\ndimension: 3\nsizes: 8 8 8\nencoding: gzip\nendian: little\n\n"
+    p = tmp_path / "bomb.nrrd"
+    p.write_bytes(head + gzip.compress(b"\0" * 200_000_000))  # 200 MB in 200 KB
+    r, rss = _info_limited(p)
+    _assert_one_error_line(r, p, "holds more than the 1,024 bytes 'sizes: 8 8 8' of type short declares")
+    assert rss < 500, rss
+    p = tmp_path / "short.nrrd"
+    p.write_bytes(head.replace(b"gzip", b"raw") + b"\0" * 100)
+    with pytest.raises(InputError, match=r"'sizes: 8 8 8' of type short declares 1,024 bytes of data, the file "
+                                         r"holds 100"):
+        read_volume(p)
+    p = tmp_path / "cut_header.nrrd"
+    p.write_bytes(head[:40])
+    with pytest.raises(InputError, match="truncated"):
+        read_volume(p)
+
+
+# --- DICOM slice positions ------------------------------------------------------------
+
+@pytest.mark.parametrize("far", [7500.0, 20000.0])
+@pytest.mark.parametrize("which", [2, 5])  # a middle slice (leaves a gap) or the last one
+def test_dicom_misplaced_slice_dropped(tmp_path, far, which):
+    zs = [2.5 * i for i in range(6)]
+    zs[which] += far
+    files = _small_series(tmp_path / "s", zs=zs, shape=(16, 16))
+    v = read_volume(tmp_path / "s")
+    note = " ".join(v.notes)
+    assert f"dropped slice {files[which].name}" in note and "misplaced" in note, v.notes
+    assert v.voxels.shape == ((6 if which == 2 else 5), 16, 16)  # a middle one is re-interpolated
+    assert v.spacing[2] == pytest.approx(2.5)
+    if which == 2:
+        assert "missing slice" in note
+    ref = read_volume(_copy([f for i, f in enumerate(files) if i != which], tmp_path / "ref"))  # without it
+    assert np.array_equal(v.voxels, ref.voxels) and np.allclose(v.affine, ref.affine)
+
+
+def test_dicom_far_slice_of_three_is_no_duplicate(tmp_path):
+    """Gaps 2.5 and 20000 mm: the median gap used to make 2.5 mm look like 'the same position'."""
+    files = _small_series(tmp_path / "s", zs=[0.0, 2.5, 20000.0], shape=(16, 16))
+    v = read_volume(tmp_path / "s")
+    assert v.voxels.shape == (2, 16, 16) and any(f"dropped slice {files[2].name}" in n for n in v.notes)
+
+
+@pytest.mark.parametrize("zs,text", [
+    ([0.0, 2.5, 5.0, 7505.0, 7507.5], "jump by 7500.0 mm"),    # two slices beyond the gap: ambiguous
+    ([0.0, 2.5, 5.0, 505.0, 507.5, 510.0], "jump by 500.0 mm"),  # two stacks
+    ([0.0, 7500.0], "span 7.50 m"),                                # two slices: which one is wrong?
+    ([0.0, 2.5, 7502.5, 15002.5], "span 15.00 m"),
+])
+def test_dicom_ambiguous_positions_refused(tmp_path, capfd, zs, text):
+    _small_series(tmp_path / "s", zs=zs, shape=(16, 16))
+    rc, out, err = _run_info(capfd, tmp_path / "s")
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert text in err and "ImagePositionPatient" in err and "same position" not in err, err
+
+
+def test_dicom_in_plane_outlier_refused(tmp_path):
+    files = _small_series(tmp_path / "s", n=5, shape=(16, 16))
+    ds = pydicom.dcmread(files[2])
+    ds.ImagePositionPatient = [7500.0, -16.0, 5.0]
+    ds.save_as(files[2])
+    with pytest.raises(InputError, match=rf"drift in-plane by 7516.0 x 0.0 mm.*e\.g\. {files[2].name}"):
+        read_volume(tmp_path / "s")
+
+
+def test_dicom_resampled_size_checked_against_memory(tmp_path, monkeypatch):
+    from mrviewer import limits
+
+    _small_series(tmp_path / "s", zs=[0.0, 2.5, 5.0, 10.0, 12.5], shape=(16, 16))  # one missing: resampled
+    assert read_volume(tmp_path / "s").voxels.shape == (6, 16, 16)
+    monkeypatch.setattr(limits, "available_memory", lambda: {"free memory": 4000})
+    with pytest.raises(InputError, match=r"5 slices of 16 x 16 \(Rows/Columns\), resampled onto 6 slices of "
+                                         r"16 x 16 .*3.9 KiB available \(free memory\)"):
+        read_volume(tmp_path / "s")
+
+
+def test_dicom_real_slice_moved_7_5_m(chest, chest_files, tmp_path):
+    """Real slices (LIDC-IDRI-0001), one ImagePositionPatient moved 7.5 m: dropped, not a 3008-slice volume."""
+    d = _copy(chest_files[40:48], tmp_path / "moved")
+    f = d / chest_files[47].name
+    ds = pydicom.dcmread(f)
+    ds.ImagePositionPatient = [float(x) for x in ds.ImagePositionPatient[:2]] + \
+        [float(ds.ImagePositionPatient[2]) + 7500.0]
+    ds.save_as(f)
+    r, rss = _info_limited(d)
+    assert r.returncode == 0 and "512 x 512 x 7 (x, y, z)" in r.stdout and "dropped slice" in r.stdout, r.stderr
+    assert rss < 1024
+    v = read_volume(d)
+    assert np.array_equal(v.voxels, chest.voxels[40:47])
+
+
+# --- only mrviewer's line on stderr ---------------------------------------------------
+
+def test_library_log_lines_do_not_reach_stderr(bad_cases):
+    """nibabel logs 'data code 9999 not recognized' through its own stderr handler."""
+    import logging
+
+    p = bad_cases["NIfTI datatype 9999"][0]
+    r = subprocess.run([sys.executable, "-m", "mrviewer", "info", str(p)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith("mrviewer: error: "), r.stderr
+    assert "not attempting fix" not in r.stderr and "9999" in r.stderr
+    before = {n: (list(lg.handlers), lg.propagate, list(lg.filters)) for n, lg in
+              ((n, logging.getLogger(n)) for n in ("nibabel", "nibabel.global", "pydicom"))}
+    with pytest.raises(InputError):
+        read_volume(p)
+    after = {n: (list(lg.handlers), lg.propagate, list(lg.filters)) for n, lg in
+             ((n, logging.getLogger(n)) for n in ("nibabel", "nibabel.global", "pydicom"))}
+    assert after == before  # the libraries' own logging is restored after the read
+
+
+def test_library_log_records_become_notes(tmp_path):
+    import logging
+
+    from mrviewer import reading
+
+    records: list = []
+    with reading._library_logs_captured(records):
+        logging.getLogger("nibabel.global").error("from nibabel: %s", "kept")
+        logging.getLogger("pydicom.somewhere").warning("from pydicom")
+    notes: list = []
+    reading._logs_to_notes(records, notes)
+    assert notes == ["reader log: nibabel.global: from nibabel: kept", "reader log: pydicom.somewhere: from pydicom"]
+
+
+# --- control bytes from files are printed escaped -------------------------------------
+
+def test_control_bytes_escaped_in_messages(bad_cases, capfd):
+    p = bad_cases["control bytes in a header"][0]
+    rc, out, err = _run_info(capfd, p)
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "\x1b" not in err and "\x00" not in err
+    assert r"MET_\x1b[31MEVIL\x00X" in err
+    r = subprocess.run([sys.executable, "-m", "mrviewer", "info", str(p)], capture_output=True, timeout=120)
+    assert b"\x1b" not in r.stderr and b"\x00" not in r.stderr and r.stderr.count(b"\n") == 1
+
+
+def test_input_error_is_always_printable():
+    from mrviewer.errors import printable
+
+    assert printable("a\x1b[31mb\x00c\nd\u200be") == r"a\x1b[31mb\x00c\nd\u200be"
+    assert printable("Zürich CT 1.2 mm") == "Zürich CT 1.2 mm"
+    e = InputError("x.mha: bad ElementType 'MET_\x1b[31m\x00'\nsecond line")
+    assert str(e) == r"x.mha: bad ElementType 'MET_\x1b[31m\x00'\nsecond line"
+    assert str(InputError(str(e))) == str(e)  # escaping twice changes nothing
+    assert len(str(InputError("y" * 100_000))) <= 2000
+
+
+# --- the shared checks ---------------------------------------------------------------
+
+def test_limits_helpers(tmp_path):
+    import io
+
+    from mrviewer import limits
+
+    avail = limits.available_memory()
+    assert avail and all(isinstance(v, int) and v >= 0 for v in avail.values())
+    limits.check_memory("f", 1000, "x")  # fits anywhere
+    with pytest.raises(InputError, match="f: dims 9 declares 8.0 EiB|f: dims 9 declares .* more than"):
+        limits.check_memory("f", 2 ** 63, "dims 9")
+    data = bytes(range(256)) * 4000
+    for comp in (gzip.compress(data), __import__("zlib").compress(data),
+                 gzip.compress(data[:1000]) + gzip.compress(data[1000:])):  # two gzip members
+        buf = limits.empty_bytes(len(data) - 10)
+        assert limits.inflate_into(io.BytesIO(comp), buf, skip=10) == (len(data) - 10, False)
+        assert bytes(buf) == data[10:]
+        assert limits.inflate_into(io.BytesIO(comp), limits.empty_bytes(100)) == (100, True)
+        assert limits.inflate_into(io.BytesIO(comp), limits.empty_bytes(len(data) + 1))[0] == len(data)
+    bomb = gzip.compress(b"\0" * 100_000_000)
+    assert limits.inflate_into(io.BytesIO(bomb), limits.empty_bytes(10)) == (10, True)
+    (tmp_path / "f").write_bytes(b"x")
+    limits.check_regular_file(tmp_path / "f")
+    with pytest.raises(InputError, match="a directory"):
+        limits.check_regular_file(tmp_path)
+    with pytest.raises(InputError, match=r"declares 10 bytes of data, the file holds 3"):
+        limits.check_fits_file("f", 10, 3, "sizes 10")
+
+
+def test_corrupt_length_fields_cost_no_memory(tmp_path, capfd):
+    """A DICOM element or a .npy header declaring ~4 GiB in a small file: Python would allocate
+    the declared size before reading (MemoryError under a 4 GB limit); the readers cap it."""
+    import struct
+
+    files = _small_series(tmp_path / "s", n=3, shape=(8, 8))
+    b = bytearray(files[1].read_bytes())
+    i = b.index(b"\xe0\x7f\x10\x00OW\x00\x00")  # PixelData, explicit VR OW: a 4-byte length follows
+    b[i + 8:i + 12] = struct.pack("<I", 0xFFFFFFF0)
+    files[1].write_bytes(bytes(b))
+    r, rss = _info_limited(tmp_path / "s")
+    assert r.returncode == 0 and "8 x 8 x 3 (x, y, z)" in r.stdout, r.stderr  # the pixels are all there
+    assert rss < 1024, rss
+    p = tmp_path / "big_header.npy"
+    p.write_bytes(b"\x93NUMPY\x02\x00" + struct.pack("<I", 0xFFFFFFF0) + b"{'descr': '<i2'")
+    r, rss = _info_limited(p, "--spacing", "1,1,1")
+    _assert_one_error_line(r, p, "not a valid .npy file")
+    assert rss < 1024, rss
+    rc, _, err = _run_info(capfd, p, "--spacing", "1,1,1")
+    assert rc == 2 and "not a valid .npy file" in err and len(err.strip().splitlines()) == 1, err
