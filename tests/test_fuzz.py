@@ -1,0 +1,105 @@
+"""Seeded mutation fuzzing of every reader through ``mrviewer info`` (tools/fuzz_readers.py).
+
+Contract for every input: exit 0, or exactly one ``mrviewer: error: `` line on stderr and
+exit 2; no traceback, abort, timeout or memory blow-up (workers run under RLIMIT_AS 4 GiB).
+Needs no external data (the fuzzer builds its own seed files).  The long run (>= 10^4
+inputs) and its recorded result are in docs/robustness.md.
+"""
+from __future__ import annotations
+
+import importlib.util
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+TOOL = Path(__file__).resolve().parents[1] / "tools" / "fuzz_readers.py"
+
+#: Inputs of the CI run: the fixed ones (specials, every unmutated seed) and mutated ones.
+COUNT = 1000
+SEED = 20240501
+
+
+def _load_fuzzer():
+    name = "mrviewer_fuzz_readers"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, TOOL)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod           # dataclasses need the module registered while it executes
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def fz():
+    return _load_fuzzer()
+
+
+def test_corpus_is_deterministic_and_covers_every_reader(fz):
+    a = fz.Corpus(SEED)
+    time.sleep(1.1)                   # a writer that stamps the time (pynrrd does) would show
+    b = fz.Corpus(SEED)
+    assert {s.reader for s in a.seeds} == {"NIfTI", "NRRD", "MetaImage", "VTI", "NPY", "DICOM"}
+    for i in (0, a.n_fixed - 1, a.n_fixed, a.n_fixed + 17, 5000):
+        ca, cb = a.case(i), b.case(i)
+        assert ca.files == cb.files and ca.mutations == cb.mutations and ca.links == cb.links
+    # another run seed gives other inputs
+    c = fz.Corpus(SEED + 1)
+    assert any(a.case(i).files != c.case(i).files for i in range(a.n_fixed, a.n_fixed + 20))
+
+
+def test_classify():
+    fz = _load_fuzzer()
+    assert fz.classify(0, b"") == "ok"
+    assert fz.classify(0, b"nibabel says hi\n") == "noisy-ok"
+    assert fz.classify(2, b"mrviewer: error: x.nii: corrupt\n") == "clean-error"
+    assert fz.classify(2, b"log line\nmrviewer: error: x.nii: corrupt\n") == "bad-stderr"
+    assert fz.classify(2, b"mrviewer: error: x.nii: bad \x1b[31m value\n") == "control-chars"
+    assert fz.classify(2, b"mrviewer: error: x.nii: not enough memory to read this NIfTI file\n") == "oom-error"
+    assert fz.classify(None, b"", "ValueError: boom") == "traceback"
+    assert fz.classify(1, b"") == "other-rc"
+
+
+def test_fuzz_every_reader(fz, tmp_path):
+    """>= 500 seeded inputs over every reader: zero failures (on a 2-core CI machine < 60 s)."""
+    t0 = time.monotonic()
+    res = fz.run_fuzz(COUNT, SEED, workers=2, out=tmp_path, timeout=20.0)
+    wall = time.monotonic() - t0
+    print(f"\n{res.summary()}\n{res.table()}")
+    assert res.count == COUNT >= 500
+    readers = {r.reader for r in res.records}
+    assert {"NIfTI", "NRRD", "MetaImage", "VTI", "NPY", "DICOM"} <= readers
+    fails = res.failures
+    if fails:
+        lines = [f"{len(fails)} of {res.count} inputs broke the `mrviewer info` contract "
+                 f"(seed {SEED}; inputs kept under {tmp_path / 'failures'}; regenerate one with "
+                 f"`python tools/fuzz_readers.py --seed {SEED} --case N`):"]
+        for r in fails:
+            stderr = (r.exc or r.stderr or "").strip().replace("\n", "\\n")
+            lines.append(f"  #{r.index} format {r.seed}, outcome {r.outcome}, mutation "
+                         f"{'; '.join(r.mutations)[:300]}: stderr {stderr[:500]!r}")
+        pytest.fail("\n".join(lines), pytrace=False)
+    # every seed, unmutated, must read (else the fuzzing would only exercise error paths)
+    assert res.counts["ok"] > 0
+    assert wall < 120, f"fuzz run took {wall:.0f} s"
+
+
+def test_harness_detects_every_failure_kind(fz, tmp_path):
+    """The workers misbehave on purpose: each kind of failure must be caught and classified,
+    and the run must go on after a dead or hung worker."""
+    first = fz.Corpus(SEED).n_fixed  # mutated inputs from here
+    kinds = {first: "raise", first + 1: "abort", first + 2: "hang", first + 3: "noise", first + 4: "memory"}
+    res = fz.run_fuzz(cases=list(kinds) + [first + 5], seed=SEED, workers=2, out=tmp_path, timeout=3.0,
+                      selftest=kinds)
+    got = {r.index: r.outcome for r in res.records}
+    assert got[first] == "traceback"
+    assert got[first + 1] == "abort"
+    assert got[first + 2] == "timeout"
+    assert got[first + 3] in ("noisy-ok", "bad-stderr")
+    assert got[first + 4] == "memory"
+    assert got[first + 5] in fz.PASSING
+    assert "RuntimeError: selftest" in next(r for r in res.records if r.index == first).exc
+    for i in kinds:  # kept for reproduction
+        assert list((tmp_path / "failures").glob(f"{i:06d}-*.json"))
