@@ -10,7 +10,7 @@ import math
 import os
 import sys
 
-from .errors import InputError
+from .errors import InputError, printable
 
 #: Voxel spacings outside this range (mm) are refused: 1 nm .. 10 m covers electron microscopy to
 #: whole-body CT; beyond it the physical box overflows or the numbers are a typo.
@@ -82,7 +82,7 @@ def _tf(args, volume):
     tf = load_preset(name)
     if tf.modality == "CT" and volume.unit != "HU":
         unit = f"in {volume.unit}" if volume.unit else "without a unit"
-        print(f"mrviewer: warning: preset {tf.name} is made for CT values in HU, but {volume.source} is "
+        print(f"mrviewer: warning: preset {tf.name} is made for CT values in HU, but {printable(volume.source)} is "
               f"{volume.modality} {unit}: the TF may show nothing or noise; pick a preset for its modality "
               f"(mrviewer presets)", file=sys.stderr)
     return tf
@@ -142,10 +142,10 @@ def cmd_preprocess(args) -> int:
     pre = preprocess(vol, tf, args.budget, block_size=args.block, use_cache=not args.no_cache)
     r = pre.report
     for note in vol.notes + r.warnings:
-        print(f"mrviewer: note: {note}", file=sys.stderr)
+        print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
     total = t_read + pre.timings["metadata"] + pre.timings["pack"]
     nx, ny, nz = vol.shape_xyz
-    print(f"volume   {vol.source}: {nx}x{ny}x{nz} {vol.voxels.dtype}, preset {tf.name}, budget {args.budget:g} MB")
+    print(f"volume   {printable(vol.source)}: {nx}x{ny}x{nz} {vol.voxels.dtype}, preset {tf.name}, budget {args.budget:g} MB")
     print(f"cache    {_cache_status(pre, args.no_cache)}")
     print("pre-processing times  read (s)  block meta-data (s)  LOD + packing (s)  total (s)  reduction")
     print(f"                      {t_read:8.2f}  {pre.timings['metadata']:19.2f}  {pre.timings['pack']:17.2f}"
@@ -215,11 +215,11 @@ def cmd_snapshot(args) -> int:
                                         use_cache=not args.no_cache)
         t_prep = time.perf_counter() - t0
         for note in vol.notes:
-            print(f"mrviewer: note: {note}", file=sys.stderr)
+            print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
         print(f"preset   {tf.name}; mode {args.mode}; backend {_backend_words(rc)}")
         if args.mode != "full":
             for w in obj.report.warnings:
-                print(f"mrviewer: warning: {w}", file=sys.stderr)
+                print(f"mrviewer: warning: {printable(w)}", file=sys.stderr)
             print("blocks per level " + obj.report.level_table().replace("\n", "\n                 "))
             print("         " + obj.report.summary())
         t1 = time.perf_counter()

@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import GLUnavailableError, InputError
+from .errors import GLUnavailableError, InputError, printable
 
 NO_DISPLAY = ("no display: `mrviewer view` opens a window and needs a desktop session (DISPLAY and "
               "WAYLAND_DISPLAY are unset); render images headless with `mrviewer snapshot [PATH] -o OUT.png`")
@@ -1285,7 +1285,7 @@ def run_viewer(volume, tf, args) -> int:
                         interaction_lod=not args.no_interaction_lod, screenshot_dir=args.screenshot_dir,
                         script=script, backend=backend)
         for note in volume.notes + viewer.obj.report.warnings:
-            print(f"mrviewer: note: {note}", file=sys.stderr)
+            print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
         viewer.run()
         if script is not None:
             print(f"mrviewer: script: closed after {viewer.frames} frames; GL resources released", flush=True)

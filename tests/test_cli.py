@@ -235,7 +235,7 @@ def test_snapshot_says_preset_mode_and_backend(tmp_path, capsys, gl_ctx):
 
 
 def test_hu_preset_on_non_hu_data_warns_once_and_default_is_not_hu(tmp_path, capsys):
-    src = tmp_path / "mr_like.npy"
+    src = tmp_path / "mr\x1b[31mlike.npy"        # a control byte in the name is printed escaped
     v = np.zeros((24, 24, 24), np.int16)
     v[6:18, 6:18, 6:18] = 600                    # an MR-like range, no air at -1000
     np.save(src, v)
@@ -243,6 +243,7 @@ def test_hu_preset_on_non_hu_data_warns_once_and_default_is_not_hu(tmp_path, cap
     assert main(base + ["--preset", "CT-Bone"]) == 0
     err = [l for l in capsys.readouterr().err.splitlines() if "warning" in l]
     assert len(err) == 1 and "CT-Bone" in err[0] and "HU" in err[0], err
+    assert "\x1b" not in err[0] and "mr\\x1b[31mlike.npy" in err[0], err
     assert main(base) == 0
     out, err = capsys.readouterr()
     assert "preset   MR-Default" in out and "HU" not in err
