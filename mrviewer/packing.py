@@ -22,24 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .atlas_format import INDEX_INVISIBLE, atlas_dims, index_levels, index_reach  # noqa: F401 (re-exported)
 from .blocking import BlockPyramid, block_coords, gather_level0
-from .lod import LodReport
+from .lod.report import LodReport
 from .skipping import neighbourhood_reduce
-
-#: Level code (low byte of the index's fourth word) of invisible blocks.
-INDEX_INVISIBLE = 0xFF
-
-
-def index_levels(index: np.ndarray) -> np.ndarray:
-    """The level codes (low byte) of index entries; INDEX_INVISIBLE for invisible blocks."""
-    return np.asarray(index)[..., 3] & 0xFF
-
-
-def index_reach(index: np.ndarray) -> np.ndarray:
-    """The reach (bits 8-14): coarsest visible level in each block's 3x3x3 neighbourhood.
-
-    Bit 15 is the skip-whole flag of the uploaded index (:mod:`mrviewer.skipping`)."""
-    return (np.asarray(index)[..., 3] >> 8) & 0x7F
 
 
 def neighbourhood_max_level(levels_grid: np.ndarray) -> np.ndarray:
@@ -76,33 +62,6 @@ class Atlas:
     def shape_xyz(self) -> tuple[int, int, int]:
         z, y, x = self.data.shape
         return x, y, z
-
-
-def atlas_dims(packed_voxels: int, block_size: int, max_texture: int = 2048) -> tuple[int, int, int]:
-    """Atlas size (x, y, z) in texels: a near-smallest, near-cubic grid of slots holding ``packed_voxels``.
-
-    Each axis is a multiple of ``block_size`` and at most ``max_texture``. Among the grids within
-    3 % of the smallest one the most cubic is taken (a prime slot count would otherwise give a
-    1 x k x n sliver).
-    """
-    bs = block_size
-    n = max(1, -(-int(packed_voxels) // bs ** 3))
-    m = max_texture // bs
-    if n > m ** 3:
-        raise ValueError(f"{packed_voxels} voxels do not fit a {max_texture}^3 atlas")
-    g = np.arange(1, m + 1, dtype=np.int64)
-    gx, gy = np.meshgrid(g, g, indexing="ij")
-    gz = -(-n // (gx * gy))
-    ok = gz <= m
-    prod = gx * gy * np.maximum(gz, 1)
-    spread = np.maximum(np.maximum(gx, gy), gz) - np.minimum(np.minimum(gx, gy), gz)
-    # grids with gz > m excluded; within 3 % of the smallest grid: most cubic, then smallest
-    # (a sentinel that cannot overflow: prod < 2^36 and spread < 2^12 for m <= 2^12)
-    best = int(prod[ok].min())
-    near = ok & (prod <= max(best, int(best * 1.03)))
-    key = np.where(near, spread * (2 ** 40) + prod, np.iinfo(np.int64).max)
-    i = np.unravel_index(int(np.argmin(key)), key.shape)
-    return int(gx[i]) * bs, int(gy[i]) * bs, int(max(gz[i], 1)) * bs
 
 
 def _morton_decode(code: np.ndarray, bits: int) -> np.ndarray:
