@@ -34,7 +34,7 @@ import numpy as np
 
 from .camera import Camera, model_matrix
 
-__all__ = ["render_reference", "trilinear", "make_rays", "intersect_unit_box"]
+__all__ = ["render_reference", "trilinear", "make_rays", "intersect_unit_box", "block_contributions"]
 
 #: Gradients weaker than this (normalized value per mm) are unlit (as glsl/shading.glsl).
 GRADIENT_FLOOR = 1e-4
@@ -232,3 +232,79 @@ def _shade(color, p, view_dir, value_u, texel, normal_matrix, material):
     m = np.clip(ln / GRADIENT_FLOOR - 1.0, 0.0, 1.0)[:, None]
     out = np.clip(unlit + (lit - unlit) * m, 0.0, 1.0)
     return np.where((ln < GRADIENT_FLOOR)[:, None], unlit, out)
+
+
+def block_contributions(volume, tf, camera: Camera | None = None, size=(64, 64), step: float = 0.5,
+                        block_size: int = 16, max_alpha: float = 0.99):
+    """Per-block compositing weight of the reference ray caster: (contribution, t_max), each (n_blocks,).
+
+    The same rays, sample lattice, trilinear values, exact TF, eq. 3.1 opacity correction and
+    early ray termination as :func:`render_reference` (without shading or background). Every
+    sample ``s`` lies in the block ``floor(p * dims / block_size)`` (order
+    ``b = (bz * nby + by) * nbx + bx``, as :mod:`mrviewer.blocking`) and adds to it
+
+    * ``contribution[b] += T_s * a_s``: the sample's compositing weight ``(1 - A) a`` (eq. 2.5-2.6),
+      the share of the pixel's colour that the sample gives; summed over all rays, so a block's
+      value is its contribution to the image (in pixel units);
+    * ``t_max[b] = max(t_max[b], T_s)``: the largest transmittance ``T_s = 1 - A`` (before the
+      sample) with which any ray reaches the block; 0 where no sample of any ray falls in it.
+
+    The ground truth for the view-dependent block weights of :mod:`mrviewer.lod.visibility`
+    (Crassin et al. 2009, GigaVoxels, and Hadwiger et al. 2012 measure block use the same way: by
+    what the rays actually reach).
+
+    Parameters
+    ----------
+    volume : Volume
+    tf : TransferFunction
+    camera : Camera (default ``Camera()``)
+    size : (W, H) rays, one per pixel centre of a W x H viewport
+    step : float
+        Step length in voxels of the smallest spacing.
+    block_size : int
+        Block edge in voxels (16).
+    max_alpha : float
+        Early ray termination threshold (the renderer's 0.99; 1.0 to follow every ray to the end).
+
+    Returns
+    -------
+    contribution, t_max : ndarray (n_blocks,) float64
+    """
+    camera = camera or Camera()
+    w, h = int(size[0]), int(size[1])
+    vox = np.asarray(volume.voxels)
+    dims = volume.shape_xyz
+    bs = int(block_size)
+    grid_xyz = np.array([-(-int(n) // bs) for n in dims], dtype=np.int64)      # (nbx, nby, nbz)
+    n_blocks = int(np.prod(grid_xyz))
+    model = model_matrix(dims, volume.affine)
+    o_tex, d_tex, _ = make_rays(model, camera, w, h)
+    t_near, t_far = intersect_unit_box(o_tex, d_tex)
+    dt = float(step) * float(min(volume.spacing))
+    if dt <= 0:
+        raise ValueError("step must be > 0")
+    exponent = dt / float(tf.unit_distance_mm)
+    dims_f = np.array(dims, dtype=np.float64)
+
+    contribution = np.zeros(n_blocks)
+    t_max = np.zeros(n_blocks)
+    alpha = np.zeros(o_tex.shape[0])
+    active = np.flatnonzero(t_near <= t_far)
+    k = 0
+    while active.size:
+        t = t_near[active] + k * dt
+        keep = (t <= t_far[active]) & (alpha[active] < max_alpha)
+        active, t = active[keep], t[keep]
+        if not active.size:
+            break
+        p = o_tex[active] + t[:, None] * d_tex[active]
+        a = np.clip(tf.opacity_at(trilinear(vox, p)), 0.0, 1.0)
+        a = 1.0 - np.power(1.0 - a, exponent)                    # eq. 3.1
+        bxyz = np.clip(np.floor(p * dims_f / bs).astype(np.int64), 0, grid_xyz - 1)
+        b = (bxyz[:, 2] * grid_xyz[1] + bxyz[:, 1]) * grid_xyz[0] + bxyz[:, 0]
+        trans = 1.0 - alpha[active]
+        np.add.at(contribution, b, trans * a)
+        np.maximum.at(t_max, b, trans)
+        alpha[active] += trans * a
+        k += 1
+    return contribution, t_max
