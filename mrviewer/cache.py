@@ -13,9 +13,13 @@ loaded on later runs; LOD selection and packing depend on the TF and are recompu
   checksum, key and version, block size a power of two in 2..256, grid = the blocks
   covering the shape, the level dtype following from the volume dtype, exactly the arrays
   the block size calls for (``bmin``, ``bmax``, ``bmean``, ``hist``, ``level1`` ..
-  ``level{log2(block_size)-1}``) with exactly their shapes and dtypes, every array's
+  ``level{log2(block_size)-1}``, and when the manifest's ``distortion`` object describes them the
+  distortion statistics ``dist_indptr``, ``dist_pair``, ``dist_count``: see
+  :mod:`mrviewer.lod.distortion`) with exactly their shapes and dtypes, every array's
   checksum, value range = (min of ``bmin``, max of ``bmax``), pad value = its minimum, and,
-  when the caller passes them, the volume's own shape, dtype and block size. Anything else
+  when the caller passes them, the volume's own shape, dtype and block size; the statistics'
+  structure (a row pointer from 0 to the stored pairs, nothing at level 0, pairs i < j < bins,
+  counts >= 1 and at most a block's voxels per row). Anything else
   (truncated, corrupt, edited, written by another version) is reported on stderr, treated
   as a miss, deleted and rebuilt; :func:`load` never raises for a bad entry.
 * Writes go to a temporary file ``.tmp-*.npz`` in the cache folder, fsync, then
@@ -54,8 +58,9 @@ import numpy as np
 from .blocking import N_BINS, BlockPyramid, block_grid, check_block_size
 from .errors import InputError
 
-#: Entry format; part of the key. 2: manifest checksum and ``volume_dtype`` added.
-FORMAT_VERSION = 2
+#: Entry format; part of the key. 2: manifest checksum and ``volume_dtype`` added. 3: the distortion
+#: statistics (``distortion`` field, arrays ``dist_indptr``, ``dist_pair``, ``dist_count``).
+FORMAT_VERSION = 3
 
 #: Environment variable of the size limit, in gigabytes (10^9 bytes).
 MAX_GB_ENV = "MRVIEWER_CACHE_MAX_GB"
@@ -70,7 +75,9 @@ _HEX64_RE = re.compile(r"[0-9a-f]{64}")
 #: Manifest fields and their JSON types (exactly these, no others).
 _FIELDS = {"key": str, "version": int, "block_size": int, "grid": list, "shape": list, "dtype": str,
            "volume_dtype": str, "pad_value": (int, float), "value_range": list, "sha256": dict,
-           "manifest_sha256": str}
+           "distortion": (dict, type(None)), "manifest_sha256": str}
+#: Fields of the manifest's ``distortion`` object (exactly these) and their JSON types.
+_DIST_FIELDS = {"n_bins": int, "reconstruction": str, "value_range": list, "nnz": int}
 _MAX_MANIFEST_BYTES = 1 << 20
 #: Zip and .npy header bytes per array, on top of the data, and the manifest with its headers
 #: (about 1.5 kB for 16^3 blocks): the size check before writing.
@@ -136,7 +143,18 @@ def fingerprint(voxels: np.ndarray, spacing, affine, block_size: int) -> str:
 def _arrays(pyr: BlockPyramid) -> dict[str, np.ndarray]:
     arrays = {"bmin": pyr.bmin, "bmax": pyr.bmax, "bmean": pyr.bmean, "hist": pyr.hist}
     arrays.update({f"level{l}": a for l, a in pyr.levels.items()})
+    if pyr.distortion_stats is not None:
+        arrays.update(pyr.distortion_stats.arrays())
     return arrays
+
+
+def _distortion_manifest(pyr: BlockPyramid):
+    """The manifest's ``distortion`` object: what the stored statistics are (None without them)."""
+    st = pyr.distortion_stats
+    if st is None:
+        return None
+    return {"n_bins": int(st.n_bins), "reconstruction": str(st.reconstruction),
+            "value_range": [float(v) for v in st.value_range], "nnz": int(st.nnz)}
 
 
 def _sha(a: np.ndarray) -> str:
@@ -179,6 +197,7 @@ def save(pyr: BlockPyramid, key: str) -> Path:
         "volume_dtype": np.dtype(pyr.bmin.dtype).str, "pad_value": float(pyr.pad_value),
         "value_range": [float(v) for v in pyr.value_range],
         "sha256": {k: _sha(a) for k, a in arrays.items()},
+        "distortion": _distortion_manifest(pyr),
     }
     manifest["manifest_sha256"] = manifest_digest(manifest)
     blob = np.frombuffer(json.dumps(manifest).encode(), dtype=np.uint8)
@@ -354,11 +373,54 @@ def _validate(m: dict, files: list[str], key: str, shape, dtype, block_size) -> 
     want = {"bmin": ((nb,), vdt), "bmax": ((nb,), vdt), "bmean": ((nb,), np.dtype(np.float32)),
             "hist": ((nb, N_BINS // 8), np.dtype(np.uint8))}
     want.update({f"level{l}": ((nb,) + (bs >> l,) * 3, ldt) for l in range(1, n_levels)})
+    want.update(_validate_distortion(m["distortion"], vr, nb, n_levels, bs))
     sha = m["sha256"]
     _check(set(sha) == set(want), f"manifest lists arrays {sorted(sha)}, block size {bs} needs {sorted(want)}")
     _check(all(isinstance(v, str) and _HEX64_RE.fullmatch(v) for v in sha.values()), "bad checksum strings")
     _check(set(files) == set(want) | {"manifest"}, f"entry holds arrays {sorted(files)}, expected {sorted(want)}")
     return want
+
+
+def _validate_distortion(d, value_range, nb: int, n_levels: int, bs: int) -> dict[str, tuple]:
+    """The ``distortion`` object checked in itself; the statistics' arrays' expected (shape, dtype)."""
+    if d is None:
+        return {}
+    from .lod.distortion import MAX_BINS, RECONSTRUCTIONS, count_dtype
+    missing, extra = set(_DIST_FIELDS) - set(d), set(d) - set(_DIST_FIELDS)
+    _check(not missing and not extra, f"'distortion' has fields {sorted(d)}, expected {sorted(_DIST_FIELDS)}")
+    for name, typ in _DIST_FIELDS.items():
+        _check(isinstance(d[name], typ) and not isinstance(d[name], bool), f"'distortion.{name}' is not a JSON {typ}")
+    _check(2 <= d["n_bins"] <= MAX_BINS, f"'distortion.n_bins' {d['n_bins']} is not in 2..{MAX_BINS}")
+    _check(d["reconstruction"] in RECONSTRUCTIONS, f"'distortion.reconstruction' {d['reconstruction']!r} is unknown")
+    dr = d["value_range"]
+    _check(len(dr) == 2 and all(_is_num(x) for x in dr), "'distortion.value_range' is not two numbers")
+    _check(value_range[0] <= dr[0] <= dr[1] <= value_range[1],
+           f"'distortion.value_range' {dr} is not within the value range {value_range}")
+    _check(d["nnz"] >= 0, "'distortion.nnz' is negative")
+    return {"dist_indptr": ((nb * n_levels + 1,), np.dtype(np.int64)),
+            "dist_pair": ((d["nnz"],), np.dtype(np.uint16)), "dist_count": ((d["nnz"],), count_dtype(bs))}
+
+
+def _load_distortion(d, arrays, pyr_range, volume_dtype, bs: int, nb: int, n_levels: int, bmin, bmax):
+    """DistortionStats from checked arrays, after the structural checks the checksums cannot make."""
+    if d is None:
+        return None
+    from .lod.distortion import DistortionStats
+    ip, pair, count = arrays["dist_indptr"], arrays["dist_pair"], arrays["dist_count"]
+    k, nnz = d["n_bins"], d["nnz"]
+    _check(ip[0] == 0 and ip[-1] == nnz and not np.any(np.diff(ip) < 0),
+           "'dist_indptr' is not a row pointer over the stored pairs")
+    _check(not np.any(np.diff(ip)[::n_levels]), "'dist_indptr' gives level 0 a distortion")
+    i, j = np.divmod(pair.astype(np.int64), k)
+    _check(not np.any(i >= j) and not np.any(j >= k), "'dist_pair' holds a pair that is not i < j < n_bins")
+    _check(not np.any(count == 0), "'dist_count' holds a zero count")
+    if nnz:
+        rows = np.add.reduceat(count.astype(np.int64), ip[:-1][np.diff(ip) > 0])
+        _check(not np.any(rows > bs ** 3), "'dist_count' counts more voxels than a block holds")
+    return DistortionStats(n_bins=k, value_range=(float(d["value_range"][0]), float(d["value_range"][1])),
+                           data_range=pyr_range, integer=bool(np.issubdtype(volume_dtype, np.integer)),
+                           reconstruction=d["reconstruction"], block_size=bs, n_blocks=nb, n_levels=n_levels,
+                           indptr=ip, pair=pair, count=count, bmin=bmin, bmax=bmax)
 
 
 def load(key: str, *, shape=None, dtype=None, block_size: int | None = None) -> BlockPyramid | None:
@@ -394,10 +456,13 @@ def load(key: str, *, shape=None, dtype=None, block_size: int | None = None) -> 
                f"value range {vr} is not the blocks' range [{bmin.min()}, {bmax.max()}]")
         _check(not np.any(bmin > bmax), "a block minimum exceeds its maximum")
         levels = {int(k[5:]): a for k, a in arrays.items() if k.startswith("level")}
+        nb, n_levels = math.prod(m["grid"]), int(np.log2(m["block_size"])) + 1
+        stats = _load_distortion(m["distortion"], arrays, (float(vr[0]), float(vr[1])), bmin.dtype,
+                                 m["block_size"], nb, n_levels, bmin, bmax)
         pyr = BlockPyramid(block_size=m["block_size"], grid=tuple(m["grid"]), shape=tuple(m["shape"]),
                            dtype=np.dtype(m["dtype"]), pad_value=float(m["pad_value"]),
                            value_range=(float(vr[0]), float(vr[1])), levels=levels, bmin=bmin, bmax=bmax,
-                           bmean=arrays["bmean"], hist=arrays["hist"])
+                           bmean=arrays["bmean"], hist=arrays["hist"], distortion_stats=stats)
     except Exception as exc:  # corrupt / truncated / edited / foreign entry: never trusted
         print(f"mrviewer: cache entry {path} is invalid ({exc}); rebuilding it", file=sys.stderr)
         try:  # unless a concurrent writer has replaced it meanwhile

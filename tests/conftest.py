@@ -63,6 +63,16 @@ def pytest_report_header(config):
     return lines
 
 
+@pytest.fixture
+def cache_env(tmp_path, monkeypatch):
+    """A private pre-processing cache folder (MRVIEWER_CACHE) with the default size limit."""
+    from mrviewer import cache
+    folder = tmp_path / "cache"
+    monkeypatch.setenv("MRVIEWER_CACHE", str(folder))
+    monkeypatch.delenv(cache.MAX_GB_ENV, raising=False)
+    return folder
+
+
 @pytest.fixture(scope="session")
 def gl_ctx():
     """A headless OpenGL 3.3+ context through EGL (Mesa llvmpipe on CI). Never skips: no GL fails."""

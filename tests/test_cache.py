@@ -41,14 +41,6 @@ def make_volume(shape=(40, 36, 50), seed=0, spacing=SPACING) -> Volume:
     return Volume(np.clip(np.rint(v), -1024, 3071).astype(np.int16), spacing, affine, modality="CT", unit="HU")
 
 
-@pytest.fixture
-def cache_env(tmp_path, monkeypatch):
-    folder = tmp_path / "cache"
-    monkeypatch.setenv("MRVIEWER_CACHE", str(folder))
-    monkeypatch.delenv(cache.MAX_GB_ENV, raising=False)
-    return folder
-
-
 def run(vol, **kw):
     return preprocess(vol, tf_bone(), 0.05, progress=False, **kw)
 
@@ -64,6 +56,15 @@ def assert_same(a, b):
         assert pa.levels[l].dtype == pb.levels[l].dtype and np.array_equal(pa.levels[l], pb.levels[l])
     assert (pa.block_size, pa.grid, pa.shape, np.dtype(pa.dtype), pa.pad_value, pa.value_range) == \
            (pb.block_size, pb.grid, pb.shape, np.dtype(pb.dtype), pb.pad_value, pb.value_range)
+    sa, sb = pa.distortion_stats, pb.distortion_stats      # the distortion statistics travel with it
+    assert (sa is None) == (sb is None)
+    if sa is not None:
+        for name in ("indptr", "pair", "count", "bmin", "bmax"):
+            x, y = getattr(sa, name), getattr(sb, name)
+            assert x.dtype == y.dtype and np.array_equal(x, y), name
+        assert (sa.n_bins, sa.value_range, sa.data_range, sa.integer, sa.reconstruction, sa.block_size,
+                sa.n_blocks, sa.n_levels) == (sb.n_bins, sb.value_range, sb.data_range, sb.integer,
+                                              sb.reconstruction, sb.block_size, sb.n_blocks, sb.n_levels)
     for name in ("data", "index", "means", "levels"):
         assert np.array_equal(getattr(a.atlas, name), getattr(b.atlas, name)), name
     assert a.report.counts == b.report.counts and a.report.atlas_shape == b.report.atlas_shape
@@ -272,7 +273,8 @@ def test_entry_is_a_plain_npz_with_manifest(cache_env):
     res = run(make_volume(seed=22))
     with zipfile.ZipFile(res.cache_path) as zf:
         names = set(zf.namelist())
-    assert {"manifest.npy", "bmin.npy", "bmax.npy", "bmean.npy", "hist.npy", "level1.npy"} <= names
+    assert {"manifest.npy", "bmin.npy", "bmax.npy", "bmean.npy", "hist.npy", "level1.npy",
+            "dist_indptr.npy", "dist_pair.npy", "dist_count.npy"} <= names
     with np.load(res.cache_path, allow_pickle=False) as z:
         m = json.loads(bytes(z["manifest"]).decode())
         assert all(z[k].dtype != object for k in z.files)
@@ -404,6 +406,53 @@ EDITS = {
     "sha-not-hex": (lambda m, a: m["sha256"].__setitem__("bmin", "xyz"), "digest", "checksum strings"),
     "manifest-emptied": (lambda m, a: (m.clear(), m.__setitem__("x", 1)), "none", "lacks"),
 }
+
+
+def _dist_level0(m, a):
+    """Give a block's level-0 row the pairs of its level-1 row: a valid row pointer, but D[b, 0] != 0."""
+    ip = a["dist_indptr"].copy()
+    L = int(np.log2(m["block_size"])) + 1
+    b = int(np.flatnonzero(ip[1::L][:len(ip) // L] < ip[2::L][:len(ip) // L])[0])   # a block with level-1 pairs
+    ip[b * L + 1] = ip[b * L + 2]
+    a["dist_indptr"] = ip
+
+
+def _dist_first(name, f):
+    def mutate(m, a):
+        x = a[name].copy()
+        x[0] = f(x[0], m)
+        a[name] = x
+    return mutate
+
+
+# the distortion statistics (mrviewer.lod.distortion): resealed, so that only the structure can tell
+EDITS.update({
+    "dist-dropped": (lambda m, a: a.pop("dist_pair"), "all", "manifest lists arrays"),
+    "dist-dropped-kept-in-manifest": (lambda m, a: a.pop("dist_count"), "digest", "entry holds arrays"),
+    "dist-manifest-null": (lambda m, a: m.__setitem__("distortion", None), "all", "manifest lists arrays"),
+    "dist-manifest-missing": (lambda m, a: m.pop("distortion"), "all", "lacks ['distortion']"),
+    "dist-manifest-list": (lambda m, a: m.__setitem__("distortion", [1]), "all", "'distortion' is not"),
+    "dist-field-extra": (lambda m, a: m["distortion"].__setitem__("x", 1), "all", "'distortion' has fields"),
+    "dist-bins-1": (lambda m, a: m["distortion"].__setitem__("n_bins", 1), "all", "n_bins"),
+    "dist-bins-float": (lambda m, a: m["distortion"].__setitem__("n_bins", 256.0), "all", "n_bins"),
+    "dist-reconstruction": (lambda m, a: m["distortion"].__setitem__("reconstruction", "cubic"), "all",
+                            "reconstruction"),
+    "dist-range-outside": (lambda m, a: m["distortion"].__setitem__("value_range", [-5000, 0]), "all",
+                           "not within"),
+    "dist-nnz": (lambda m, a: m["distortion"].__setitem__("nnz", m["distortion"]["nnz"] + 1), "all",
+                 "array 'dist_pair'"),
+    "dist-count-dtype": (lambda m, a: a.__setitem__("dist_count", a["dist_count"].astype(np.uint32)), "all",
+                         "array 'dist_count'"),
+    "dist-indptr-short": (lambda m, a: a.__setitem__("dist_indptr", a["dist_indptr"][:-1].copy()), "all",
+                          "array 'dist_indptr'"),
+    "dist-count-forged": (_dist_first("dist_count", lambda v, m: v + 1), "digest", "checksum mismatch in 'dist_count'"),
+    "dist-count-zero": (_dist_first("dist_count", lambda v, m: 0), "all", "zero count"),
+    "dist-count-huge": (_dist_first("dist_count", lambda v, m: 60000), "all", "more voxels than a block"),
+    "dist-pair-diagonal": (_dist_first("dist_pair", lambda v, m: (v // m["distortion"]["n_bins"]) * 
+                                       (m["distortion"]["n_bins"] + 1)), "all", "not i < j"),
+    "dist-indptr-start": (_dist_first("dist_indptr", lambda v, m: 1), "all", "row pointer"),
+    "dist-level0": (_dist_level0, "all", "level 0"),
+})
 
 
 def _manifest_replace(raw: bytes):
@@ -592,7 +641,9 @@ def test_lru_eviction_order(cache_env, monkeypatch):
     vols = [make_volume(seed=50 + i) for i in range(5)]
     paths = [Path(run(v).cache_path) for v in vols[:4]]      # A, B, C, D
     sizes = [p.stat().st_size for p in paths]
-    assert max(sizes) - min(sizes) < 0.01 * min(sizes)       # same shape: about the same size
+    # same shape: about the same size (the sparse distortion statistics vary a few % with the data;
+    # the eviction below needs only 4 * min > 3.5 * max)
+    assert max(sizes) - min(sizes) < 0.05 * min(sizes)
     for i, p in enumerate(paths):                            # A used longest ago ... D most recently
         _age(p, 400 - 100 * i)
     mtime_a = paths[0].stat().st_mtime
