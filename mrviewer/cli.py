@@ -130,6 +130,10 @@ def _add_pre_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--budget", type=_budget, default=32.0, help="texture budget in MB of atlas data (default 32)")
     p.add_argument("--block", type=_block, default=16, help="block edge in voxels, a power of two 2..128 (default 16)")
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the pre-processing cache")
+    p.add_argument("--lod", choices=("thesis", "tf", "view"), default=None,
+                   help="LOD strategy: thesis (shared histogram bins, the thesis's), tf (TF-space distortion), "
+                        "view (distortion weighted by visibility from the camera); default view where a camera "
+                        "is known (snapshot, view), tf for preprocess")
 
 
 def cmd_preprocess(args) -> int:
@@ -139,7 +143,14 @@ def cmd_preprocess(args) -> int:
     vol = _read(args)
     t_read = time.perf_counter() - t0
     tf = _tf(args, vol)
-    pre = preprocess(vol, tf, args.budget, block_size=args.block, use_cache=not args.no_cache)
+    view = None
+    if args.lod == "view":
+        from .camera import Camera, model_matrix
+        from .lod.strategy import View
+        view = View(Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom),
+                    model_matrix(vol.shape_xyz, vol.affine), (512, 512))
+    pre = preprocess(vol, tf, args.budget, block_size=args.block, use_cache=not args.no_cache,
+                     lod=args.lod or "tf", view=view)
     r = pre.report
     for note in vol.notes + r.warnings:
         print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
@@ -212,7 +223,7 @@ def cmd_snapshot(args) -> int:
             obj = VolumeRenderObject(ctx, vol, tf, camera, block_size=args.block)
         else:
             obj = MultiResolutionObject(ctx, vol, tf, camera, budget_mb=args.budget, block_size=args.block,
-                                        use_cache=not args.no_cache)
+                                        use_cache=not args.no_cache, lod=args.lod, lod_size=args.size)
         t_prep = time.perf_counter() - t0
         for note in vol.notes:
             print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
@@ -333,6 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("preprocess", help="blocking, pyramid, LOD and packing; prints the times and the blocks per level")
     _add_volume_args(p)
     _add_pre_args(p)
+    _add_view_args(p)                  # the camera of --lod view
     p.set_defaults(func=cmd_preprocess)
 
     p = sub.add_parser("cache", help="the pre-processing cache: info (entries, size, limit) or clear")

@@ -230,6 +230,11 @@ class MultiResolutionObject(VolumeRenderObject):
         With ``levels``: pack the invisible blocks too (no mean fall-back; eq. 4.6 tests).
     use_cache : bool
         Use the fingerprint cache for the pyramid.
+    lod : {"thesis", "tf", "view"}, optional
+        The LOD strategy (:mod:`mrviewer.lod.strategy`); default ``view`` when a ``camera`` is
+        given (the levels are chosen for it; :meth:`set_view` chooses them again), else ``tf``.
+    lod_size : (int, int)
+        The viewport the ``view`` strategy assumes (its aspect ratio frames the camera).
     incremental : bool
         Re-pack incrementally on TF / budget changes (:func:`mrviewer.packing.repack`): blocks
         whose level is unchanged stay where they are, only the blocks whose visibility or level
@@ -242,7 +247,12 @@ class MultiResolutionObject(VolumeRenderObject):
 
     def __init__(self, ctx, volume, tf, camera: Camera | None = None, *, budget_mb: float = 32.0,
                  block_size: int = 16, use_cache: bool = True, force_level: int | None = None,
-                 levels=None, pack_invisible: bool = False, progress: bool = True, incremental: bool = False):
+                 levels=None, pack_invisible: bool = False, progress: bool = True, incremental: bool = False,
+                 lod: str | None = None, lod_size=(512, 512)):
+        from .lod.strategy import check_strategy, default_strategy
+        self.lod = check_strategy(lod or default_strategy(camera))
+        self.lod_camera = camera
+        self.lod_size = tuple(int(v) for v in lod_size)
         self.incremental = incremental
         self._written = None       # block ids the last incremental re-pack wrote (only those are uploaded)
         #: What the last re-pack did: incremental (bool), blocks written, LOD + pack and upload seconds.
@@ -275,12 +285,12 @@ class MultiResolutionObject(VolumeRenderObject):
         if (self.incremental and self.pre is not None and self._atlas is not None and self.force_level is None
                 and self.levels_override is None):
             from dataclasses import replace
-            from .lod import select_lod
+            from .lod.strategy import select_levels
             from .packing import repack
             from .pipeline import bytes_per_voxel
-            levels, report = select_lod(self.pre.pyramid, self.tf, self.budget_mb,
-                                        bytes_per_voxel=bytes_per_voxel(self.volume.voxels.dtype),
-                                        max_texture=self.max_texture)
+            levels, report = select_levels(self.pre.pyramid, self.tf, self.budget_mb, strategy=self.lod,
+                                           view=self._lod_view(), bytes_per_voxel=bytes_per_voxel(self.volume.voxels.dtype),
+                                           max_texture=self.max_texture)
             res = repack(self.pre.atlas, self.volume.voxels, self.pre.pyramid, levels, report)
             if res is not None:
                 atlas, self._written = res
@@ -292,9 +302,29 @@ class MultiResolutionObject(VolumeRenderObject):
                               use_cache=self.use_cache, max_texture=self.max_texture,
                               force_level=self.force_level, levels=self.levels_override,
                               pack_invisible=self.pack_invisible, progress=self.progress,
-                              pyramid=self.pre.pyramid if self.pre is not None else None)
+                              pyramid=self.pre.pyramid if self.pre is not None else None,
+                              lod=self.lod, view=self._lod_view())
         self.last_repack = {"incremental": False, "written": int((self.pre.atlas.levels >= 0).sum()),
                             "pack_s": time.perf_counter() - t0}
+
+    def _lod_view(self):
+        """The View the ``view`` strategy chooses for (None for the other strategies)."""
+        if self.lod != "view":
+            return None
+        from .camera import model_matrix
+        from .lod.strategy import View
+        camera = self.lod_camera if self.lod_camera is not None else Camera()
+        return View(camera, model_matrix(self.volume.shape_xyz, self.volume.affine), self.lod_size)
+
+    def set_view(self, camera: Camera, size=None) -> None:
+        """Choose the ``view`` LOD again for ``camera`` (and viewport ``size``) and re-pack (incrementally
+        where the object is incremental); nothing to do for the other strategies."""
+        self.lod_camera = camera
+        if size is not None:
+            self.lod_size = tuple(int(v) for v in size)
+        if self.lod == "view":
+            self._repack()
+            self._upload_index()
 
     def _upload_index(self) -> None:
         if self.pre is None or self.pre.report is None:

@@ -17,7 +17,8 @@ import numpy as np
 
 from . import cache as _cache
 from .blocking import BlockPyramid, build_pyramid
-from .lod import LodReport, select_lod
+from .lod import LodReport
+from .lod.strategy import default_strategy, select_levels
 from .packing import Atlas, pack
 
 
@@ -43,30 +44,44 @@ def bytes_per_voxel(dtype) -> int:
     return 1 if np.dtype(dtype).itemsize == 1 and np.issubdtype(dtype, np.integer) else 2
 
 
-def load_or_build_pyramid(volume, block_size: int = 16, *, use_cache: bool = True, progress: bool = True):
+def load_or_build_pyramid(volume, block_size: int = 16, *, use_cache: bool = True, progress: bool = True,
+                          distortion: bool = True):
     """The volume's BlockPyramid from the fingerprint cache, or built (and cached). Returns (pyramid, hit, path)."""
-    pyr, status, path = load_or_build_pyramid_status(volume, block_size, use_cache=use_cache, progress=progress)
+    pyr, status, path = load_or_build_pyramid_status(volume, block_size, use_cache=use_cache, progress=progress,
+                                                     distortion=distortion)
     return pyr, status == "hit", path
 
 
-def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: bool = True, progress: bool = True):
+def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: bool = True, progress: bool = True,
+                                 distortion: bool = True):
     """Like :func:`load_or_build_pyramid`, returning (pyramid, cache_status, path); path None unless stored.
+
+    With ``distortion`` (default) the pyramid carries ``distortion_stats``
+    (:func:`mrviewer.lod.distortion.distortion_stats`, trilinear, :data:`~mrviewer.lod.distortion.DEFAULT_BINS`
+    bins over :func:`~mrviewer.lod.distortion.default_value_range`), built with it and stored in the same
+    cache entry; a cached entry without them gets them added and is written again (status "written").
 
     A failed write is reported on stderr and in the status, never raised; a bad
     ``$MRVIEWER_CACHE_MAX_GB`` raises InputError before any work.
     """
     key = None
+    pyr = None
     if use_cache:
         _cache.max_bytes()  # a bad limit fails now, not after the build
         key = _cache.fingerprint(volume.voxels, volume.spacing, volume.affine, block_size)
         pyr = _cache.load(key, shape=volume.voxels.shape, dtype=volume.voxels.dtype, block_size=block_size)
-        if pyr is not None:
+        if pyr is not None and (pyr.distortion_stats is not None or not distortion):
             return pyr, "hit", str(_cache.entry_path(key))
-    from tqdm import tqdm
-    nbz = -(-volume.voxels.shape[0] // block_size)
-    with tqdm(total=nbz, desc="blocking + pyramid", unit="block row", file=sys.stderr,
-              disable=None if progress else True, leave=False) as bar:
-        pyr = build_pyramid(volume.voxels, block_size, progress=bar.update)
+    if pyr is None:
+        from tqdm import tqdm
+        nbz = -(-volume.voxels.shape[0] // block_size)
+        with tqdm(total=nbz, desc="blocking + pyramid", unit="block row", file=sys.stderr,
+                  disable=None if progress else True, leave=False) as bar:
+            pyr = build_pyramid(volume.voxels, block_size, progress=bar.update)
+    if distortion:
+        from .lod.distortion import distortion_stats, default_value_range
+        pyr.distortion_stats = distortion_stats(volume.voxels, pyr,
+                                                value_range=default_value_range(pyr, volume.modality))
     if not use_cache:
         return pyr, "off", None
     try:
@@ -78,8 +93,12 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
 
 def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use_cache: bool = True,
                max_texture: int = 2048, force_level: int | None = None, progress: bool = True,
-               pyramid: BlockPyramid | None = None, levels=None, pack_invisible: bool = False) -> Preprocessed:
+               pyramid: BlockPyramid | None = None, levels=None, pack_invisible: bool = False,
+               lod: str | None = None, view=None) -> Preprocessed:
     """Run blocking/pyramid (or the cache), LOD selection under ``budget_mb`` and packing.
+
+    ``lod`` is the strategy (:mod:`mrviewer.lod.strategy`: ``thesis``, ``tf``, ``view``; default
+    ``view`` when a ``view`` (:class:`mrviewer.lod.strategy.View`) is given, else ``tf``).
 
     ``levels`` (n_blocks,) overrides the LOD selection for visible blocks (tests, experiments):
     invisible blocks stay invisible, visible ones take the given level; with ``pack_invisible``
@@ -90,9 +109,16 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
     if pyramid is None:
         pyramid, status, path = load_or_build_pyramid_status(volume, block_size, use_cache=use_cache,
                                                              progress=progress)
+    strategy = lod or default_strategy(view)
+    if strategy != "thesis" and force_level is None and getattr(pyramid, "distortion_stats", None) is None:
+        from dataclasses import replace
+        from .lod.distortion import default_value_range, distortion_stats
+        pyramid = replace(pyramid, distortion_stats=distortion_stats(
+            volume.voxels, pyramid, value_range=default_value_range(pyramid, volume.modality)))
     t1 = time.perf_counter()
-    levels_sel, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
-                                max_texture=max_texture, force_level=force_level)
+    levels_sel, report = select_levels(pyramid, tf, budget_mb, strategy=strategy, view=view,
+                                       bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
+                                       max_texture=max_texture, force_level=force_level)
     if levels is not None:
         from .lod import relevel
         if np.ndim(levels) == 0:

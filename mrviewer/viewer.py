@@ -44,6 +44,7 @@ import os
 import select
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -433,9 +434,12 @@ class Viewer:
 
     def __init__(self, wnd, volume, tf, *, mode="ii", budget_mb=32.0, block_size=16, use_cache=True,
                  step=0.5, shading=True, background=(0.10, 0.10, 0.12, 1.0), camera=None,
-                 interaction_lod=True, screenshot_dir=".", script: Script | None = None, backend="auto"):
+                 interaction_lod=True, screenshot_dir=".", script: Script | None = None, backend="auto",
+                 lod: str | None = None):
         """``backend``: the ray caster's, ``"auto"`` (:func:`mrviewer.raycast.choose_backend`: compute
-        on a GPU with GL 4.3, fragment on llvmpipe or GL < 4.3), ``"fragment"`` or ``"compute"``."""
+        on a GPU with GL 4.3, fragment on llvmpipe or GL < 4.3), ``"fragment"`` or ``"compute"``.
+        ``lod``: the LOD strategy (:mod:`mrviewer.lod.strategy`), default ``view``: the levels are
+        chosen for the camera, and chosen again (an incremental re-pack) each time the view settles."""
         import moderngl
         from imgui_bundle import imgui
         from .camera import Camera
@@ -477,8 +481,11 @@ class Viewer:
         self.budget = float(budget_mb)
         self.tf = tf
         t0 = time.perf_counter()
-        self.obj = MultiResolutionObject(self.ctx, volume, tf, budget_mb=self.budget, block_size=block_size,
-                                         use_cache=use_cache, incremental=True)
+        self.obj = MultiResolutionObject(self.ctx, volume, tf, replace(self.camera), budget_mb=self.budget,
+                                         block_size=block_size, use_cache=use_cache, incremental=True,
+                                         lod=lod or "view", lod_size=self.area_px())
+        self._lod_key = self._view_key()   # the view the levels were chosen for
+        self.last_relod = None             # seconds of the last re-LOD + re-pack + upload on a settled view
         self.prep_seconds = time.perf_counter() - t0
         self._packed = (tf, self.budget)
         self.rc = RayCaster(self.ctx, backend=self.backend)
@@ -867,7 +874,25 @@ class Viewer:
             self._refined_info = f"{s.mode} {aw}x{ah} step {s.step:g}: {r.seconds * 1000:.0f} ms in {r.strips} strip(s)"
             self._refine = None
 
+    def _view_key(self):
+        c = self.camera
+        return (c.azimuth, c.elevation, c.zoom, tuple(c.pan), tuple(self.area_px()))
+
+    def _relod_if_view_moved(self) -> bool:
+        """On a settled view that differs from the one the ``view`` LOD was chosen for: choose the
+        levels for this view and re-pack incrementally (only changed blocks are uploaded)."""
+        if self.obj.lod != "view" or self.interacting() or self._view_key() == self._lod_key:
+            return False
+        t0 = time.perf_counter()
+        self.obj.set_view(replace(self.camera), self.area_px())
+        self.last_relod = time.perf_counter() - t0
+        self._lod_key = self._view_key()
+        self.pack_version += 1
+        return True
+
     def _update_volume(self) -> None:
+        if self._relod_if_view_moved():
+            self.status(f"LOD chosen for this view in {self.last_relod * 1000:.0f} ms")
         lo_key, hi_key = self._keys()
         if self._shown_key == hi_key:
             return
@@ -964,7 +989,7 @@ class Viewer:
             "blocks_per_level": list(map(int, r.counts)), "invisible": int(r.invisible),
             "reduction": float(r.reduction), "atlas_mb": float(r.atlas_mb),
             "last_repack_s": None if self.last_repack is None else self.last_repack[1],
-            "last_repack": dict(self.obj.last_repack),
+            "last_repack": dict(self.obj.last_repack), "lod": self.obj.lod, "last_relod_s": self.last_relod,
             "lo": self._lo_info, "refined": self._refined_info, "fps": self._fps,
             "window": list(self.wnd.size), "buffer": list(self.wnd.buffer_size), "area_px": list(self.area_px()),
             "panel_px": int(round(self.panel_width() * self.wnd.pixel_ratio)),
@@ -1162,6 +1187,8 @@ class Viewer:
                     + f"{info.get('written', 0)} blocks written and uploaded"
             self._wrapped(f"re-packed in {self.last_repack[1] * 1000:.0f} ms{what}", disabled=True)
         r = self.obj.report
+        relod = "" if self.last_relod is None else f", re-chosen on settle in {self.last_relod * 1000:.0f} ms"
+        self._wrapped(f"LOD {self.obj.lod}{relod}")
         self._wrapped("  ".join(f"B{i} {c}" for i, c in enumerate(r.counts)))
         self._wrapped(f"invisible {r.invisible} of {r.n_blocks} blocks ({r.block_size}^3)")
         ax, ay, az = r.atlas_shape
@@ -1283,7 +1310,7 @@ def run_viewer(volume, tf, args) -> int:
                         background=args.background,
                         camera=Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom),
                         interaction_lod=not args.no_interaction_lod, screenshot_dir=args.screenshot_dir,
-                        script=script, backend=backend)
+                        script=script, backend=backend, lod=args.lod)
         for note in volume.notes + viewer.obj.report.warnings:
             print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
         viewer.run()

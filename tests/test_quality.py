@@ -58,7 +58,7 @@ def test_multiresolution_quality_against_full(gl_ctx, rc, ct, preset, tmp_path, 
         full.release()
     assert ref[..., 3].mean() > 0.2
     for budget in (16, 4):
-        multi = MultiResolutionObject(gl_ctx, vol, tf, budget_mb=budget, progress=False)
+        multi = MultiResolutionObject(gl_ctx, vol, tf, budget_mb=budget, progress=False, lod="thesis")
         try:
             r = multi.report
             assert r.atlas_mb <= budget

@@ -1,0 +1,104 @@
+"""The three LOD strategies and the one entry point that runs them.
+
+* ``thesis`` -- the thesis's selection (:mod:`.thesis`): blocks lowered by the number of
+  histogram bins they share with the TF's opaque bins (Towfeek 2007, section 3.3). Kept as
+  the thesis's reproduction.
+* ``tf`` -- the TF-space distortion D[b, l] alone (:mod:`.distortion`; Ljung et al. 2004):
+  minimise sum_b D[b, l_b] under the budget (:mod:`.allocation`).
+* ``view`` -- the distortion weighted by the block's visibility from a camera,
+  W[b] = T^2 (:mod:`.visibility`; ray-guided refinement after Crassin et al. 2009 and Hadwiger
+  et al. 2012): minimise sum_b W'[b] D[b, l_b] with W' = (1 - f) W + f W_floor, where the floor
+  W_floor (the largest transmittance over the six axis directions) keeps views the levels were
+  not chosen for from falling apart.
+
+The default is ``view`` where a camera is known (snapshot, viewer) and ``tf`` otherwise
+(:func:`default_strategy`); every LOD report names the strategy that ran.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .report import LodReport
+
+STRATEGIES = ("thesis", "tf", "view")
+
+#: Share of the view-independent floor in the ``view`` weights (``W' = (1 - f) W + f W_floor``).
+FLOOR_SHARE = 0.05
+
+
+@dataclass(frozen=True)
+class View:
+    """The camera a ``view`` LOD is chosen for: the camera, the volume's model matrix, the viewport."""
+
+    camera: object
+    model: np.ndarray
+    size: tuple[int, int] = (512, 512)
+
+
+def default_strategy(view: View | None) -> str:
+    """``view`` where a camera is known, else ``tf``."""
+    return "view" if view is not None else "tf"
+
+
+def check_strategy(strategy: str) -> str:
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown LOD strategy {strategy!r}; use one of {', '.join(STRATEGIES)}")
+    return strategy
+
+
+def block_costs(pyramid, tf, strategy: str, view: View | None = None, *, floor_share: float = FLOOR_SHARE):
+    """The cost table (n_blocks, n_levels) the allocation minimises: D for ``tf``, W' D for ``view``."""
+    from .distortion import distortion_table
+    D = distortion_table(pyramid_stats(pyramid), tf)
+    if strategy == "tf":
+        return D
+    if view is None:
+        raise ValueError("the 'view' LOD strategy needs a camera (View)")
+    from .visibility import block_weights, floor_weights
+    w = block_weights(pyramid, tf, view.camera, view.model, view.size)
+    if floor_share > 0:
+        w = (1.0 - floor_share) * w + floor_share * floor_weights(pyramid, tf, view.model)
+    return D * w[:, None]
+
+
+def pyramid_stats(pyramid):
+    """The TF-independent distortion statistics of a pyramid (built with it, cached with it)."""
+    stats = getattr(pyramid, "distortion_stats", None)
+    if stats is None:
+        raise ValueError("this pyramid has no distortion statistics; build it with "
+                         "mrviewer.pipeline.load_or_build_pyramid")
+    return stats
+
+
+def select_levels(pyramid, tf, budget_mb: float, *, strategy: str = "thesis", view: View | None = None,
+                  bytes_per_voxel: int = 2, max_texture: int = 2048,
+                  force_level: int | None = None) -> tuple[np.ndarray, LodReport]:
+    """Levels per block (``INVISIBLE`` = -1) under ``budget_mb`` by ``strategy``, and the report.
+
+    ``thesis`` is :func:`mrviewer.lod.thesis.select_lod`; ``tf`` and ``view`` allocate by
+    :func:`mrviewer.lod.allocation.allocate` on :func:`block_costs`. ``force_level`` puts every
+    visible block at one level, whatever the strategy (tests; eq. 4.6).
+    """
+    from .thesis import block_visibility, select_lod
+    check_strategy(strategy)
+    if strategy == "thesis" or force_level is not None:
+        levels, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bytes_per_voxel,
+                                    max_texture=max_texture, force_level=force_level)
+        return levels, replace(report, strategy=strategy)
+    from .allocation import allocate, allocation_report
+    bs = pyramid.block_size
+    budget_mb = float(budget_mb)
+    cap_voxels = (max_texture // bs) ** 3 * bs ** 3
+    budget_voxels = int(min(budget_mb * 2 ** 20 / bytes_per_voxel, cap_voxels))
+    warnings = []
+    if budget_mb * 2 ** 20 / bytes_per_voxel > cap_voxels:
+        warnings.append(f"budget capped to {cap_voxels * bytes_per_voxel / 2**20:.0f} MB: "
+                        f"the GPU's 3-D textures are at most {max_texture}^3")
+    visible = block_visibility(pyramid, tf)
+    levels, info = allocate(block_costs(pyramid, tf, strategy, view), visible, bs, budget_voxels,
+                            max_texture=max_texture)
+    report = allocation_report(levels, pyramid, budget_mb=budget_mb, bytes_per_voxel=bytes_per_voxel,
+                               max_texture=max_texture, warnings=warnings + list(info.warnings), strategy=strategy)
+    return levels, report
