@@ -43,7 +43,7 @@ def _volume(name: str, data_dir):
 def measure(ctx, vol, name: str, sizes, modes, shadings, pairs: int, budget: float, preset: str) -> list[dict]:
     rows = []
     tf = load_preset(preset)
-    with MultiResolutionObject(ctx, vol, tf, budget_mb=budget, progress=False) as obj:
+    with MultiResolutionObject(ctx, vol, tf, budget_mb=budget, progress=False, lod="thesis") as obj:
         casters = {b: RayCaster(ctx, backend=b) for b in ("fragment", "compute")}
         try:
             for size in sizes:

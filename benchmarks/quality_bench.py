@@ -107,7 +107,7 @@ def run(volumes: dict, *, ctx=None, presets=PRESETS, budgets_pct=BUDGETS_PCT, si
                         t1 = time.perf_counter()
                         if multi is None:
                             multi = MultiResolutionObject(ctx, vol, tf, budget_mb=mb, use_cache=False,
-                                                          progress=False)
+                                                          progress=False, lod="thesis")
                         else:
                             if multi.tf is not tf:
                                 multi.budget_mb = mb

@@ -81,7 +81,7 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset,
     skip = dict(skip or {})
     tf = load_preset(preset)
     t0 = time.perf_counter()
-    obj = MultiResolutionObject(ctx, vol, tf, budget_mb=budget, use_cache=False, progress=False)
+    obj = MultiResolutionObject(ctx, vol, tf, budget_mb=budget, use_cache=False, progress=False, lod="thesis")
     ctx.finish()
     t_pre = time.perf_counter() - t0
     r = obj.report

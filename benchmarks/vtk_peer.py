@@ -409,7 +409,7 @@ def child_mrviewer(spec: dict) -> dict:
             obj = VolumeRenderObject(ctx, vol, tf)
         else:
             obj = MultiResolutionObject(ctx, vol, tf, budget_mb=float(spec.get("budget_mb", 32.0)),
-                                        use_cache=False, progress=False)
+                                        use_cache=False, progress=False, lod="thesis")
             res["lod"] = {"B": obj.report.counts, "invisible": obj.report.invisible,
                           "reduction": obj.report.reduction, "atlas_mb": obj.report.atlas_mb,
                           "budget_mb": obj.report.budget_mb}

@@ -617,3 +617,18 @@ def test_tf_editor_model_add_move_remove():
     m.set_color(m.selected, (0.0, 1.0, 0.0))
     assert np.allclose(m.tf.evaluate(np.array([500.0]))[0, :3], (0.0, 1.0, 0.0))
     assert tf.name == "skin" and len(tf.opacity) == n                 # TFs are values: the preset is untouched
+
+
+def test_viewer_chooses_the_view_lod_again_when_the_view_settles(tmp_path, xvfb):
+    """Default ``view`` LOD: a rotation keeps the atlas while dragging, and once the view settles
+    the levels are chosen for the new camera (an incremental re-pack) before the refined frame;
+    the panel's state names the strategy and the time of that re-LOD."""
+    script = [{"settle": True}, {"print": "start"}, {"rotate": [90, 0]}, {"settle": True}, {"print": "turned"},
+              {"quit": True}]
+    _, states, _ = _run_script(["--size", "400x300", "--mode", "nb", "--budget", "1"], script, xvfb, tmp_path)
+    a, b = states["start"], states["turned"]
+    assert a["lod"] == "view" and a["last_relod_s"] is None
+    assert b["lod"] == "view" and b["last_relod_s"] is not None and b["last_relod_s"] > 0
+    assert b["camera"][0] != a["camera"][0]
+    assert b["last_repack"]["incremental"], b["last_repack"]
+    assert b["blocks_per_level"] != a["blocks_per_level"], "the levels follow the view"

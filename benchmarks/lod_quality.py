@@ -1,0 +1,154 @@
+"""Image quality of the three LOD strategies at the same budget: thesis, tf and view.
+
+For each volume, TF preset, budget (a reduction of the volume's bytes, ~8:1 and ~30:1) and
+camera (four around the patient): the ``full`` render is the reference; the LOD is chosen by
+each strategy (``view`` for that camera) at the same budget, and II renders the same camera.
+Metrics (:mod:`mrviewer.metrics`): PSNR (dB), mean CIELUV Delta E*uv, share of pixels with
+Delta E > 6. For ``view`` the same levels are also rendered from a camera 45 degrees of azimuth
+away (``view+45``): the view-independent floor must keep that within 1 dB of ``thesis`` there.
+
+    python benchmarks/lod_quality.py --size 256 --out results.json     # both real CTs
+    python benchmarks/lod_quality.py --volumes sample --size 128        # the embedded sample
+
+Prints one line per case and a markdown table; ``--plot`` draws PSNR against budget.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mrviewer.camera import Camera, model_matrix  # noqa: E402
+from mrviewer.context import create_context, gl_info  # noqa: E402
+from mrviewer.lod.strategy import View  # noqa: E402
+from mrviewer.metrics import compare  # noqa: E402
+from mrviewer.objects import MultiResolutionObject, VolumeRenderObject  # noqa: E402
+from mrviewer.pipeline import load_or_build_pyramid  # noqa: E402
+from mrviewer.raycast import RayCaster  # noqa: E402
+from mrviewer.transfer import load_preset  # noqa: E402
+
+SERIES = {"chest": "lidc-idri-0001_chest_ct", "head": "cptac-gbm_c3n-01192_head_ct"}
+STRATEGIES = ("thesis", "tf", "view")
+AZIMUTHS = (0.0, 90.0, 180.0, 270.0)
+OFFSET_DEG = 45.0
+
+
+def load(name: str, data_dir: Path | None):
+    from mrviewer.reading import read_volume, sample_path
+    if name == "sample":
+        return read_volume(sample_path())
+    return read_volume((data_dir or ROOT.parent / "shared" / "data") / SERIES.get(name, name))
+
+
+def run(volumes, presets=("CT-Bone", "skin"), ratios=(8.0, 30.0), azimuths=AZIMUTHS, size: int = 256,
+        elevation: float = 10.0, zoom: float = 1.2, ctx=None, data_dir=None, verbose=True) -> dict:
+    own = ctx is None
+    ctx = ctx or create_context()
+    rc = RayCaster(ctx)
+    sz = (size, size)
+    res = {"gl": gl_info(ctx), "size": list(sz), "elevation": elevation, "zoom": zoom, "offset_deg": OFFSET_DEG,
+           "date": time.strftime("%Y-%m-%d"), "rows": []}
+    try:
+        for vname in volumes:
+            vol = load(vname, data_dir)
+            pyramid = load_or_build_pyramid(vol, 16, use_cache=True, progress=False)
+            model = model_matrix(vol.shape_xyz, vol.affine)
+            for preset in presets:
+                tf = load_preset(preset)
+                cams = [Camera(azimuth=a, elevation=elevation, zoom=zoom) for a in azimuths]
+                offs = [Camera(azimuth=a + OFFSET_DEG, elevation=elevation, zoom=zoom) for a in azimuths]
+                with VolumeRenderObject(ctx, vol, tf) as full:
+                    refs = [rc.render(full, c, sz, mode="full") for c in cams]
+                    refs_off = [rc.render(full, c, sz, mode="full") for c in offs]
+                for ratio in ratios:
+                    mb = vol.voxels.nbytes / ratio / 2 ** 20
+                    for k, cam in enumerate(cams):
+                        for strategy in STRATEGIES:
+                            t0 = time.perf_counter()
+                            obj = MultiResolutionObject(ctx, vol, tf, cam if strategy == "view" else None,
+                                                        budget_mb=mb, lod=strategy, lod_size=sz, progress=False)
+                            obj_s = time.perf_counter() - t0
+                            try:
+                                r = obj.report
+                                row = {"volume": vname, "preset": preset, "ratio": ratio, "budget_mb": mb,
+                                       "azimuth": cam.azimuth, "strategy": strategy, "B": list(r.counts),
+                                       "reduction": r.reduction, "packed_voxels": r.packed_voxels, "lod_s": obj_s}
+                                row.update(compare(rc.render(obj, cam, sz, mode="ii"), refs[k]))
+                                off = compare(rc.render(obj, offs[k], sz, mode="ii"), refs_off[k])
+                                row["off45"] = {key: off[key] for key in ("psnr", "mean_de", "share_de_gt6")}
+                            finally:
+                                obj.release()
+                            res["rows"].append(row)
+                            if verbose:
+                                print(f"{vname:6s} {preset:8s} {ratio:4.0f}:1 az {cam.azimuth:5.0f} {strategy:6s} "
+                                      f"({r.reduction:5.1f}:1) PSNR {row['psnr']:5.1f} dB dE {row['mean_de']:5.2f} "
+                                      f">6 {100 * row['share_de_gt6']:4.1f} %  | +45: {row['off45']['psnr']:5.1f} dB",
+                                      flush=True)
+    finally:
+        rc.release()
+        if own:
+            ctx.release()
+    return res
+
+
+def summary(res: dict) -> list[dict]:
+    """Per volume x preset x ratio: the mean over cameras of each strategy, and view's gains."""
+    out = []
+    keys = sorted({(r["volume"], r["preset"], r["ratio"]) for r in res["rows"]}, key=str)
+    for v, p, q in keys:
+        rows = [r for r in res["rows"] if (r["volume"], r["preset"], r["ratio"]) == (v, p, q)]
+        s = {"volume": v, "preset": p, "ratio": q}
+        for st in STRATEGIES:
+            rr = [r for r in rows if r["strategy"] == st]
+            s[st] = {m: float(np.mean([r[m] for r in rr])) for m in ("psnr", "mean_de", "share_de_gt6")}
+            s[st]["off45_psnr"] = float(np.mean([r["off45"]["psnr"] for r in rr]))
+        by_cam = {}
+        for r in rows:
+            by_cam.setdefault(r["azimuth"], {})[r["strategy"]] = r
+        s["view_gain_min_db"] = float(min(c["view"]["psnr"] - c["thesis"]["psnr"] for c in by_cam.values()))
+        s["off45_margin_min_db"] = float(min(c["view"]["off45"]["psnr"] - c["thesis"]["off45"]["psnr"]
+                                             for c in by_cam.values()))
+        out.append(s)
+    return out
+
+
+def markdown(res: dict) -> str:
+    lines = ["| volume | preset | budget | thesis PSNR / dE / >6 | tf | view | view - thesis (worst camera) "
+             "| 45 deg away: view - thesis (worst) |", "|---|---|---|---|---|---|---|---|"]
+    for s in summary(res):
+        cell = lambda st: (f"{s[st]['psnr']:.1f} / {s[st]['mean_de']:.2f} / "  # noqa: E731
+                           f"{100 * s[st]['share_de_gt6']:.1f} %")
+        lines.append(f"| {s['volume']} | {s['preset']} | {s['ratio']:.0f}:1 | {cell('thesis')} | {cell('tf')} | "
+                     f"{cell('view')} | {s['view_gain_min_db']:+.1f} dB | {s['off45_margin_min_db']:+.1f} dB |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--volumes", nargs="+", default=["chest", "head"])
+    ap.add_argument("--presets", nargs="+", default=["CT-Bone", "skin"])
+    ap.add_argument("--ratios", nargs="+", type=float, default=[8.0, 30.0])
+    ap.add_argument("--azimuths", nargs="+", type=float, default=list(AZIMUTHS))
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--data-dir", type=Path, default=None)
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args(argv)
+    res = run(a.volumes, a.presets, a.ratios, a.azimuths, a.size, data_dir=a.data_dir)
+    res["summary"] = summary(res)
+    print(markdown(res))
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(res, indent=1))
+        print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""The LOD strategies end to end: thesis | tf | view, their defaults, the CLI, and quality on a real CT."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mrviewer.camera import Camera, model_matrix
+from mrviewer.cli import main
+from mrviewer.lod import INVISIBLE, level_voxels
+from mrviewer.lod.strategy import View, select_levels
+from mrviewer.pipeline import load_or_build_pyramid
+from mrviewer.transfer import TransferFunction
+from mrviewer.volume import Volume
+
+
+def slab_phantom() -> Volume:
+    """64^3 (4^3 blocks of 16^3): air in front (low y: the anterior side, where azimuth 0 looks
+    from), an opaque textured slab in block row y = 1, textured tissue behind it (rows 2, 3)."""
+    rng = np.random.default_rng(7)
+    v = np.full((64, 64, 64), -1000.0)
+    v[:, 16:28, :] = 1500 + 400 * rng.standard_normal((64, 12, 64))        # the slab, opaque
+    v[:, 28:, :] = 900 + 500 * rng.standard_normal((64, 36, 64))           # behind it
+    return Volume(np.clip(np.rint(v), -1024, 3071).astype(np.int16), (1.0, 1.0, 1.0), np.eye(4), "CT", "HU",
+                  "slab phantom")
+
+
+def tf_opaque() -> TransferFunction:
+    return TransferFunction("opaque", color=[[-1000, 1, 1, 1], [3000, 1, 0.8, 0.6]],
+                            opacity=[[-1000, 0], [200, 0], [400, 0.95], [3000, 0.95]])
+
+
+def test_view_gives_hidden_blocks_the_coarsest_level_and_the_visible_surface_level_0():
+    vol = slab_phantom()
+    pyr, _, _ = load_or_build_pyramid(vol, 16, use_cache=False, progress=False)
+    tf = tf_opaque()
+    budget_mb = 20 * 16 ** 3 * 2 / 2 ** 20                                  # 20 of the 48 visible blocks at 16^3
+    view = View(Camera(), model_matrix(vol.shape_xyz, vol.affine), (256, 256))
+    lv_view, rep = select_levels(pyr, tf, budget_mb, strategy="view", view=view)
+    lv_tf, _ = select_levels(pyr, tf, budget_mb, strategy="tf")
+    assert rep.strategy == "view"
+    g_view = lv_view.reshape(pyr.grid)            # (bz, by, bx)
+    g_tf = lv_tf.reshape(pyr.grid)
+    assert (g_view[:, 0, :] == INVISIBLE).all()
+    assert (g_view[:, 1, :] == 0).all(), g_view[:, 1, :]                    # the surface the camera sees
+    hidden = g_view[1:3, 2, 1:3]                  # behind the slab, and not on any face of the volume
+    assert (hidden == pyr.n_levels - 1).all(), hidden
+    assert (g_tf[1:3, 2, 1:3] < pyr.n_levels - 1).any(), "without visibility the hidden blocks get budget"
+    for lv in (lv_view, lv_tf):
+        assert level_voxels(lv, 16).sum() <= budget_mb * 2 ** 20 / 2
+
+
+def test_strategies_never_exceed_the_budget_and_name_themselves():
+    vol = slab_phantom()
+    pyr, _, _ = load_or_build_pyramid(vol, 16, use_cache=False, progress=False)
+    view = View(Camera(azimuth=30, elevation=20), model_matrix(vol.shape_xyz, vol.affine), (200, 120))
+    for mb in (0.05, 0.2, 0.6, 5.0):
+        for strategy in ("thesis", "tf", "view"):
+            lv, rep = select_levels(pyr, tf_opaque(), mb, strategy=strategy, view=view)
+            assert rep.strategy == strategy
+            assert int(np.prod(rep.atlas_shape)) * 2 <= mb * 2 ** 20 or rep.warnings, (strategy, mb)
+    with pytest.raises(ValueError, match="camera"):
+        select_levels(pyr, tf_opaque(), 1.0, strategy="view")
+    with pytest.raises(ValueError, match="unknown LOD strategy"):
+        select_levels(pyr, tf_opaque(), 1.0, strategy="best")
+
+
+def test_cli_lod_defaults_and_choice(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("MRVIEWER_CACHE", str(tmp_path / "cache"))
+    assert main(["preprocess", "--preset", "skin", "--budget", "2"]) == 0
+    assert capsys.readouterr().out.rstrip().endswith("LOD tf")                      # no camera: tf
+    assert main(["preprocess", "--preset", "skin", "--budget", "2", "--lod", "view", "--azimuth", "90"]) == 0
+    assert capsys.readouterr().out.rstrip().endswith("LOD view")
+    out = tmp_path / "a.png"
+    assert main(["snapshot", "-o", str(out), "--size", "24x24", "--budget", "2"]) == 0
+    assert "LOD view" in capsys.readouterr().out                                    # a camera: view
+    assert main(["snapshot", "-o", str(out), "--size", "24x24", "--budget", "2", "--lod", "thesis"]) == 0
+    assert "LOD thesis" in capsys.readouterr().out
+
+
+def test_view_lod_beats_the_thesis_lod_on_the_real_chest_ct(gl_ctx, shared_data, cache_env):
+    """II against full on LIDC-IDRI-0001 (skin, 8:1 of the volume's bytes, anterior view, 128^2).
+
+    Measured on llvmpipe (Mesa 22.3.6, benchmarks/lod_quality.py at 128^2): thesis 23.7 dB,
+    tf 29.2 dB, view 38.5 dB. The floors leave 3 dB for another Mesa: view at least thesis + 5 dB
+    (the issue's target at ~8:1) and tf at least thesis + 2 dB."""
+    from mrviewer.metrics import psnr
+    from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
+    from mrviewer.raycast import RayCaster
+    from mrviewer.reading import read_volume
+    from mrviewer.transfer import load_preset
+    vol = read_volume(shared_data / "lidc-idri-0001_chest_ct")
+    tf = load_preset("skin")
+    cam = Camera(azimuth=0.0, elevation=10.0, zoom=1.2)
+    size = (128, 128)
+    mb = vol.voxels.nbytes / 8 / 2 ** 20
+    rc = RayCaster(gl_ctx)
+    got = {}
+    try:
+        with VolumeRenderObject(gl_ctx, vol, tf) as full:
+            ref = rc.render(full, cam, size, mode="full")
+        for strategy in ("thesis", "tf", "view"):
+            with MultiResolutionObject(gl_ctx, vol, tf, cam if strategy == "view" else None, budget_mb=mb,
+                                       lod=strategy, lod_size=size, progress=False) as obj:
+                assert obj.report.reduction >= 8.0
+                got[strategy] = psnr(rc.render(obj, cam, size, mode="ii"), ref)
+    finally:
+        rc.release()
+    assert got["view"] >= got["thesis"] + 5.0, got
+    assert got["tf"] >= got["thesis"] + 2.0, got
