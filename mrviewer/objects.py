@@ -253,6 +253,7 @@ class MultiResolutionObject(VolumeRenderObject):
         self.lod = check_strategy(lod or default_strategy(camera))
         self.lod_camera = camera
         self.lod_size = tuple(int(v) for v in lod_size)
+        self._lod_memo = {}        # D and the floor of the current TF (lod.strategy.block_costs)
         self.incremental = incremental
         self._written = None       # block ids the last incremental re-pack wrote (only those are uploaded)
         #: What the last re-pack did: incremental (bool), blocks written, LOD + pack and upload seconds.
@@ -290,7 +291,7 @@ class MultiResolutionObject(VolumeRenderObject):
             from .pipeline import bytes_per_voxel
             levels, report = select_levels(self.pre.pyramid, self.tf, self.budget_mb, strategy=self.lod,
                                            view=self._lod_view(), bytes_per_voxel=bytes_per_voxel(self.volume.voxels.dtype),
-                                           max_texture=self.max_texture)
+                                           max_texture=self.max_texture, memo=self._lod_memo)
             res = repack(self.pre.atlas, self.volume.voxels, self.pre.pyramid, levels, report)
             if res is not None:
                 atlas, self._written = res

@@ -167,30 +167,40 @@ def repack(previous: Atlas, voxels: np.ndarray, pyramid: BlockPyramid, levels: n
     g = bs >> int(present.max()) if present.size else bs        # occupancy cell edge (texels)
 
     def place(keep):
-        """Origins (n, 3) with the kept blocks in place and the others in free cells, or None."""
+        """Origins (n, 3) with the kept blocks in place and the others in free cells, or None.
+
+        Occupancy is kept at every cell size from ``g`` to ``bs`` at once (``occ[s]``: is any
+        texel of each ``s``-cell taken), and every placed block marks its cell in each of them:
+        the free cells of a size are then read off directly, without reducing the finest grid."""
         need = np.flatnonzero((lv >= 0) & ~keep)
         origin = np.full((lv.size, 3), -1, dtype=np.int64)
         origin[keep] = flat[keep, :3].astype(np.int64)
-        occ = np.zeros((Z // g, Y // g, X // g), dtype=bool)
+        sizes = [bs >> l for l in range(int(np.log2(bs // g)) + 1)]       # bs, bs/2, ..., g
+        occ = {c: np.zeros((Z // c, Y // c, X // c), dtype=bool) for c in sizes}
 
-        def cells_view(level):
-            c = (bs >> int(level)) // g
-            return occ.reshape(occ.shape[0] // c, c, occ.shape[1] // c, c, occ.shape[2] // c, c), bs >> int(level)
+        def mark(o, s):
+            """Mark blocks of edge ``s`` at texel origins ``o`` (n, 3: x, y, z) in every grid."""
+            for c in sizes:
+                if c >= s:                                     # the coarser cell holding the block
+                    q = o // c
+                    occ[c][q[:, 2], q[:, 1], q[:, 0]] = True
+                else:                                          # all the finer cells it covers
+                    f, a = s // c, occ[c]
+                    v6 = a.reshape(a.shape[0] // f, f, a.shape[1] // f, f, a.shape[2] // f, f)
+                    q = o // s
+                    v6[q[:, 2], :, q[:, 1], :, q[:, 0], :] = True
 
         for level in np.unique(lv[keep]):
             ids = np.flatnonzero(keep & (lv == level))
-            v6, s = cells_view(level)
-            o = origin[ids] // s
-            v6[o[:, 2], :, o[:, 1], :, o[:, 0], :] = True
+            mark(origin[ids], bs >> int(level))
         for level in np.unique(lv[need]):                  # largest blocks first
             ids = need[lv[need] == level]
-            v6, s = cells_view(level)
-            free = np.argwhere(~v6.any(axis=(1, 3, 5)))    # (k, 3) cell z, y, x
+            s = bs >> int(level)
+            free = np.argwhere(~occ[s])                    # (k, 3) cell z, y, x
             if len(free) < ids.size:
                 return None
-            pick = free[:ids.size]
-            v6[pick[:, 0], :, pick[:, 1], :, pick[:, 2], :] = True
-            origin[ids] = pick[:, ::-1] * s
+            origin[ids] = free[:ids.size, ::-1] * s
+            mark(origin[ids], s)
         return origin, need
 
     unchanged = (lv == old) & (lv >= 0)

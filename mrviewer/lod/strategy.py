@@ -48,10 +48,19 @@ def check_strategy(strategy: str) -> str:
     return strategy
 
 
-def block_costs(pyramid, tf, strategy: str, view: View | None = None, *, floor_share: float = FLOOR_SHARE):
-    """The cost table (n_blocks, n_levels) the allocation minimises: D for ``tf``, W' D for ``view``."""
+def block_costs(pyramid, tf, strategy: str, view: View | None = None, *, floor_share: float = FLOOR_SHARE,
+                memo: dict | None = None):
+    """The cost table (n_blocks, n_levels) the allocation minimises: D for ``tf``, W' D for ``view``.
+
+    ``memo`` (a dict the caller keeps) holds what depends on the TF alone, D and the floor, for
+    the TF it was computed for: a new view of the same TF then costs the visibility and the
+    allocation only (the viewer's re-LOD on a settled view)."""
     from .distortion import distortion_table
-    D = distortion_table(pyramid_stats(pyramid), tf)
+    if memo is None or memo.get("tf") is not tf or memo.get("pyramid") is not pyramid:
+        memo = {} if memo is None else memo
+        memo.clear()
+        memo.update(tf=tf, pyramid=pyramid, D=distortion_table(pyramid_stats(pyramid), tf))
+    D = memo["D"]
     if strategy == "tf":
         return D
     if view is None:
@@ -59,7 +68,10 @@ def block_costs(pyramid, tf, strategy: str, view: View | None = None, *, floor_s
     from .visibility import block_weights, floor_weights
     w = block_weights(pyramid, tf, view.camera, view.model, view.size)
     if floor_share > 0:
-        w = (1.0 - floor_share) * w + floor_share * floor_weights(pyramid, tf, view.model)
+        key = ("floor", tuple(np.asarray(view.model).ravel()))
+        if key not in memo:
+            memo[key] = floor_weights(pyramid, tf, view.model)
+        w = (1.0 - floor_share) * w + floor_share * memo[key]
     return D * w[:, None]
 
 
@@ -73,13 +85,13 @@ def pyramid_stats(pyramid):
 
 
 def select_levels(pyramid, tf, budget_mb: float, *, strategy: str = "thesis", view: View | None = None,
-                  bytes_per_voxel: int = 2, max_texture: int = 2048,
-                  force_level: int | None = None) -> tuple[np.ndarray, LodReport]:
+                  bytes_per_voxel: int = 2, max_texture: int = 2048, force_level: int | None = None,
+                  memo: dict | None = None) -> tuple[np.ndarray, LodReport]:
     """Levels per block (``INVISIBLE`` = -1) under ``budget_mb`` by ``strategy``, and the report.
 
     ``thesis`` is :func:`mrviewer.lod.thesis.select_lod`; ``tf`` and ``view`` allocate by
-    :func:`mrviewer.lod.allocation.allocate` on :func:`block_costs`. ``force_level`` puts every
-    visible block at one level, whatever the strategy (tests; eq. 4.6).
+    :func:`mrviewer.lod.allocation.allocate` on :func:`block_costs` (``memo``: see there).
+    ``force_level`` puts every visible block at one level, whatever the strategy (tests; eq. 4.6).
     """
     from .thesis import block_visibility, select_lod
     check_strategy(strategy)
@@ -97,7 +109,7 @@ def select_levels(pyramid, tf, budget_mb: float, *, strategy: str = "thesis", vi
         warnings.append(f"budget capped to {cap_voxels * bytes_per_voxel / 2**20:.0f} MB: "
                         f"the GPU's 3-D textures are at most {max_texture}^3")
     visible = block_visibility(pyramid, tf)
-    levels, info = allocate(block_costs(pyramid, tf, strategy, view), visible, bs, budget_voxels,
+    levels, info = allocate(block_costs(pyramid, tf, strategy, view, memo=memo), visible, bs, budget_voxels,
                             max_texture=max_texture)
     report = allocation_report(levels, pyramid, budget_mb=budget_mb, bytes_per_voxel=bytes_per_voxel,
                                max_texture=max_texture, warnings=warnings + list(info.warnings), strategy=strategy)
