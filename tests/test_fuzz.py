@@ -91,7 +91,9 @@ def test_harness_detects_every_failure_kind(fz, tmp_path):
     and the run must go on after a dead or hung worker."""
     first = fz.Corpus(SEED).n_fixed  # mutated inputs from here
     kinds = {first: "raise", first + 1: "abort", first + 2: "hang", first + 3: "noise", first + 4: "memory"}
-    res = fz.run_fuzz(cases=list(kinds) + [first + 5], seed=SEED, workers=2, out=tmp_path, timeout=3.0,
+    # 10 s per input: the memory case writes 1.5 GiB, which took over 3 s once on a loaded 2-core
+    # machine (then classified as a timeout); the hang case waits the whole 10 s.
+    res = fz.run_fuzz(cases=list(kinds) + [first + 5], seed=SEED, workers=2, out=tmp_path, timeout=10.0,
                       selftest=kinds)
     got = {r.index: r.outcome for r in res.records}
     assert got[first] == "traceback"
