@@ -101,7 +101,7 @@ def run(volumes, presets=("CT-Bone", "skin"), ratios=(8.0, 30.0), azimuths=AZIMU
 def summary(res: dict) -> list[dict]:
     """Per volume x preset x ratio: the mean over cameras of each strategy, and view's gains."""
     out = []
-    keys = sorted({(r["volume"], r["preset"], r["ratio"]) for r in res["rows"]}, key=str)
+    keys = sorted({(r["volume"], r["preset"], r["ratio"]) for r in res["rows"]})
     for v, p, q in keys:
         rows = [r for r in res["rows"] if (r["volume"], r["preset"], r["ratio"]) == (v, p, q)]
         s = {"volume": v, "preset": p, "ratio": q}
@@ -130,6 +130,39 @@ def markdown(res: dict) -> str:
     return "\n".join(lines)
 
 
+def plot(res: dict, path: Path) -> None:
+    """PSNR of II against full over the budget (reduction ratio), one panel per volume x preset,
+    the three strategies as lines (means over the cameras); view 45 degrees away dotted."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    cases = sorted({(r["volume"], r["preset"]) for r in res["rows"]})
+    fig, axes = plt.subplots(1, len(cases), figsize=(4.2 * len(cases), 3.8), squeeze=False)
+    for ax, (v, p) in zip(axes[0], cases):
+        rows = [r for r in res["rows"] if (r["volume"], r["preset"]) == (v, p)]
+        ratios = sorted({r["ratio"] for r in rows})
+        for st, style in (("thesis", "s-"), ("tf", "^-"), ("view", "o-")):
+            y = [np.mean([r["psnr"] for r in rows if r["strategy"] == st and r["ratio"] == q]) for q in ratios]
+            ax.plot(ratios, y, style, ms=4, label=st)
+        y45 = [np.mean([r["off45"]["psnr"] for r in rows if r["strategy"] == "view" and r["ratio"] == q])
+               for q in ratios]
+        ax.plot(ratios, y45, "o:", ms=3, color="C2", alpha=0.7, label="view, 45\u00b0 away")
+        ax.set_xscale("log")
+        ax.set_xticks(ratios)
+        ax.get_xaxis().set_major_formatter(matplotlib.ticker.FuncFormatter(lambda q, _: f"{q:g}:1"))
+        ax.get_xaxis().set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_xlabel("data reduction (budget)")
+        ax.set_ylabel("PSNR of II against full (dB)")
+        ax.set_title(f"{v}, {p}", fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"LOD strategies at the same budget, {res['size'][0]}x{res['size'][1]}, "
+                 f"{res['gl']['GL_RENDERER']}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--volumes", nargs="+", default=["chest", "head"])
@@ -139,6 +172,7 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--data-dir", type=Path, default=None)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--plot", type=Path, default=None, help="PNG of PSNR against budget")
     a = ap.parse_args(argv)
     res = run(a.volumes, a.presets, a.ratios, a.azimuths, a.size, data_dir=a.data_dir)
     res["summary"] = summary(res)
@@ -147,6 +181,9 @@ def main(argv=None) -> int:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps(res, indent=1))
         print(f"wrote {a.out}")
+    if a.plot:
+        plot(res, a.plot)
+        print(f"wrote {a.plot}")
     return 0
 
 
