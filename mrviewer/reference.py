@@ -40,17 +40,20 @@ __all__ = ["render_reference", "trilinear", "make_rays", "intersect_unit_box", "
 GRADIENT_FLOOR = 1e-4
 
 
-def make_rays(model: np.ndarray, camera: Camera, width: int, height: int):
+def make_rays(model: np.ndarray, camera: Camera, width: int, height: int, grid=None):
     """Rays through the pixel centres, bottom row first: (o_tex, d_tex, d_world), each (H*W, 3).
 
     Row ``j`` of the result (index ``j * width + i``) is the pixel at column ``i``, row ``j``
-    counted from the bottom of the image (GL's window convention).
+    counted from the bottom of the image (GL's window convention). ``grid = (gw, gh)`` casts
+    the rays through the centres of a ``gw x gh`` grid of cells over the same ``width x height``
+    viewport instead (a coarse sampling of the same frustum: :mod:`mrviewer.lod.visibility`).
     """
     view, proj, _ = camera.matrices(model, width, height)
     world_from_clip = np.linalg.inv(proj @ view)
     tex_from_world = np.linalg.inv(model)
-    x = (np.arange(width) + 0.5) / width * 2.0 - 1.0
-    y = (np.arange(height) + 0.5) / height * 2.0 - 1.0
+    gw, gh = (width, height) if grid is None else (int(grid[0]), int(grid[1]))
+    x = (np.arange(gw) + 0.5) / gw * 2.0 - 1.0
+    y = (np.arange(gh) + 0.5) / gh * 2.0 - 1.0
     xx, yy = np.meshgrid(x, y)                      # (H, W), row 0 = bottom
     n = xx.size
     near = np.stack([xx.ravel(), yy.ravel(), -np.ones(n), np.ones(n)], axis=1) @ world_from_clip.T

@@ -115,21 +115,8 @@ def coarse_rays(model: np.ndarray, camera: Camera, size, rays=64):
         gw, gh = int(rays[0]), int(rays[1])
     if gw < 1 or gh < 1:
         raise ValueError("rays must be >= 1 per side")
-    view, proj, _ = camera.matrices(model, w, h)
-    world_from_clip = np.linalg.inv(proj @ view)
-    tex_from_world = np.linalg.inv(model)
-    x = (np.arange(gw) + 0.5) / gw * 2.0 - 1.0
-    y = (np.arange(gh) + 0.5) / gh * 2.0 - 1.0
-    xx, yy = np.meshgrid(x, y)
-    n = xx.size
-    near = np.stack([xx.ravel(), yy.ravel(), -np.ones(n), np.ones(n)], axis=1) @ world_from_clip.T
-    far = np.stack([xx.ravel(), yy.ravel(), np.ones(n), np.ones(n)], axis=1) @ world_from_clip.T
-    o = near[:, :3] / near[:, 3:]
-    d = far[:, :3] / far[:, 3:] - o
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    o_tex = o @ tex_from_world[:3, :3].T + tex_from_world[:3, 3]
-    d_tex = d @ tex_from_world[:3, :3].T
-    return o_tex, d_tex, d
+    from ..reference import make_rays
+    return make_rays(model, camera, w, h, grid=(gw, gh))
 
 
 def _unit_box(o, d):
