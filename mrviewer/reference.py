@@ -126,6 +126,34 @@ def _lut_lookup(table: np.ndarray, u: np.ndarray) -> np.ndarray:
     return table[i0].astype(np.float64) * (1 - f) + table[i1].astype(np.float64) * f
 
 
+def _rays(volume, tf, camera: Camera, width: int, height: int, step: float):
+    """The viewport's rays for ``volume`` and the step: (model, o_tex, d_tex, d_world, dt mm,
+    the opacity exponent dt / unit distance of eq. 3.1)."""
+    model = model_matrix(volume.shape_xyz, volume.affine)
+    o_tex, d_tex, d_world = make_rays(model, camera, width, height)
+    dt = float(step) * float(min(volume.spacing))
+    if dt <= 0:
+        raise ValueError("step must be > 0")
+    return model, o_tex, d_tex, d_world, dt, dt / float(tf.unit_distance_mm)
+
+
+def _march(o_tex, d_tex, dt: float, alpha: np.ndarray, max_alpha: float):
+    """Front-to-back lattice samples ``t = t_near + k dt`` inside the unit box: yields (ray ids,
+    points (n, 3)) per step, for the rays still inside and below ``max_alpha`` (early ray
+    termination). ``alpha`` is the caller's accumulated opacity, updated between steps."""
+    t_near, t_far = intersect_unit_box(o_tex, d_tex)
+    active = np.flatnonzero(t_near <= t_far)
+    k = 0
+    while active.size:
+        t = t_near[active] + k * dt
+        keep = (t <= t_far[active]) & (alpha[active] < max_alpha)
+        active, t = active[keep], t[keep]
+        if not active.size:
+            return
+        yield active, o_tex[active] + t[:, None] * d_tex[active]
+        k += 1
+
+
 def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), step: float = 0.5,
                      background=(0.0, 0.0, 0.0, 1.0), max_alpha: float = 0.99, *,
                      shading: bool = False, tf_source: str = "exact", lut_size: int = 4096,
@@ -157,14 +185,7 @@ def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), 
         raise ValueError("tf_source must be 'exact' or 'lut'")
     vox = np.asarray(volume.voxels)
     dims = volume.shape_xyz
-    model = model_matrix(dims, volume.affine)
-    o_tex, d_tex, d_world = make_rays(model, camera, w, h)
-    t_near, t_far = intersect_unit_box(o_tex, d_tex)
-
-    dt = float(step) * float(min(volume.spacing))
-    if dt <= 0:
-        raise ValueError("step must be > 0")
-    exponent = dt / float(tf.unit_distance_mm)
+    model, o_tex, d_tex, d_world, dt, exponent = _rays(volume, tf, camera, w, h, step)
     vmin, vmax = volume.value_range
     span = max(vmax - vmin, 1e-30)
     table = tf.lut(vmin, vmax, lut_size) if tf_source == "lut" else None
@@ -180,16 +201,8 @@ def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), 
     rgb = np.zeros((n, 3))
     alpha = np.zeros(n)
     steps = np.zeros(n, dtype=np.int64)
-    active = np.flatnonzero(t_near <= t_far)
-    k = 0
-    while active.size:
-        t = t_near[active] + k * dt
-        keep = (t <= t_far[active]) & (alpha[active] < max_alpha)
-        active, t = active[keep], t[keep]
-        if not active.size:
-            break
+    for active, p in _march(o_tex, d_tex, dt, alpha, max_alpha):
         steps[active] += 1
-        p = o_tex[active] + t[:, None] * d_tex[active]
         value = trilinear(vox, p)
         if table is None:
             c = tf.evaluate(value).astype(np.float64)
@@ -203,7 +216,6 @@ def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), 
         one_minus = 1.0 - alpha[active]
         rgb[active] += (one_minus * a)[:, None] * col
         alpha[active] += one_minus * a
-        k += 1
 
     bg = np.asarray(background, dtype=np.float64)
     out = np.empty((n, 4))
@@ -280,27 +292,13 @@ def block_contributions(volume, tf, camera: Camera | None = None, size=(64, 64),
     bs = int(block_size)
     grid_xyz = np.array([-(-int(n) // bs) for n in dims], dtype=np.int64)      # (nbx, nby, nbz)
     n_blocks = int(np.prod(grid_xyz))
-    model = model_matrix(dims, volume.affine)
-    o_tex, d_tex, _ = make_rays(model, camera, w, h)
-    t_near, t_far = intersect_unit_box(o_tex, d_tex)
-    dt = float(step) * float(min(volume.spacing))
-    if dt <= 0:
-        raise ValueError("step must be > 0")
-    exponent = dt / float(tf.unit_distance_mm)
+    _, o_tex, d_tex, _, dt, exponent = _rays(volume, tf, camera, w, h, step)
     dims_f = np.array(dims, dtype=np.float64)
 
     contribution = np.zeros(n_blocks)
     t_max = np.zeros(n_blocks)
     alpha = np.zeros(o_tex.shape[0])
-    active = np.flatnonzero(t_near <= t_far)
-    k = 0
-    while active.size:
-        t = t_near[active] + k * dt
-        keep = (t <= t_far[active]) & (alpha[active] < max_alpha)
-        active, t = active[keep], t[keep]
-        if not active.size:
-            break
-        p = o_tex[active] + t[:, None] * d_tex[active]
+    for active, p in _march(o_tex, d_tex, dt, alpha, max_alpha):
         a = np.clip(tf.opacity_at(trilinear(vox, p)), 0.0, 1.0)
         a = 1.0 - np.power(1.0 - a, exponent)                    # eq. 3.1
         bxyz = np.clip(np.floor(p * dims_f / bs).astype(np.int64), 0, grid_xyz - 1)
@@ -309,5 +307,4 @@ def block_contributions(volume, tf, camera: Camera | None = None, size=(64, 64),
         np.add.at(contribution, b, trans * a)
         np.maximum.at(t_max, b, trans)
         alpha[active] += trans * a
-        k += 1
     return contribution, t_max
