@@ -52,6 +52,15 @@ def load_or_build_pyramid(volume, block_size: int = 16, *, use_cache: bool = Tru
     return pyr, status == "hit", path
 
 
+def add_distortion_stats(volume, pyramid: BlockPyramid) -> BlockPyramid:
+    """Build the pyramid's TF-independent distortion statistics (:func:`mrviewer.lod.distortion.distortion_stats`,
+    trilinear, bins over :func:`~mrviewer.lod.distortion.default_value_range`) and keep them on it."""
+    from .lod.distortion import default_value_range, distortion_stats
+    pyramid.distortion_stats = distortion_stats(volume.voxels, pyramid,
+                                                value_range=default_value_range(pyramid, volume.modality))
+    return pyramid
+
+
 def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: bool = True, progress: bool = True,
                                  distortion: bool = True):
     """Like :func:`load_or_build_pyramid`, returning (pyramid, cache_status, path); path None unless stored.
@@ -79,9 +88,7 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
                   disable=None if progress else True, leave=False) as bar:
             pyr = build_pyramid(volume.voxels, block_size, progress=bar.update)
     if distortion:
-        from .lod.distortion import distortion_stats, default_value_range
-        pyr.distortion_stats = distortion_stats(volume.voxels, pyr,
-                                                value_range=default_value_range(pyr, volume.modality))
+        add_distortion_stats(volume, pyr)
     if not use_cache:
         return pyr, "off", None
     try:
@@ -111,10 +118,7 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
                                                              progress=progress)
     strategy = lod or default_strategy(view)
     if strategy != "thesis" and force_level is None and getattr(pyramid, "distortion_stats", None) is None:
-        from dataclasses import replace
-        from .lod.distortion import default_value_range, distortion_stats
-        pyramid = replace(pyramid, distortion_stats=distortion_stats(
-            volume.voxels, pyramid, value_range=default_value_range(pyramid, volume.modality)))
+        add_distortion_stats(volume, pyramid)         # a pyramid passed in without them: once, kept on it
     t1 = time.perf_counter()
     levels_sel, report = select_levels(pyramid, tf, budget_mb, strategy=strategy, view=view,
                                        bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),

@@ -78,3 +78,14 @@ def relevel(pyramid: BlockPyramid, selected: np.ndarray, levels: np.ndarray, rep
     counts = [int(np.count_nonzero(out == l)) for l in range(pyramid.n_levels)]
     return out, replace(report, counts=counts, packed_voxels=packed,
                         atlas_shape=atlas_dims(packed, pyramid.block_size, max_texture), warnings=[])
+
+
+def budget_texels(budget_mb: float, bytes_per_voxel: int, block_size: int, max_texture: int) -> tuple[int, list]:
+    """The budget in atlas texels, capped to the largest atlas GL_MAX_3D_TEXTURE_SIZE allows, and
+    the warning when it was capped (every strategy reports the same)."""
+    cap = (max_texture // block_size) ** 3 * block_size ** 3
+    want = float(budget_mb) * 2 ** 20 / bytes_per_voxel
+    if want > cap:
+        return int(cap), [f"budget capped to {cap * bytes_per_voxel / 2**20:.0f} MB: "
+                          f"the GPU's 3-D textures are at most {max_texture}^3"]
+    return int(want), []

@@ -20,7 +20,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .report import LodReport
+from .report import LodReport, budget_texels
+
 
 STRATEGIES = ("thesis", "tf", "view")
 
@@ -102,12 +103,7 @@ def select_levels(pyramid, tf, budget_mb: float, *, strategy: str = "thesis", vi
     from .allocation import allocate, allocation_report
     bs = pyramid.block_size
     budget_mb = float(budget_mb)
-    cap_voxels = (max_texture // bs) ** 3 * bs ** 3
-    budget_voxels = int(min(budget_mb * 2 ** 20 / bytes_per_voxel, cap_voxels))
-    warnings = []
-    if budget_mb * 2 ** 20 / bytes_per_voxel > cap_voxels:
-        warnings.append(f"budget capped to {cap_voxels * bytes_per_voxel / 2**20:.0f} MB: "
-                        f"the GPU's 3-D textures are at most {max_texture}^3")
+    budget_voxels, warnings = budget_texels(budget_mb, bytes_per_voxel, bs, max_texture)
     visible = block_visibility(pyramid, tf)
     levels, info = allocate(block_costs(pyramid, tf, strategy, view, memo=memo), visible, bs, budget_voxels,
                             max_texture=max_texture)

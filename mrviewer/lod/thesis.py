@@ -17,7 +17,7 @@ import numpy as np
 
 from ..atlas_format import atlas_dims
 from ..blocking import N_BINS, BlockPyramid
-from .report import INVISIBLE, LodReport, level_voxels
+from .report import INVISIBLE, LodReport, budget_texels, level_voxels
 
 
 def block_significance(pyramid: BlockPyramid, tf) -> np.ndarray:
@@ -79,11 +79,8 @@ def select_lod(pyramid: BlockPyramid, tf, budget_mb: float = 32.0, *, bytes_per_
     levels = np.where(visible, 0, INVISIBLE).astype(np.int8)
     warnings: list[str] = []
     budget_mb = float(budget_mb)
-    cap_voxels = (max_texture // bs) ** 3 * bs ** 3
-    budget_voxels = int(min(budget_mb * 2 ** 20 / bytes_per_voxel, cap_voxels))
-    if budget_mb * 2 ** 20 / bytes_per_voxel > cap_voxels:
-        warnings.append(f"budget capped to {cap_voxels * bytes_per_voxel / 2**20:.0f} MB: "
-                        f"the GPU's 3-D textures are at most {max_texture}^3")
+    budget_voxels, capped = budget_texels(budget_mb, bytes_per_voxel, bs, max_texture)
+    warnings += capped
 
     if force_level is not None:
         if not 0 <= force_level <= max_level:
