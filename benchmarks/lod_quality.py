@@ -9,6 +9,7 @@ away (``view+45``): the view-independent floor must keep that within 1 dB of ``t
 
     python benchmarks/lod_quality.py --size 256 --out results.json     # both real CTs
     python benchmarks/lod_quality.py --volumes sample --size 128        # the embedded sample
+    python benchmarks/lod_quality.py --data-dir .devdata --size 512     # CTs packed by transport.py
 
 Prints one line per case and a markdown table; ``--plot`` draws PSNR against budget.
 """
@@ -41,9 +42,13 @@ OFFSET_DEG = 45.0
 
 
 def load(name: str, data_dir: Path | None):
+    """``sample``, ``chest`` or ``head`` (or a series name); ``DATA_DIR/NAME.vol`` (transport.py) first."""
     from mrviewer.reading import read_volume, sample_path
     if name == "sample":
         return read_volume(sample_path())
+    if data_dir is not None and (Path(data_dir) / f"{name}.vol").exists():
+        from transport import unpack_volume
+        return unpack_volume(Path(data_dir) / f"{name}.vol")
     return read_volume((data_dir or ROOT.parent / "shared" / "data") / SERIES.get(name, name))
 
 
