@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from mrviewer.blocking import build_pyramid
-from mrviewer.lod.distortion import (RECONSTRUCTIONS, binning_error, default_value_range, distortion_stats,
-                                     distortion_table, exact_distortion)
+from mrviewer.lod.distortion import binning_error, distortion_table, exact_distortion  # noqa: E402
+from mrviewer.lod.statistics import RECONSTRUCTIONS, default_value_range, distortion_stats  # noqa: E402
 from mrviewer.reading import read_volume
 from mrviewer.transfer import load_preset
 

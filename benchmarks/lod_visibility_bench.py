@@ -84,12 +84,15 @@ def agreement(w, con, tmax):
 def run_volume(name, vol, repeats, sweep, ref_size):
     from mrviewer.blocking import build_pyramid
     from mrviewer.camera import Camera, model_matrix
-    from mrviewer.lod.visibility import block_extinction, block_weights, floor_weights
+    from mrviewer.lod.statistics import default_value_range, distortion_stats
+    from mrviewer.lod.visibility import block_extinction, block_weights, cell_extinction, floor_weights, spacing_of
     from mrviewer.reference import block_contributions
     from mrviewer.transfer import load_preset
 
     pyr = build_pyramid(vol.voxels)
     model = model_matrix(vol.shape_xyz, vol.affine)
+    stats = distortion_stats(vol.voxels, pyr, value_range=default_value_range(pyr, vol.modality))
+    length = 8 * float(spacing_of(model, pyr).min())
     out = {"volume": name, "shape_zyx": list(vol.voxels.shape), "spacing": list(vol.spacing),
            "blocks": list(pyr.grid), "cases": [], "sweep": []}
     print(f"\n{name}: {vol.voxels.shape} voxels, {pyr.grid} blocks", flush=True)
@@ -99,6 +102,8 @@ def run_volume(name, vol, repeats, sweep, ref_size):
         ext_ms = _median_ms(lambda: block_extinction(pyr, tf), repeats)
         floor_ms = _median_ms(lambda: floor_weights(pyr, tf, model), max(1, repeats // 2))
         ext = block_extinction(pyr, tf)
+        cell_ms = _median_ms(lambda: cell_extinction(stats, tf, length), repeats)
+        cells = cell_extinction(stats, tf, length)
         for az, el in VIEWS:
             cam = Camera(azimuth=az, elevation=el)
             ms = _median_ms(lambda: block_weights(pyr, tf, cam, model, SIZE), repeats)
@@ -106,11 +111,13 @@ def run_volume(name, vol, repeats, sweep, ref_size):
             w = block_weights(pyr, tf, cam, model, SIZE)
             case = {"preset": preset, "azimuth": az, "elevation": el, "weights_ms": ms,
                     "weights_cached_ms": cms, "extinction_ms": ext_ms, "floor_ms": floor_ms,
+                    "cell_extinction_ms": cell_ms,
                     "blocks_w_gt_0": int(np.count_nonzero(w > 0)),
                     "blocks_w_gt_0.5": int(np.count_nonzero(w > 0.5))}
             out["cases"].append(case)
             print(f"  {preset:5s} az {az:4d} el {el:3d}: block_weights {ms:6.1f} ms (extinction kept "
-                  f"{cms:5.1f}); extinction {ext_ms:5.1f} ms, floor {floor_ms:6.1f} ms; W>0 {case['blocks_w_gt_0']}, "
+                  f"{cms:5.1f}); extinction {ext_ms:5.1f} ms (cells' transmittance {cell_ms:5.1f} ms), "
+                  f"floor {floor_ms:6.1f} ms; W>0 {case['blocks_w_gt_0']}, "
                   f"W>0.5 {case['blocks_w_gt_0.5']}", flush=True)
         for az, el in sweep:
             cam = Camera(azimuth=az, elevation=el)
@@ -119,12 +126,13 @@ def run_volume(name, vol, repeats, sweep, ref_size):
             ref_s = time.perf_counter() - t
             for level in (2, 3):
                 for rays in (48, 64, 96, 128):
-                    for reduce in ("max", "sum"):
-                        if reduce == "sum" and rays != 96:
+                    for reduce in ("max", "sum", "max-cells"):
+                        if reduce != "max" and (rays != 96 or level != 3):
                             continue
+                        kw = {"reduce": "max", "extinction": cells} if reduce == "max-cells" else {"reduce": reduce}
                         ms = _median_ms(lambda: block_weights(pyr, tf, cam, model, ref_size, rays=rays,
-                                                              level=level, reduce=reduce), 3)
-                        w = block_weights(pyr, tf, cam, model, ref_size, rays=rays, level=level, reduce=reduce)
+                                                              level=level, **kw), 3)
+                        w = block_weights(pyr, tf, cam, model, ref_size, rays=rays, level=level, **kw)
                         a = agreement(w, con, tmax)
                         a.update({"preset": preset, "azimuth": az, "elevation": el, "level": level,
                                   "rays": rays, "reduce": reduce, "weights_ms": ms, "reference_s": ref_s})

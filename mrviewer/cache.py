@@ -15,7 +15,7 @@ loaded on later runs; LOD selection and packing depend on the TF and are recompu
   the block size calls for (``bmin``, ``bmax``, ``bmean``, ``hist``, ``level1`` ..
   ``level{log2(block_size)-1}``, and when the manifest's ``distortion`` object describes them the
   distortion statistics ``dist_indptr``, ``dist_pair``, ``dist_count``: see
-  :mod:`mrviewer.lod.distortion`) with exactly their shapes and dtypes, every array's
+  :mod:`mrviewer.lod.statistics`) with exactly their shapes and dtypes, every array's
   checksum, value range = (min of ``bmin``, max of ``bmax``), pad value = its minimum, and,
   when the caller passes them, the volume's own shape, dtype and block size; the statistics'
   structure (a row pointer from 0 to the stored pairs, nothing at level 0, pairs i < j < bins,
@@ -59,8 +59,9 @@ from .blocking import N_BINS, BlockPyramid, block_grid, check_block_size
 from .errors import InputError
 
 #: Entry format; part of the key. 2: manifest checksum and ``volume_dtype`` added. 3: the distortion
-#: statistics (``distortion`` field, arrays ``dist_indptr``, ``dist_pair``, ``dist_count``).
-FORMAT_VERSION = 3
+#: statistics (``distortion`` field, arrays ``dist_indptr``, ``dist_pair``, ``dist_count``). 4: their
+#: cell histograms (``cell_indptr``, ``cell_bin``, ``cell_count``; fields ``cell_level``, ``cell_nnz``).
+FORMAT_VERSION = 4
 
 #: Environment variable of the size limit, in gigabytes (10^9 bytes).
 MAX_GB_ENV = "MRVIEWER_CACHE_MAX_GB"
@@ -77,7 +78,8 @@ _FIELDS = {"key": str, "version": int, "block_size": int, "grid": list, "shape":
            "volume_dtype": str, "pad_value": (int, float), "value_range": list, "sha256": dict,
            "distortion": (dict, type(None)), "manifest_sha256": str}
 #: Fields of the manifest's ``distortion`` object (exactly these) and their JSON types.
-_DIST_FIELDS = {"n_bins": int, "reconstruction": str, "value_range": list, "nnz": int}
+_DIST_FIELDS = {"n_bins": int, "reconstruction": str, "value_range": list, "nnz": int, "cell_level": int,
+                "cell_nnz": int}
 _MAX_MANIFEST_BYTES = 1 << 20
 #: Zip and .npy header bytes per array, on top of the data, and the manifest with its headers
 #: (about 1.5 kB for 16^3 blocks): the size check before writing.
@@ -154,7 +156,8 @@ def _distortion_manifest(pyr: BlockPyramid):
     if st is None:
         return None
     return {"n_bins": int(st.n_bins), "reconstruction": str(st.reconstruction),
-            "value_range": [float(v) for v in st.value_range], "nnz": int(st.nnz)}
+            "value_range": [float(v) for v in st.value_range], "nnz": int(st.nnz),
+            "cell_level": int(st.cell_level), "cell_nnz": int(st.cell_nnz)}
 
 
 def _sha(a: np.ndarray) -> str:
@@ -385,7 +388,7 @@ def _validate_distortion(d, value_range, nb: int, n_levels: int, bs: int) -> dic
     """The ``distortion`` object checked in itself; the statistics' arrays' expected (shape, dtype)."""
     if d is None:
         return {}
-    from .lod.distortion import MAX_BINS, RECONSTRUCTIONS, count_dtype
+    from .lod.statistics import MAX_BINS, RECONSTRUCTIONS, count_dtype
     missing, extra = set(_DIST_FIELDS) - set(d), set(d) - set(_DIST_FIELDS)
     _check(not missing and not extra, f"'distortion' has fields {sorted(d)}, expected {sorted(_DIST_FIELDS)}")
     for name, typ in _DIST_FIELDS.items():
@@ -397,15 +400,22 @@ def _validate_distortion(d, value_range, nb: int, n_levels: int, bs: int) -> dic
     _check(value_range[0] <= dr[0] <= dr[1] <= value_range[1],
            f"'distortion.value_range' {dr} is not within the value range {value_range}")
     _check(d["nnz"] >= 0, "'distortion.nnz' is negative")
+    _check(d["cell_nnz"] >= 0, "'distortion.cell_nnz' is negative")
+    from .lod.statistics import cell_level_for
+    _check(d["cell_level"] == cell_level_for(bs), f"'distortion.cell_level' {d['cell_level']} is not "
+                                                  f"{cell_level_for(bs)} for {bs}^3 blocks")
+    n_cells = nb * (bs >> d["cell_level"]) ** 3
     return {"dist_indptr": ((nb * n_levels + 1,), np.dtype(np.int64)),
-            "dist_pair": ((d["nnz"],), np.dtype(np.uint16)), "dist_count": ((d["nnz"],), count_dtype(bs))}
+            "dist_pair": ((d["nnz"],), np.dtype(np.uint16)), "dist_count": ((d["nnz"],), count_dtype(bs)),
+            "cell_indptr": ((n_cells + 1,), np.dtype(np.int64)), "cell_bin": ((d["cell_nnz"],), np.dtype(np.uint8)),
+            "cell_count": ((d["cell_nnz"],), np.dtype(np.uint16))}
 
 
 def _load_distortion(d, arrays, pyr_range, volume_dtype, bs: int, nb: int, n_levels: int, bmin, bmax):
     """DistortionStats from checked arrays, after the structural checks the checksums cannot make."""
     if d is None:
         return None
-    from .lod.distortion import DistortionStats
+    from .lod.statistics import DistortionStats
     ip, pair, count = arrays["dist_indptr"], arrays["dist_pair"], arrays["dist_count"]
     k, nnz = d["n_bins"], d["nnz"]
     _check(ip[0] == 0 and ip[-1] == nnz and not np.any(np.diff(ip) < 0),
@@ -417,10 +427,19 @@ def _load_distortion(d, arrays, pyr_range, volume_dtype, bs: int, nb: int, n_lev
     if nnz:
         rows = np.add.reduceat(count.astype(np.int64), ip[:-1][np.diff(ip) > 0])
         _check(not np.any(rows > bs ** 3), "'dist_count' counts more voxels than a block holds")
+    cip, cbin, ccount = arrays["cell_indptr"], arrays["cell_bin"], arrays["cell_count"]
+    cl, cnnz = d["cell_level"], d["cell_nnz"]
+    _check(cip[0] == 0 and cip[-1] == cnnz and not np.any(np.diff(cip) <= 0),
+           "'cell_indptr' is not a row pointer with every cell non-empty")
+    _check(not np.any(cbin >= k), "'cell_bin' holds a bin beyond n_bins")
+    _check(np.array_equal(np.add.reduceat(ccount.astype(np.int64), cip[:-1]),
+                          np.full(cip.size - 1, 1 << (3 * cl))),
+           "'cell_count' does not count every voxel of each cell once")
     return DistortionStats(n_bins=k, value_range=(float(d["value_range"][0]), float(d["value_range"][1])),
                            data_range=pyr_range, integer=bool(np.issubdtype(volume_dtype, np.integer)),
                            reconstruction=d["reconstruction"], block_size=bs, n_blocks=nb, n_levels=n_levels,
-                           indptr=ip, pair=pair, count=count, bmin=bmin, bmax=bmax)
+                           indptr=ip, pair=pair, count=count, bmin=bmin, bmax=bmax, cell_level=cl,
+                           cell_indptr=cip, cell_bin=cbin, cell_count=ccount)
 
 
 def load(key: str, *, shape=None, dtype=None, block_size: int | None = None) -> BlockPyramid | None:

@@ -53,9 +53,9 @@ def load_or_build_pyramid(volume, block_size: int = 16, *, use_cache: bool = Tru
 
 
 def add_distortion_stats(volume, pyramid: BlockPyramid) -> BlockPyramid:
-    """Build the pyramid's TF-independent distortion statistics (:func:`mrviewer.lod.distortion.distortion_stats`,
-    trilinear, bins over :func:`~mrviewer.lod.distortion.default_value_range`) and keep them on it."""
-    from .lod.distortion import default_value_range, distortion_stats
+    """Build the pyramid's TF-independent distortion statistics (:func:`mrviewer.lod.statistics.distortion_stats`,
+    trilinear, bins over :func:`~mrviewer.lod.statistics.default_value_range`) and keep them on it."""
+    from .lod.statistics import default_value_range, distortion_stats
     pyramid.distortion_stats = distortion_stats(volume.voxels, pyramid,
                                                 value_range=default_value_range(pyramid, volume.modality))
     return pyramid
@@ -66,8 +66,8 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
     """Like :func:`load_or_build_pyramid`, returning (pyramid, cache_status, path); path None unless stored.
 
     With ``distortion`` (default) the pyramid carries ``distortion_stats``
-    (:func:`mrviewer.lod.distortion.distortion_stats`, trilinear, :data:`~mrviewer.lod.distortion.DEFAULT_BINS`
-    bins over :func:`~mrviewer.lod.distortion.default_value_range`), built with it and stored in the same
+    (:func:`mrviewer.lod.statistics.distortion_stats`, trilinear, :data:`~mrviewer.lod.statistics.DEFAULT_BINS`
+    bins over :func:`~mrviewer.lod.statistics.default_value_range`), built with it and stored in the same
     cache entry; a cached entry without them gets them added and is written again (status "written").
 
     A failed write is reported on stderr and in the status, never raised; a bad

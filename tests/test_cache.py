@@ -274,7 +274,8 @@ def test_entry_is_a_plain_npz_with_manifest(cache_env):
     with zipfile.ZipFile(res.cache_path) as zf:
         names = set(zf.namelist())
     assert {"manifest.npy", "bmin.npy", "bmax.npy", "bmean.npy", "hist.npy", "level1.npy",
-            "dist_indptr.npy", "dist_pair.npy", "dist_count.npy"} <= names
+            "dist_indptr.npy", "dist_pair.npy", "dist_count.npy", "cell_indptr.npy", "cell_bin.npy",
+            "cell_count.npy"} <= names
     with np.load(res.cache_path, allow_pickle=False) as z:
         m = json.loads(bytes(z["manifest"]).decode())
         assert all(z[k].dtype != object for k in z.files)
@@ -417,6 +418,13 @@ def _dist_level0(m, a):
     a["dist_indptr"] = ip
 
 
+def _cell_empty_row(m, a):
+    """Give cell 0's pairs to cell 1: a row pointer over all pairs, but one cell without voxels."""
+    ip = a["cell_indptr"].copy()
+    ip[1] = 0
+    a["cell_indptr"] = ip
+
+
 def _dist_first(name, f):
     def mutate(m, a):
         x = a[name].copy()
@@ -425,7 +433,7 @@ def _dist_first(name, f):
     return mutate
 
 
-# the distortion statistics (mrviewer.lod.distortion): resealed, so that only the structure can tell
+# the distortion statistics (mrviewer.lod.statistics): resealed, so that only the structure can tell
 EDITS.update({
     "dist-dropped": (lambda m, a: a.pop("dist_pair"), "all", "manifest lists arrays"),
     "dist-dropped-kept-in-manifest": (lambda m, a: a.pop("dist_count"), "digest", "entry holds arrays"),
@@ -452,6 +460,14 @@ EDITS.update({
                                        (m["distortion"]["n_bins"] + 1)), "all", "not i < j"),
     "dist-indptr-start": (_dist_first("dist_indptr", lambda v, m: 1), "all", "row pointer"),
     "dist-level0": (_dist_level0, "all", "level 0"),
+    # the cells' value histograms (the visibility's mean extinction)
+    "cell-level": (lambda m, a: m["distortion"].__setitem__("cell_level", 2), "all", "'distortion.cell_level'"),
+    "cell-nnz": (lambda m, a: m["distortion"].__setitem__("cell_nnz", m["distortion"]["cell_nnz"] - 1), "all",
+                 "array 'cell_bin'"),
+    "cell-count-forged": (_dist_first("cell_count", lambda v, m: v + 1), "digest",
+                          "checksum mismatch in 'cell_count'"),
+    "cell-count-sum": (_dist_first("cell_count", lambda v, m: v + 1), "all", "every voxel of each cell"),
+    "cell-indptr-empty-row": (_cell_empty_row, "all", "'cell_indptr'"),
 })
 
 

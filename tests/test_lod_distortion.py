@@ -10,8 +10,8 @@ import pytest
 
 from mrviewer import cache
 from mrviewer.blocking import build_pyramid, downsample_volume
-from mrviewer.lod.distortion import (RECONSTRUCTIONS, binning_error, default_value_range, distortion_stats,
-                                     distortion_table, exact_distortion, premultiplied_rgba, upsample_matrix)
+from mrviewer.lod.distortion import binning_error, distortion_table, exact_distortion, premultiplied_rgba
+from mrviewer.lod.statistics import RECONSTRUCTIONS, default_value_range, distortion_stats, upsample_matrix
 from mrviewer.pipeline import load_or_build_pyramid_status
 from mrviewer.transfer import TransferFunction, load_preset
 from mrviewer.volume import Volume
@@ -208,7 +208,11 @@ def test_statistics_layout():
     assert np.all(i < j) and np.all(s.count > 0)
     rows = np.add.reduceat(s.count.astype(np.int64), s.indptr[:-1][np.diff(s.indptr) > 0])
     assert rows.max() <= 16 ** 3
-    assert s.nbytes == s.indptr.nbytes + s.pair.nbytes + s.count.nbytes
+    assert s.nbytes == sum(a.nbytes for a in (s.indptr, s.pair, s.count, s.cell_indptr, s.cell_bin, s.cell_count))
+    # the cells' histograms: 8 cells of 8^3 per 16^3 block, each counting its 512 voxels once
+    assert s.cell_level == 3 and s.cell_edge == 2 and s.cell_indptr.shape == (p.n_blocks * 8 + 1,)
+    per_cell = np.add.reduceat(s.cell_count.astype(np.int64), s.cell_indptr[:-1])
+    assert np.all(per_cell == 512) and np.all(s.cell_bin < 64)
     # threads change nothing
     t = distortion_stats(v, p, 64, "nearest", workers=1)
     assert all(np.array_equal(a, b) for a, b in zip(s.arrays().values(), t.arrays().values()))

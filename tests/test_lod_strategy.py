@@ -81,10 +81,10 @@ def test_cli_lod_defaults_and_choice(tmp_path, capsys, monkeypatch):
 #: zoom 1.2, 8:1 of the volume's bytes (benchmarks/lod_quality.py): thesis, tf, view; and at 45
 #: degrees of azimuth from the camera view was chosen for: thesis, view.
 MEASURED = {
-    ("lidc-idri-0001_chest_ct", "skin"): ((23.7, 29.2, 38.5), (25.2, 34.7)),
-    ("lidc-idri-0001_chest_ct", "CT-Bone"): ((28.0, 27.5, 32.5), (28.1, 30.8)),
-    ("cptac-gbm_c3n-01192_head_ct", "skin"): ((31.9, 33.8, 40.3), (32.5, 37.8)),
-    ("cptac-gbm_c3n-01192_head_ct", "CT-Bone"): ((33.8, 33.2, 39.2), (33.8, 36.8)),
+    ("lidc-idri-0001_chest_ct", "skin"): ((23.7, 29.2, 38.6), (25.2, 35.4)),
+    ("lidc-idri-0001_chest_ct", "CT-Bone"): ((28.0, 27.5, 33.3), (28.1, 30.9)),
+    ("cptac-gbm_c3n-01192_head_ct", "skin"): ((31.9, 33.8, 41.6), (32.5, 38.1)),
+    ("cptac-gbm_c3n-01192_head_ct", "CT-Bone"): ((33.8, 33.2, 39.5), (33.8, 37.7)),
 }
 
 
@@ -93,9 +93,9 @@ def test_view_lod_beats_the_thesis_lod_on_the_real_cts(gl_ctx, shared_data, cach
     """II against full on the real CTs at 8:1: the view LOD beats the thesis LOD for its camera,
     and 45 degrees away it stays no worse than the thesis LOD by more than 1 dB (the floor).
 
-    Measured gains of view over thesis: 4.5 to 14.8 dB (MEASURED); the floor asserted is 2 dB,
-    which leaves 2.5 dB or more for another Mesa's code generation. 45 degrees away view was
-    better by 2.7 to 9.5 dB; asserted: not worse than thesis - 1 dB (the issue's floor)."""
+    Measured gains of view over thesis: 5.3 to 14.9 dB (MEASURED); the floor asserted is 2 dB,
+    which leaves 3.3 dB or more for another Mesa's code generation. 45 degrees away view was
+    better by 2.8 to 10.2 dB; asserted: not worse than thesis - 1 dB (the issue's floor)."""
     from mrviewer.metrics import psnr
     from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
     from mrviewer.raycast import RayCaster

@@ -201,3 +201,63 @@ def test_agrees_with_the_reference_ray_caster(phantom, az, el):
     rho_t, rho_c, share, top_ok, hidden_seen = figures(
         block_weights(pyr, tf, Camera(azimuth=az + 180, elevation=-el), m, size))
     assert rho_t < 0.5 and rho_c < 0.2 and share < 0.95 and top_ok < 0.9 and hidden_seen > 0.3
+
+
+def _cells_brute(vol, pyr, fn):
+    """Mean of fn(v) over each 8^3 cell of level-0 voxels (edge padding included): (n_blocks, 2, 2, 2)."""
+    from mrviewer.blocking import gather_level0
+    v0 = gather_level0(vol.voxels, np.arange(pyr.n_blocks), 16, pyr.pad_value)
+    return fn(v0.astype(np.float64)).reshape(-1, 2, 8, 2, 8, 2, 8).mean(axis=(2, 4, 6))
+
+
+def test_cell_extinction_is_the_transmittance_of_each_cell():
+    from mrviewer.lod.statistics import _bins, bin_average, distortion_stats
+    from mrviewer.lod.visibility import cell_extinction, extinction_of
+    rng = np.random.default_rng(4)
+    # Values 0..200 (fewer integers than bins: every bin one integer, so the mean is exact), 40^3 with
+    # edge blocks (padding counts, as in the pyramid's level-3 means).
+    v = rng.integers(0, 201, (40, 37, 45)).astype(np.int16)
+    vol = Volume(v, (1.0, 1.0, 1.0), np.eye(4), "CT", "HU")
+    pyr = build_pyramid(v)
+    tf = TransferFunction.from_points("ramp", [[0, 1, 1, 1, 0.0], [120, 1, 1, 1, 0.6], [200, 1, 1, 1, 0.95]])
+    L = 8.0
+
+    def transmittance(x):
+        return np.exp(-extinction_of(tf, x) * L)
+
+    want = -np.log(_cells_brute(vol, pyr, transmittance)) / L
+    got = cell_extinction(distortion_stats(v, pyr, 256, "trilinear"), tf, L)
+    assert got.shape == (pyr.n_blocks, 2, 2, 2) and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+    # Coarse bins (16 integers each): the cells' mean transmittance within the largest deviation of
+    # a value's transmittance from its bin's mean.
+    stats = distortion_stats(v, pyr, 13, "trilinear")
+    x = np.arange(0, 201)
+    bar = bin_average(stats, lambda y: transmittance(y)[:, None])[:, 0]
+    bound = np.abs(transmittance(x) - bar[_bins(x, 0, 200, 13)]).max()
+    err = np.abs(np.exp(-cell_extinction(stats, tf, L) * L) - np.exp(-want * L)).max()
+    assert 0 < err <= bound + 1e-6
+    with pytest.raises(ValueError, match="length_mm"):
+        cell_extinction(stats, tf, 0.0)
+
+
+def test_a_thin_plate_hides_what_is_behind_it_under_cell_extinction():
+    """A 3-voxel bone plate in air inside 8-voxel cells: the cells' mean value (-250 HU) is clear under
+    the TF, so the level-3 means let every ray through (W = 1 behind the plate). The cells'
+    transmittance lets through the share of their voxels that are air: 5 of 8 (T = 5/8, W = 0.39)."""
+    from mrviewer.lod.statistics import distortion_stats
+    from mrviewer.lod.visibility import cell_extinction
+    v = np.full((64, 64, 64), -1000, np.int16)
+    v[:, 17:20, :] = 1000                                    # y 17..19, inside block row by = 1
+    vol = Volume(v, (1.0, 1.0, 1.0), np.eye(4), "CT", "HU")
+    pyr = build_pyramid(v)
+    m = model_matrix(vol.shape_xyz, vol.affine)
+    ext = cell_extinction(distortion_stats(v, pyr, 256, "trilinear"), OPAQUE, 8.0)
+    means = block_weights(pyr, OPAQUE, Camera(), m, (128, 128)).reshape(pyr.grid)
+    cells = block_weights(pyr, OPAQUE, Camera(), m, (128, 128), extinction=ext).reshape(pyr.grid)
+    assert means[:, 1].min() > 0.99 and cells[:, 1].min() > 0.99      # the plate's own blocks: seen
+    assert means[:, 2:].min() > 0.99                                  # the level-3 means: no plate
+    behind = cells[:, 2:]
+    assert np.allclose(behind, (5 / 8) ** 2, atol=0.02), (behind.min(), behind.max())   # the plate shows
+    fl = floor_weights(pyr, OPAQUE, m, extinction=ext).reshape(pyr.grid)
+    assert fl[:, 2:].max() > 0.99                                     # seen from the sides and behind

@@ -9,7 +9,9 @@
   W[b] = T^2 (:mod:`.visibility`; ray-guided refinement after Crassin et al. 2009 and Hadwiger
   et al. 2012): minimise sum_b W'[b] D[b, l_b] with W' = (1 - f) W + f W_floor, where the floor
   W_floor (the largest transmittance over the six axis directions) keeps views the levels were
-  not chosen for from falling apart.
+  not chosen for from falling apart. Both march cells of 8 voxels whose extinction comes from
+  their voxels' transmittance (:func:`mrviewer.lod.visibility.cell_extinction`, from the cached
+  statistics).
 
 The default is ``view`` where a camera is known (snapshot, viewer) and ``tf`` otherwise
 (:func:`default_strategy`); every LOD report names the strategy that ran.
@@ -53,25 +55,32 @@ def block_costs(pyramid, tf, strategy: str, view: View | None = None, *, floor_s
                 memo: dict | None = None):
     """The cost table (n_blocks, n_levels) the allocation minimises: D for ``tf``, W' D for ``view``.
 
-    ``memo`` (a dict the caller keeps) holds what depends on the TF alone, D and the floor, for
-    the TF it was computed for: a new view of the same TF then costs the visibility and the
-    allocation only (the viewer's re-LOD on a settled view)."""
+    ``memo`` (a dict the caller keeps) holds what depends on the TF alone, D, the cells'
+    extinction and the floor, for the TF it was computed for: a new view of the same TF then costs
+    the visibility march and the allocation only (the viewer's re-LOD on a settled view)."""
     from .distortion import distortion_table
+    stats = pyramid_stats(pyramid)
     if memo is None or memo.get("tf") is not tf or memo.get("pyramid") is not pyramid:
         memo = {} if memo is None else memo
         memo.clear()
-        memo.update(tf=tf, pyramid=pyramid, D=distortion_table(pyramid_stats(pyramid), tf))
+        memo.update(tf=tf, pyramid=pyramid, D=distortion_table(stats, tf))
     D = memo["D"]
     if strategy == "tf":
         return D
     if view is None:
         raise ValueError("the 'view' LOD strategy needs a camera (View)")
-    from .visibility import block_weights, floor_weights
-    w = block_weights(pyramid, tf, view.camera, view.model, view.size)
+    from .visibility import block_weights, cell_extinction, floor_weights, spacing_of
+    level = stats.cell_level
+    length = (1 << level) * float(spacing_of(view.model, pyramid).min())
+    key = ("extinction", length)
+    if key not in memo:
+        memo[key] = cell_extinction(stats, tf, length)
+    ext = memo[key]
+    w = block_weights(pyramid, tf, view.camera, view.model, view.size, level=level, extinction=ext)
     if floor_share > 0:
         key = ("floor", tuple(np.asarray(view.model).ravel()))
         if key not in memo:
-            memo[key] = floor_weights(pyramid, tf, view.model)
+            memo[key] = floor_weights(pyramid, tf, view.model, level=level, extinction=ext)
         w = (1.0 - floor_share) * w + floor_share * memo[key]
     return D * w[:, None]
 

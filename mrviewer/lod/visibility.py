@@ -14,10 +14,12 @@ minimises ``sum_b W[b] D[b, l_b]`` under the budget, with ``D`` the TF distortio
 How ``T_b`` is measured (:func:`block_weights`): a coarse grid of the renderer's own rays (the
 pixel-centre rays of :func:`mrviewer.reference.make_rays` for the real viewport's camera matrices,
 only fewer of them: 96 on the longer side by default) is marched through a coarse copy of the
-volume -- pyramid level ``level`` (default 3: 2^3 samples per 16^3 block, cells of 8 voxels) with
-the TF applied per cell, as an
-extinction ``sigma = -ln(1 - alpha) / unit_distance_mm`` (so a step of ``dt`` mm has opacity
-``1 - (1 - alpha)^(dt / unit_distance_mm)``, thesis eq. 3.1). Each ray accumulates its optical
+volume -- the cells of pyramid level ``level`` (default 3: 2^3 cells per 16^3 block, 8 voxels on a
+side), each with an extinction ``sigma`` per mm (a step of ``dt`` mm has opacity
+``1 - exp(-sigma dt)``; for one value ``sigma = -ln(1 - alpha) / unit_distance_mm``, thesis eq.
+3.1). The LOD strategies give each cell the extinction of its voxels' mean transmittance
+(:func:`cell_extinction`, from the cached cell histograms); without it the level's mean values
+are used (:func:`block_extinction`), which lose thin bone. Each ray accumulates its optical
 depth front to back; each block gets the largest ``T^2`` with which any ray *enters* it (the
 transmittance is non-increasing along a ray, so the first sample of a ray in a block is that ray's
 largest). Rays stop when ``T^2`` falls below ``t2_min``; blocks no ray reaches get 0 (outside the
@@ -57,7 +59,7 @@ import numpy as np
 from ..blocking import BlockPyramid
 from ..camera import Camera
 
-__all__ = ["block_extinction", "coarse_rays", "block_weights", "floor_weights", "spacing_of"]
+__all__ = ["block_extinction", "cell_extinction", "coarse_rays", "block_weights", "floor_weights", "spacing_of"]
 
 #: Opacity is clamped below this before ``-ln(1 - alpha)`` (alpha = 1 would be infinite extinction).
 ALPHA_MAX = 1.0 - 1e-9
@@ -87,15 +89,47 @@ def block_extinction(pyramid: BlockPyramid, tf, level: int = 3) -> np.ndarray:
     if level not in pyramid.levels:
         raise ValueError(f"level must be one of {sorted(pyramid.levels)} (stored pyramid levels)")
     vals = pyramid.levels[level]
-    unit = float(tf.unit_distance_mm)
     if np.issubdtype(vals.dtype, np.integer):
         lo, hi = int(vals.min()), int(vals.max())
         if hi - lo <= 1 << 20:
-            a = np.clip(tf.opacity_at(np.arange(lo, hi + 1, dtype=np.float64)), 0.0, ALPHA_MAX)
-            table = (-np.log1p(-a) / unit).astype(np.float32)
+            table = extinction_of(tf, np.arange(lo, hi + 1)).astype(np.float32)
             return table[np.subtract(vals, lo, dtype=np.int32)]
-    a = np.clip(tf.opacity_at(vals), 0.0, ALPHA_MAX)
-    return (-np.log1p(-a) / unit).astype(np.float32)
+    return extinction_of(tf, vals).astype(np.float32)
+
+
+def extinction_of(tf, values) -> np.ndarray:
+    """``sigma(v) = -ln(1 - alpha(v)) / tf.unit_distance_mm`` (alpha clamped to :data:`ALPHA_MAX`), float64."""
+    a = np.clip(tf.opacity_at(np.asarray(values, dtype=np.float64)), 0.0, ALPHA_MAX)
+    return -np.log1p(-a) / float(tf.unit_distance_mm)
+
+
+def cell_extinction(stats, tf, length_mm: float) -> np.ndarray:
+    """The extinction of each cell from the transmittance of its level-0 voxels, (n_blocks, s, s, s) float32.
+
+    ``sigma_cell = -ln(mean_v exp(-sigma(v) L)) / L`` with ``L = length_mm`` (the cell's edge,
+    ``2^c`` times the smallest spacing): a cell passes the rays in the proportion its voxels
+    would, each taken as a column of ``L`` mm. ``stats`` are the pyramid's
+    :class:`~mrviewer.lod.statistics.DistortionStats`; their cells are the samples of pyramid level
+    ``stats.cell_level``, so the result replaces :func:`block_extinction` at that level
+    (``block_weights(..., level=stats.cell_level, extinction=...)``).
+
+    Why not :func:`block_extinction` (``sigma`` of the cell's *mean value*): a rib of 2 voxels in
+    a cell of 8 averages to soft tissue and lets every ray through. Why not the mean of ``sigma``
+    (exact for a plate across the cell's face): it closes the gaps between ribs and bone
+    trabeculae, which let the rays through. Measured over both real CTs and the 256^3 phantom
+    (docs/benchmarks.md, "Level of detail"): this form is never the worst of the three and the
+    best on the phantom.
+
+    Cost per TF: the bins' mean transmittance (:func:`mrviewer.lod.statistics.bin_average`) and one
+    segmented sum over the stored (cell, bin) pairs (a few ms for a 512 x 512 x 160 CT).
+    """
+    from .statistics import bin_average, cell_mean
+    length = float(length_mm)
+    if not length > 0:
+        raise ValueError("length_mm must be > 0")
+    t = bin_average(stats, lambda x: np.exp(-extinction_of(tf, x) * length)[:, None])[:, 0]
+    mean_t = np.maximum(cell_mean(stats, t), 1e-30)
+    return (-np.log(mean_t) / length).astype(np.float32)
 
 
 def coarse_rays(model: np.ndarray, camera: Camera, size, rays=64):
