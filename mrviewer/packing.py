@@ -137,6 +137,33 @@ def build_index(levels: np.ndarray, origin: np.ndarray, grid) -> np.ndarray:
     return index.reshape(nbz, nby, nbx, 4)
 
 
+def first_free(occupied: np.ndarray, n: int) -> np.ndarray | None:
+    """The first ``n`` free cells of a 3-D occupancy grid in C order, (n, 3) z, y, x; None if fewer.
+
+    ``np.argwhere(~occupied)[:n]``, but reading only as many z-slabs as it takes (slabs that
+    double in size): a re-pack that moves a few blocks finds their cells near the start of a
+    grid of millions of texels.
+    """
+    if n <= 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    nz = occupied.shape[0]
+    plane = max(1, occupied.shape[1] * occupied.shape[2])
+    z0, step, found = 0, max(1, -(-4 * n // plane)), []
+    have = 0
+    while z0 < nz and have < n:
+        z1 = min(nz, z0 + step)
+        idx = np.flatnonzero(~occupied[z0:z1].ravel())[:n - have]
+        if idx.size:
+            zyx = np.stack(np.unravel_index(idx, (z1 - z0,) + occupied.shape[1:]), axis=1)
+            zyx[:, 0] += z0
+            found.append(zyx)
+            have += idx.size
+        z0, step = z1, step * 2
+    if have < n:
+        return None
+    return np.concatenate(found).astype(np.int64)
+
+
 def repack(previous: Atlas, voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray,
            report: LodReport) -> tuple[Atlas, np.ndarray] | None:
     """Incremental packing after a TF or budget change (the thesis's future work, section 6).
@@ -196,10 +223,10 @@ def repack(previous: Atlas, voxels: np.ndarray, pyramid: BlockPyramid, levels: n
         for level in np.unique(lv[need]):                  # largest blocks first
             ids = need[lv[need] == level]
             s = bs >> int(level)
-            free = np.argwhere(~occ[s])                    # (k, 3) cell z, y, x
-            if len(free) < ids.size:
+            free = first_free(occ[s], ids.size)            # (k, 3) cell z, y, x
+            if free is None:
                 return None
-            origin[ids] = free[:ids.size, ::-1] * s
+            origin[ids] = free[:, ::-1] * s
             mark(origin[ids], s)
         return origin, need
 

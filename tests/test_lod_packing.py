@@ -406,3 +406,19 @@ def test_real_chest_ct_end_to_end(chest):
     assert rep.atlas_mb <= 2.0 and rep.counts[0] < report.counts[0]
     assert monotone_in_significance(levels, block_significance(pyr, tf))
     check_atlas(pack(v, pyr, levels, rep), pyr, v, levels)
+
+
+def test_first_free_is_argwhere_of_the_free_cells():
+    """The re-pack's free-cell search reads z-slabs until it has enough: the same cells as argwhere."""
+    from mrviewer.packing import first_free
+    rng = np.random.default_rng(0)
+    for shape, p in [((5, 7, 9), 0.5), ((64, 64, 64), 0.999), ((3, 1, 1), 0.0), ((10, 10, 10), 1.0),
+                     ((40, 3, 5), 0.97)]:
+        occ = rng.random(shape) < p
+        ref = np.argwhere(~occ)
+        for n in (0, 1, 3, 17, len(ref), len(ref) + 1):
+            got = first_free(occ, n)
+            if n > len(ref):
+                assert got is None
+            else:
+                assert got.shape == (n, 3) and np.array_equal(got, ref[:n]), (shape, n)
