@@ -2,7 +2,7 @@
 
     python benchmarks/compare.py --base-rev HEAD~1 -- --data-dir .devdata --sizes 512 --frames 12
     python benchmarks/compare.py --base-dir /tmp/old -- --quick
-    python benchmarks/compare.py --base-rev 7bf2979 --patch benchmarks/variants/block-cursor-faces.patch -- --sizes 512
+    python benchmarks/compare.py --base-rev 7bf2979 --patch /tmp/block-cursor-faces.patch -- --sizes 512
 
 The base is a git revision (``git archive`` of mrviewer/, glsl/, presets/ and benchmarks/ into a
 temporary folder) or a folder holding such a copy (for machines without the repository's .git).
