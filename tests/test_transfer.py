@@ -168,6 +168,48 @@ def test_opaque_bins_matches_brute_force():
     assert tf_low.opaque_bins(-1024, 3071, 16, extend_ends=True).tolist() == [True] + [False] * 15
 
 
+def _positive_somewhere(tf, a, b, b_closed):
+    """Brute force: is the opacity > 0 at some value of [a, b] (b_closed) or [a, b)? Exact for a
+    piecewise-linear TF: it is linear between consecutive candidates (a, b, every control value
+    inside), so it is positive in such an open gap iff it is positive at the gap's midpoint."""
+    xs = tf.opacity[:, 0]
+    cand = np.unique(np.r_[a, b, xs[(xs > a) & (xs < b)]])
+    probe = np.r_[cand if b_closed else cand[cand < b], (cand[:-1] + cand[1:]) / 2]
+    return bool(np.any(tf.opacity_at(probe) > 0))
+
+
+@pytest.mark.parametrize("points", [
+    [[-100, 0], [-50, 0], [-20, 0.3], [0, 0], [10, 0], [10, 0.2], [30, 0.2], [40, 0], [60, 0]],  # ramps, jump
+    [[0, 0], [10, 1], [20, 0], [30, 1]],                  # intervals touching at a zero, open to +inf
+    [[-500, 0.3], [-400, 0]],                             # positive below the first point
+    [[5, 0], [5, 0.5], [5, 0], [15, 0]],                  # a positive point only (duplicates)
+    [[0, 0], [0, 1], [20, 1], [20, 0], [20, 0.5], [25, 0]],
+    [[0, 0], [1, 0]],                                     # never visible
+    [[7, 0.4]],                                           # one point: visible everywhere
+])
+def test_visible_and_opaque_bins_share_one_search_and_match_brute_force(points):
+    """visible() and opaque_bins() (both on TransferFunction._meets_positive) against brute force."""
+    tf = tf_op(points)
+    xs = np.unique(np.r_[tf.opacity[:, 0], -600, 100])
+    cand = np.r_[xs, xs - 1e-6, xs + 1e-6, (xs[:-1] + xs[1:]) / 2]  # (nextafter(0) would underflow opacity_at)
+    rng = np.random.default_rng(7)
+    lo, hi = rng.choice(cand, 400), rng.choice(cand, 400)
+    lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
+    brute = [_positive_somewhere(tf, a, b, True) for a, b in zip(lo, hi)]
+    assert tf.visible(lo, hi).tolist() == brute
+    assert not tf.visible(hi[hi > lo], lo[hi > lo]).any()  # empty ranges (max < min)
+    for vmin, vmax, nbins in [(-600.0, 100.0, 70), (-30.0, 30.0, 12), (0.0, 20.0, 4), (-3.0, 17.0, 1)]:
+        w = (vmax - vmin) / nbins
+        edges = vmin + np.arange(nbins + 1) * w
+        edges[-1] = vmax
+        below, above = min(vmin, xs[0]) - 1, max(vmax, xs[-1]) + 1  # beyond the control points: constant
+        for extend in (False, True):
+            exp = [_positive_somewhere(tf, below if extend and k == 0 else edges[k],
+                                       above if extend and k == nbins - 1 else edges[k + 1], k == nbins - 1)
+                   for k in range(nbins)]
+            assert tf.opaque_bins(vmin, vmax, nbins, extend_ends=extend).tolist() == exp, (vmin, vmax, nbins, extend)
+
+
 def test_bin_index_edges_and_dtypes():
     vmin, vmax, n = -1024, 3071, 1024
     v = np.array([-1024, -1023, 3070, 3071, -3000, 30000, 0], dtype=np.int16)

@@ -1,4 +1,4 @@
-"""Transfer functions (TFs): control points over the value axis, baked lookup tables, visibility.
+"""The :class:`TransferFunction` model: control points, evaluation, baked LUTs, visibility, eq. 3.1.
 
 A :class:`TransferFunction` maps a scalar value (HU for CT, the scanner's unit for MR) to colour
 and opacity by piecewise-linear interpolation between control points, colour and opacity each
@@ -22,40 +22,22 @@ with that value; just below it, the limit from the left. :meth:`evaluate`, :meth
 :meth:`positive_intervals`, :meth:`visible` and :meth:`opaque_bins` all follow these semantics
 exactly, so "a block is invisible" means that the renderer's exact TF gives it zero opacity.
 
-Presets
--------
-``presets/NAME.json`` (format in ``presets/README.md``) and 3D Slicer's
-``presets/slicer_volume_rendering_presets.xml``; :func:`load_preset` finds either by name,
-:func:`list_presets` lists them.
+The preset library (JSON presets, 3D Slicer's XML) is :mod:`mrviewer.transfer.presets`.
 """
 from __future__ import annotations
 
-import difflib
-import json
 import math
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from pathlib import Path
+
 import numpy as np
 
-from .errors import InputError
+from ._points import _as_float, _check_points, _check_points_5, _interp_right, _num, _value_range
 
 __all__ = [
     "TransferFunction",
     "correct_opacity",
     "bin_index",
-    "load_preset",
-    "list_presets",
-    "load_slicer_presets",
-    "preset_from_json_file",
-    "SLICER_XML",
-    "SLICER_SOURCE",
 ]
-
-#: File name of 3D Slicer's presets inside the presets folder.
-SLICER_XML = "slicer_volume_rendering_presets.xml"
-#: ``source`` of TFs read from Slicer's XML.
-SLICER_SOURCE = "3D Slicer presets"
 
 _CHUNK = 1 << 20  # elements per chunk in bin_index (bounds the temporaries to a few MB)
 
@@ -155,64 +137,6 @@ def bin_index(values, vmin: float, vmax: float, nbins: int = 1024) -> np.ndarray
             x[np.isnan(x)] = 0
             out[s:s + _CHUNK] = x
     return out.reshape(a.shape)
-
-
-# --------------------------------------------------------------------------------------------
-# piecewise-linear helpers
-# --------------------------------------------------------------------------------------------
-def _value_range(vmin, vmax) -> tuple[float, float]:
-    """(vmin, vmax) as floats; ValueError when vmax < vmin."""
-    vmin, vmax = float(vmin), float(vmax)
-    if vmax < vmin:
-        raise ValueError(f"vmax ({vmax}) < vmin ({vmin})")
-    return vmin, vmax
-
-
-def _interp_right(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
-    """Piecewise-linear interpolation, clamped at the ends, right-continuous at repeated ``xp``."""
-    n = xp.shape[0]
-    if n == 1:
-        return np.full(x.shape, fp[0], dtype=np.float64)
-    # j = last index with xp[j] <= x; below xp[0] -> -1, clamp to the first segment.
-    j = np.searchsorted(xp, x, side="right") - 1
-    jj = np.clip(j, 0, n - 2)
-    x0 = xp[jj]
-    x1 = xp[jj + 1]
-    f0 = fp[jj]
-    f1 = fp[jj + 1]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t = (x - x0) / (x1 - x0)
-    res = f0 + np.clip(t, 0.0, 1.0) * (f1 - f0)
-    # (x1 == x0 cannot happen inside [xp[0], xp[-1]) since j is the *last* index with xp[j] <= x;
-    # only at the clamped ends, handled here.)
-    res = np.where(j < 0, fp[0], res)
-    res = np.where(j >= n - 1, fp[-1], res)
-    return res
-
-
-def _check_points(arr, ncols: int, what: str) -> np.ndarray:
-    try:
-        a = np.array(arr, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{what}: not a table of numbers ({exc})") from None
-    if a.ndim == 1 and a.size == ncols:
-        a = a.reshape(1, ncols)
-    if a.ndim != 2 or a.shape[1] != ncols:
-        raise ValueError(f"{what}: expected rows of {ncols} numbers, got shape {a.shape}")
-    if a.shape[0] < 1:
-        raise ValueError(f"{what}: needs at least one point")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{what}: contains NaN or infinity")
-    d = np.diff(a[:, 0])
-    if np.any(d < 0):
-        k = int(np.argmax(d < 0))
-        raise ValueError(f"{what}: values not ascending ({a[k, 0]:g} then {a[k + 1, 0]:g})")
-    bad = (a[:, 1:] < 0) | (a[:, 1:] > 1)
-    if np.any(bad):
-        r, c = np.argwhere(bad)[0]
-        label = {2: ("alpha",), 4: ("r", "g", "b"), 5: ("r", "g", "b", "opacity")}[ncols]
-        raise ValueError(f"{what}: {label[c]} = {a[r, c + 1]:g} at value {a[r, 0]:g} is outside [0, 1]")
-    return a
 
 
 # --------------------------------------------------------------------------------------------
@@ -393,8 +317,31 @@ class TransferFunction:
         if cur is not None:
             out.append((cur[0], cur[1], cur[2]))
         # Right-continuity means a positive run never ends on a point piece, so every hi is
-        # open (or +inf) -- visible() relies on it.
+        # open (or +inf) -- _meets_positive() (so visible() and opaque_bins()) relies on it.
         return out
+
+    @staticmethod
+    def _meets_positive(iv: list, start: np.ndarray, stop: np.ndarray, stop_closed: bool) -> np.ndarray:
+        """Per range ``[start, stop]`` (``stop_closed``) or ``[start, stop)``: does it meet one of ``iv``?
+
+        The one interval search behind :meth:`visible` (closed blocks) and :meth:`opaque_bins`
+        (half-open bins). ``iv`` is a non-empty :meth:`_compute_intervals` list; ``start`` and
+        ``stop`` are float64 arrays of one shape. A range with ``stop < start`` is not rejected
+        here (callers that need it check it); NaN gives False.
+        """
+        lo = np.array([t[0] for t in iv])
+        hi = np.array([t[1] for t in iv])
+        closed = np.array([t[2] for t in iv])
+        # first interval ending after start (his are strictly increasing, all open); the range
+        # meets it iff it reaches its lo: stop > lo, or stop == lo with both lo and stop closed
+        j = np.searchsorted(hi, start, side="right")
+        ok = j < len(iv)
+        jc = np.minimum(j, len(iv) - 1)
+        l = lo[jc]
+        reach = stop > l
+        if stop_closed:
+            reach = reach | (closed[jc] & (stop >= l))
+        return ok & reach
 
     def positive_intervals(self) -> list[tuple[float, float]]:
         """The maximal value intervals ``(lo, hi)`` where opacity > 0, exact from the control points.
@@ -424,16 +371,7 @@ class TransferFunction:
         iv = self._intervals
         if not iv:
             return np.zeros(bmin.shape, dtype=bool)
-        lo = np.array([t[0] for t in iv])
-        hi = np.array([t[1] for t in iv])
-        closed = np.array([t[2] for t in iv])
-        # first interval ending after bmin (his are strictly increasing, all open)
-        j = np.searchsorted(hi, bmin, side="right")
-        ok = j < len(iv)
-        jc = np.minimum(j, len(iv) - 1)
-        l = lo[jc]
-        reach = (bmax > l) | (closed[jc] & (bmax >= l))
-        return ok & reach & (bmax >= bmin)
+        return self._meets_positive(iv, bmin, bmax, stop_closed=True) & (bmax >= bmin)
 
     def opaque_bins(self, vmin: float, vmax: float, nbins: int = 1024, extend_ends: bool = False) -> np.ndarray:
         """The TF's binary histogram: which of ``nbins`` bins over [vmin, vmax] hold a value with opacity > 0.
@@ -463,13 +401,8 @@ class TransferFunction:
         iv = self._intervals
         if not iv:
             return np.zeros(nbins, dtype=bool)
-        lo = np.array([t[0] for t in iv])
-        hi = np.array([t[1] for t in iv])
         # half-open bin [a, b) meets an interval with open hi iff a < hi and b > lo (lo open or closed)
-        j = np.searchsorted(hi, a, side="right")
-        ok = j < len(iv)
-        jc = np.minimum(j, len(iv) - 1)
-        res = ok & (b > lo[jc])
+        res = self._meets_positive(iv, a, b, stop_closed=False)
         if not extend_ends:  # the last bin is closed at vmax
             res[-1] = bool(self.visible(a[-1], vmax))
         return res
@@ -537,204 +470,3 @@ class TransferFunction:
             msg = str(exc)
             prefix = f"TF '{name}' "
             raise ValueError(msg[len(prefix):] if msg.startswith(prefix) else msg) from None
-
-
-def _num(v: float):
-    """Integral floats as ints in JSON (readability); others unchanged (repr round-trips exactly)."""
-    return int(v) if float(v).is_integer() and abs(v) < 2**53 else v
-
-
-def _as_float(v, what: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ValueError(f"{what} must be a number")
-    return float(v)
-
-
-def _check_points_5(points, what: str) -> np.ndarray:
-    p = _check_points(points, 5, what)
-    return p
-
-
-# --------------------------------------------------------------------------------------------
-# 3D Slicer presets
-# --------------------------------------------------------------------------------------------
-def _slicer_numbers(text: str, group: int, what: str) -> np.ndarray:
-    toks = text.split()
-    if not toks:
-        raise ValueError(f"{what} is empty")
-    try:
-        count = int(float(toks[0]))
-        nums = [float(t) for t in toks[1:]]
-    except ValueError:
-        raise ValueError(f"{what}: not a list of numbers") from None
-    if count != len(nums):
-        raise ValueError(f"{what}: says {count} numbers but {len(nums)} follow")
-    if count == 0 or count % group:
-        raise ValueError(f"{what}: {count} numbers is not a whole number of {group}-tuples")
-    return np.array(nums, dtype=np.float64).reshape(-1, group)
-
-
-def _slicer_modality(name: str) -> str:
-    prefix = name.split("-", 1)[0].upper()
-    return {"CT": "CT", "UCT": "CT", "MR": "MR", "DTI": "MR", "US": "US"}.get(prefix, "OT")
-
-
-def load_slicer_presets(path) -> dict[str, TransferFunction]:
-    """Parse a 3D Slicer volume-rendering presets file (``<VolumeProperty .../>`` elements).
-
-    Each ``VolumeProperty`` gives ``name``, ``scalarOpacity="N v a v a ..."`` and
-    ``colorTransfer="N v r g b ..."`` (the leading N counts the numbers that follow), and the
-    shading attributes ``ambient diffuse specular specularPower shade``. Slicer's opacity is per
-    1 mm (VTK's ScalarOpacityUnitDistance default), so ``unit_distance_mm = 1``.
-    ``gradientOpacity``, ``interpolation`` and ``effectiveRange`` are ignored.
-
-    Returns name -> TransferFunction in file order. Raises InputError naming the file (and the
-    preset) for an unreadable file or a malformed entry.
-    """
-    path = Path(path)
-    try:
-        root = ET.parse(path).getroot()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read Slicer presets ({exc.strerror or exc})") from None
-    except ET.ParseError as exc:
-        raise InputError(f"{path}: not a valid Slicer presets XML file ({exc})") from None
-    out: dict[str, TransferFunction] = {}
-    elems = [root] if root.tag == "VolumeProperty" else list(root.iter("VolumeProperty"))
-    if not elems:
-        raise InputError(f"{path}: no <VolumeProperty> presets in this file")
-    for i, el in enumerate(elems):
-        a = el.attrib
-        name = a.get("name") or f"preset{i + 1}"
-        try:
-            for key in ("scalarOpacity", "colorTransfer"):
-                if key not in a:
-                    raise ValueError(f"missing attribute '{key}'")
-            opacity = _slicer_numbers(a["scalarOpacity"], 2, "scalarOpacity")
-            color = _slicer_numbers(a["colorTransfer"], 4, "colorTransfer")
-
-            def num(key, default):
-                return float(a[key]) if key in a else default
-
-            tf = TransferFunction(
-                name=name, color=color, opacity=opacity,
-                ambient=num("ambient", 0.1), diffuse=num("diffuse", 0.9),
-                specular=num("specular", 0.2), specular_power=num("specularPower", 10.0),
-                shade=bool(int(float(a.get("shade", "1")))), unit_distance_mm=1.0,
-                modality=_slicer_modality(name), source=SLICER_SOURCE)
-        except ValueError as exc:
-            msg = str(exc)
-            prefix = f"TF '{name}' "
-            msg = msg[len(prefix):] if msg.startswith(prefix) else msg
-            raise InputError(f"{path}: Slicer preset '{name}': {msg}") from None
-        out[name] = tf
-    return out
-
-
-# --------------------------------------------------------------------------------------------
-# preset lookup
-# --------------------------------------------------------------------------------------------
-def _presets_dir() -> Path:
-    from .resources import presets_dir
-    return presets_dir()
-
-
-def preset_from_json_file(path) -> TransferFunction:
-    """Load one JSON preset file; InputError naming the file and the problem when malformed."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"preset file '{path}' not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read preset ({getattr(exc, 'strerror', None) or exc})") from None
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
-    try:
-        return TransferFunction.from_json_dict(d, default_name=path.stem)
-    except ValueError as exc:
-        raise InputError(f"{path}: bad preset: {exc}") from None
-
-
-def _json_files(folder: Path) -> list[Path]:
-    return sorted(folder.glob("*.json"), key=lambda p: p.stem.lower())
-
-
-def _json_header(path: Path) -> tuple[str, str, str]:
-    """(name, source, modality) of a JSON preset without full validation."""
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: not a readable JSON preset ({exc})") from None
-    if not isinstance(d, dict):
-        raise InputError(f"{path}: bad preset: top level must be a JSON object")
-    return (str(d.get("name", path.stem)), str(d.get("source", "")), str(d.get("modality", "CT")))
-
-
-def list_presets() -> list[tuple[str, str, str]]:
-    """``(name, source, modality)`` of every preset: mrviewer's JSON ones first, then Slicer's.
-
-    A Slicer preset whose name (case-insensitively) is also a JSON preset is listed once, as the
-    JSON one, since :func:`load_preset` gives that.
-    """
-    folder = _presets_dir()
-    rows = [_json_header(p) for p in _json_files(folder)]
-    taken = {r[0].lower() for r in rows} | {p.stem.lower() for p in _json_files(folder)}
-    xml = folder / SLICER_XML
-    if xml.is_file():
-        for name, tf in load_slicer_presets(xml).items():
-            if name.lower() not in taken:
-                rows.append((name, tf.source, tf.modality))
-    return rows
-
-
-def _looks_like_path(s: str) -> bool:
-    return s.lower().endswith(".json") or "/" in s or "\\" in s
-
-
-def load_preset(name_or_path) -> TransferFunction:
-    """A TF from a JSON file path, a mrviewer preset name, or a 3D Slicer preset name.
-
-    Names match exactly first, then case-insensitively; a JSON preset (by file stem or its
-    "name") takes precedence over a Slicer preset of the same name. An unknown name raises
-    InputError: ``unknown preset 'X'; did you mean 'A' or 'B'? (mrviewer presets lists all)``.
-    """
-    if isinstance(name_or_path, Path) or _looks_like_path(str(name_or_path)):
-        return preset_from_json_file(name_or_path)
-    name = str(name_or_path)
-    folder = _presets_dir()
-    json_files = _json_files(folder)
-    # JSON presets, by stem and by declared name
-    json_names: dict[str, Path] = {}
-    for p in json_files:
-        json_names.setdefault(p.stem, p)
-    for p in json_files:
-        json_names.setdefault(_json_header(p)[0], p)
-    xml = folder / SLICER_XML
-    slicer = load_slicer_presets(xml) if xml.is_file() else {}
-
-    for exact in (True, False):
-        key = name if exact else name.lower()
-        for n, p in json_names.items():
-            if (n if exact else n.lower()) == key:
-                return preset_from_json_file(p)
-        for n, tf in slicer.items():
-            if (n if exact else n.lower()) == key:
-                return tf
-
-    candidates = list(dict.fromkeys(list(json_names) + list(slicer)))
-    lowered = {c.lower(): c for c in candidates}
-    close = difflib.get_close_matches(name.lower(), list(lowered), n=3, cutoff=0.6)
-    # also suggest names that contain the query (e.g. "aaa" -> "CT-AAA")
-    if len(close) < 3 and len(name) >= 3:
-        for c in lowered:
-            if name.lower() in c and c not in close:
-                close.append(c)
-            if len(close) >= 3:
-                break
-    if close:
-        sugg = [f"'{lowered[c]}'" for c in close]
-        hint = sugg[0] if len(sugg) == 1 else ", ".join(sugg[:-1]) + " or " + sugg[-1]
-        raise InputError(f"unknown preset '{name}'; did you mean {hint}? (mrviewer presets lists all)")
-    raise InputError(f"unknown preset '{name}' (mrviewer presets lists all)")
