@@ -69,8 +69,8 @@ def xvfb():
     t.join(20)
     if not line[0] or not line[0].strip().isdigit():
         proc.kill()
-        pytest.fail(f"Xvfb did not start: {proc.stderr.read() if proc.poll() is not None else 'no display number in 20 s'}",
-                    pytrace=False)
+        why = proc.stderr.read() if proc.poll() is not None else "no display number in 20 s"
+        pytest.fail(f"Xvfb did not start: {why}", pytrace=False)
     display = f":{line[0].strip()}"
     yield display
     proc.terminate()
@@ -155,8 +155,8 @@ class _Viewer:
             line = None
         if line is None:
             self.err.seek(0)
-            pytest.fail(f"viewer stopped or hung; stdout so far:\n{''.join(self.out)}\nstderr:\n{self.err.read()[-3000:]}",
-                        pytrace=False)
+            pytest.fail(f"viewer stopped or hung; stdout so far:\n{''.join(self.out)}\n"
+                        f"stderr:\n{self.err.read()[-3000:]}", pytrace=False)
         self.out.append(line)
         return line
 
@@ -397,7 +397,7 @@ def test_imgui_overflow_measures_what_does_not_fit():
     """The panel-fit measure (imgui's layout extent against the content width) sees a line that
     is cut off and passes wrapped text, flowed buttons and label-sized widgets."""
     from imgui_bundle import imgui
-    from mrviewer.viewer import Viewer, imgui_overflow
+    from mrviewer.viewer.panel import button_w, flow, imgui_overflow, room_for_label, wrapped
     ctx = imgui.create_context()
     try:
         io = imgui.get_io()
@@ -412,13 +412,13 @@ def test_imgui_overflow_measures_what_does_not_fit():
             imgui.set_next_window_pos(imgui.ImVec2(512, 0))
             imgui.set_next_window_size(imgui.ImVec2(288, 600))
             imgui.begin("panel", None, imgui.WindowFlags_.no_saved_settings)
-            Viewer._wrapped(long_line)
-            Viewer._wrapped("a_file_name_without_any_space_that_is_longer_than_the_panel.nii.gz")
+            wrapped(long_line)
+            wrapped("a_file_name_without_any_space_that_is_longer_than_the_panel.nii.gz")
             for k, label in enumerate(("reset (r)", "PNG (s)", "window (S)", "quit (q)")):
                 if k:
-                    Viewer._flow(Viewer._button_w(label))
+                    flow(button_w(label))
                 imgui.button(label)
-            Viewer._room_for_label("preset")
+            room_for_label("preset")
             imgui.slider_float("preset", 0.5, 0.0, 1.0)
             results["fits"] = imgui_overflow()
             imgui.text(long_line)                     # one line, cut off at the panel's edge
@@ -578,7 +578,8 @@ def test_incremental_repack_matches_full_repack(gl_ctx, sample):
                 for blk in np.flatnonzero(a.levels >= 0):
                     s = a.block_size >> int(index_levels(ia[blk]))
                     (xa, ya, za), (xb, yb, zb) = ia[blk, :3], ib[blk, :3]
-                    assert np.array_equal(a.data[za:za + s, ya:ya + s, xa:xa + s], b.data[zb:zb + s, yb:yb + s, xb:xb + s])
+                    assert np.array_equal(a.data[za:za + s, ya:ya + s, xa:xa + s],
+                                          b.data[zb:zb + s, yb:yb + s, xb:xb + s])
                 if inc.last_repack["incremental"]:
                     seen_incremental += 1
                     assert inc.last_repack["written"] < int((a.levels >= 0).sum())

@@ -1,0 +1,41 @@
+"""The desktop viewer, ``mrviewer view [PATH]``: a moderngl-window window with an imgui panel.
+
+The volume is drawn by the same :class:`~mrviewer.raycast.RayCaster` as the snapshots
+(:meth:`RayCaster.draw` into the viewer's own colour targets, then one textured pass into the
+window), next to a fixed panel on the right (Dear ImGui through imgui-bundle and
+``moderngl_window.integrations.imgui_bundle``). Either backend draws: ``--backend auto`` (the
+default) is :func:`mrviewer.raycast.choose_backend`'s pick on the window's GL, the GLSL 4.3
+compute shader (cast into an image, then copied into the target) on a GPU, the GLSL 3.3 fragment
+pass on llvmpipe or GL < 4.3; the window asks for GL 4.3 where compute may run, else 3.3, and
+the panel says which backend runs.
+
+The rendering policy (interaction LOD: cheap frames while the user interacts, the refined image
+in strips once the view settles) and re-packing (incremental, on TF, budget and view changes)
+are described in :mod:`mrviewer.viewer.refinement`.
+
+Every input goes through the handlers the window calls (``on_mouse_press_event``, ...,
+``on_unicode_char_entered``) or the actions they call (``set_preset``, ``set_mode``, ...). The
+``--script FILE`` option (JSON list of actions, see :class:`Script`) drives the same handlers,
+for tests and demos.
+
+The modules:
+
+* :mod:`~mrviewer.viewer.app`: :class:`Viewer` (state, actions, input handlers, the frame loop,
+  screenshots) and :func:`run_viewer`;
+* :mod:`~mrviewer.viewer.refinement`: the cached image and its refinement, re-packing, re-LOD;
+* :mod:`~mrviewer.viewer.panel`: the side panel and its layout helpers;
+* :mod:`~mrviewer.viewer.script`: :class:`Script`, the ``--script`` actions;
+* :mod:`~mrviewer.viewer.window`: opening the window, imgui's input, the image pass, X11 details;
+* :mod:`~mrviewer.viewer.screenshots`: where screenshots go and their pixels;
+* :mod:`~mrviewer.viewer.controls`: orbit and zoom speeds, budget range, modes, the key help.
+"""
+from .app import Viewer, run_viewer
+from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, KEY_HELP, MODES, ZOOM_PER_CLICK
+from .panel import imgui_overflow
+from .refinement import FAST_REPACK_S
+from .script import Script
+from .window import NO_DISPLAY, check_display, open_window, window_gl_versions
+
+__all__ = ["BUDGET_MAX_MB", "BUDGET_MIN_MB", "DEG_PER_PX", "FAST_REPACK_S", "KEY_HELP", "MODES", "NO_DISPLAY",
+           "ZOOM_PER_CLICK", "Script", "Viewer", "check_display", "imgui_overflow", "open_window", "run_viewer",
+           "window_gl_versions"]

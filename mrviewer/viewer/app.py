@@ -1,0 +1,518 @@
+"""The viewer's application: :class:`Viewer` (its state, the actions that keys, panel and script
+call, the window's input handlers, the frame loop, screenshots), composed of the
+:class:`~mrviewer.viewer.panel.Panel` and the :class:`~mrviewer.viewer.refinement.Refiner` and
+:class:`~mrviewer.viewer.refinement.Repacker`; and :func:`run_viewer`, ``mrviewer view``."""
+from __future__ import annotations
+
+import collections
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from ..errors import InputError, printable
+from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, MODES, ZOOM_PER_CLICK
+from .panel import Panel, editor_range
+from .refinement import Refiner, Repacker, render_settings
+from .script import Script
+from .screenshots import screenshot_path, texture_image, window_image, write_screenshot
+from .window import Blit, check_display, gui_renderer, open_window, sync_display, window_gl_versions, window_id
+
+
+class Viewer:
+    """State, input handlers, actions and the frame loop of ``mrviewer view``."""
+
+    def __init__(self, wnd, volume, tf, *, mode="ii", budget_mb=32.0, block_size=16, use_cache=True,
+                 step=0.5, shading=True, background=(0.10, 0.10, 0.12, 1.0), camera=None,
+                 interaction_lod=True, screenshot_dir=".", script: Script | None = None, backend="auto",
+                 lod: str | None = None):
+        """``backend``: the ray caster's, ``"auto"`` (:func:`mrviewer.raycast.choose_backend`: compute
+        on a GPU with GL 4.3, fragment on llvmpipe or GL < 4.3), ``"fragment"`` or ``"compute"``.
+        ``lod``: the LOD strategy (:mod:`mrviewer.lod.strategy`), default ``view``: the levels are
+        chosen for the camera, and chosen again (an incremental re-pack) each time the view settles."""
+        from imgui_bundle import imgui
+        from ..camera import Camera
+        from ..objects import MultiResolutionObject
+        from ..raycast import RayCaster, choose_backend
+        from ..tf_editor import Histogram, TFCanvas, TFEditModel
+        from ..transfer import list_presets
+
+        if mode not in MODES:
+            raise InputError(f"unknown mode '{mode}'; use nb, ii or full")
+        self.wnd = wnd
+        self.ctx = wnd.ctx
+        try:
+            self.backend = choose_backend(self.ctx, backend)
+        except ValueError as exc:
+            raise InputError(f"--backend {backend}: {exc}") from None
+        self.volume = volume
+        self.script = script
+        self.screenshot_dir = Path(screenshot_dir)
+        self.mode = mode
+        self.step = float(step)
+        self.shading = bool(shading)
+        self.background = tuple(float(c) for c in background)
+        self.interaction_lod = bool(interaction_lod)
+        self.settle_s = 0.2
+        self.show_panel = True
+        self.home = camera or Camera()
+        self.camera = Camera(self.home.azimuth, self.home.elevation, self.home.zoom, tuple(self.home.pan))
+        self.quit_requested = False
+
+        wnd.exit_key = None                       # Esc goes through on_key_event (clean exit)
+        imgui.create_context()
+        imgui.get_io().set_ini_filename("")
+        self.gui = gui_renderer(wnd)
+        self.io = imgui.get_io()
+
+        self.budget = float(budget_mb)
+        self.tf = tf
+        t0 = time.perf_counter()
+        self.obj = MultiResolutionObject(self.ctx, volume, tf, replace(self.camera), budget_mb=self.budget,
+                                         block_size=block_size, use_cache=use_cache, incremental=True,
+                                         lod=lod or "view", lod_size=self.area_px())
+        self.prep_seconds = time.perf_counter() - t0
+        # re-packing and re-LOD; the levels were chosen for this view
+        self.repacker = Repacker(self.obj, tf, self.budget, self._view_key())
+        self.rc = RayCaster(self.ctx, backend=self.backend)
+        self._blitter = Blit(self.ctx)
+
+        self.presets = [name for name, _, _ in list_presets()]
+        self._tf_cache = {}
+        self.hist = Histogram(volume.voxels, self.obj.vmin, self.obj.vmax)
+        self.editor = TFEditModel(tf, on_change=self._on_tf_edit)
+        self.canvas = TFCanvas(self.editor, self.hist, self._display_range(tf))
+
+        # render state: the image on screen and its refinement
+        self.refiner = Refiner(self.ctx, self.rc, self.obj)
+        # input state
+        self._drag = None                  # (button, pan?) while a drag that began in the render area goes on
+        self._last_input = -1e9
+        self._window_shot = None
+        self.status_line = ("", 0.0)       # (text, when): the panel shows it for a few seconds
+        self.panel = Panel(self)
+        # timing
+        self.frames = 0
+        self._t_last = time.perf_counter()
+        self.fps = 0.0
+        self.frame_ms = 0.0
+        self._frame_times = collections.deque()
+
+    # -- geometry -------------------------------------------------------------------------------
+    def panel_width(self) -> int:
+        """Panel width in window (logical) pixels, 0 when hidden."""
+        if not self.show_panel:
+            return 0
+        return int(min(390, max(250, 0.36 * self.wnd.width)))
+
+    def area_logical(self):
+        return max(1, self.wnd.width - self.panel_width()), max(1, self.wnd.height)
+
+    def area_center_logical(self):
+        w, h = self.area_logical()
+        return w // 2, h // 2
+
+    def area_px(self):
+        """The render area in framebuffer pixels (HiDPI: buffer size, not window size)."""
+        bw, bh = self.wnd.buffer_size
+        pw = int(round(self.panel_width() * self.wnd.pixel_ratio))
+        return max(1, bw - pw), max(1, bh)
+
+    def window_id(self) -> int:
+        return window_id(self.wnd)
+
+    # -- transfer functions ------------------------------------------------------------------------
+    def _load_tf(self, name: str):
+        from ..transfer import load_preset
+        if name not in self._tf_cache:
+            self._tf_cache[name] = load_preset(name)
+        return self._tf_cache[name]
+
+    def _display_range(self, tf):
+        """Default value range of the TF editor for ``tf`` (see :func:`~mrviewer.viewer.panel.editor_range`)."""
+        return editor_range(self.hist, self.obj.vmin, self.obj.vmax, tf)
+
+    def preset_index(self) -> int:
+        base = self.tf.name[:-len(" (edited)")] if self.tf.name.endswith(" (edited)") else self.tf.name
+        return self.presets.index(base) if base in self.presets else -1
+
+    # -- actions (keys, panel and script call these) -------------------------------------------
+    def set_preset(self, name: str) -> None:
+        tf = self._load_tf(name)
+        self.editor.reset(tf)
+        self.canvas.lo, self.canvas.hi = self._display_range(tf)
+        self.apply_tf(tf, final=True)
+        self.status(f"preset {tf.name}")
+
+    def next_preset(self, d: int = 1) -> None:
+        i = self.preset_index()
+        self.set_preset(self.presets[(i + d) % len(self.presets)] if i >= 0 else self.presets[0])
+
+    def set_mode(self, mode: str) -> None:
+        if mode not in MODES:
+            raise InputError(f"unknown mode '{mode}'; use nb, ii or full")
+        self.mode = mode
+        self.status(f"mode {mode}")
+
+    def cycle_mode(self) -> None:
+        self.set_mode(MODES[(MODES.index(self.mode) + 1) % len(MODES)])
+
+    def set_budget(self, mb: float) -> None:
+        mb = float(min(max(mb, BUDGET_MIN_MB), BUDGET_MAX_MB))
+        if mb != self.budget:
+            self.budget = mb
+            self.repacker.schedule(f"budget {mb:g} MB")
+
+    def change_budget(self, factor: float) -> None:
+        self.set_budget(self.budget * factor)
+
+    def set_shading(self, on: bool) -> None:
+        self.shading = bool(on)
+        self.status("shading " + ("on" if on else "off"))
+
+    def set_step(self, step: float) -> None:
+        self.step = float(min(max(step, 0.05), 8.0))
+
+    def reset_view(self) -> None:
+        h = self.home
+        self.camera.azimuth, self.camera.elevation, self.camera.zoom, self.camera.pan = \
+            h.azimuth, h.elevation, h.zoom, tuple(h.pan)
+        self.status("view reset")
+
+    def orbit(self, dx_px: float, dy_px: float) -> None:
+        c = self.camera
+        c.azimuth = (c.azimuth - dx_px * DEG_PER_PX + 180.0) % 360.0 - 180.0
+        c.elevation = (c.elevation + dy_px * DEG_PER_PX + 180.0) % 360.0 - 180.0
+        self.touch()
+
+    def pan_px(self, dx_px: float, dy_px: float) -> None:
+        w, h = self.area_logical()
+        s = 2.0 / max(1.0, min(w, h)) / max(self.camera.zoom, 1e-6)
+        px, py = self.camera.pan
+        self.camera.pan = (px - dx_px * s, py + dy_px * s)
+        self.touch()
+
+    def zoom_by(self, clicks: float) -> None:
+        self.camera.zoom = float(min(max(self.camera.zoom * ZOOM_PER_CLICK ** clicks, 0.05), 100.0))
+        self.touch()
+
+    def quit(self) -> None:
+        self.quit_requested = True
+
+    def status(self, text: str) -> None:
+        self.status_line = (text, time.perf_counter())
+
+    def touch(self) -> None:
+        """Note user interaction now (interaction LOD: cheap frames until the view settles)."""
+        self._last_input = time.perf_counter()
+
+    def touch_clock(self) -> None:
+        """After a long pause (script), do not count it in the frame rate."""
+        self._t_last = time.perf_counter()
+        self._frame_times.clear()
+
+    # -- TF changes and re-packing -------------------------------------------------------------
+    def _on_tf_edit(self, tf, final: bool) -> None:
+        self.apply_tf(tf, final=final)
+
+    def apply_tf(self, tf, final: bool = True) -> None:
+        """Use ``tf``: final changes re-pack (after one frame showing it); drags preview."""
+        self.tf = tf
+        if self.editor.tf is not tf:
+            self.editor.tf = tf
+        if final:
+            self.repacker.schedule("transfer function")
+            return
+        self.touch()
+        self.repacker.drag(tf, self.budget)
+
+    def _run_job(self) -> None:
+        what = self.repacker.run_job(self.tf, self.budget)
+        if what is not None:
+            self.status(f"re-packed ({what}) in {self.repacker.last_repack[1] * 1000:.0f} ms")
+
+    # -- input handlers (the window's callbacks; the script calls them too) ----------------------
+    def _over_gui(self, x, y) -> bool:
+        return x >= self.area_logical()[0] or self.io.want_capture_mouse
+
+    def on_mouse_position_event(self, x, y, dx, dy):
+        self.gui.mouse_position_event(x, y, dx, dy)
+
+    def on_mouse_press_event(self, x, y, button):
+        self.gui.mouse_press_event(x, y, button)
+        if self._over_gui(x, y):
+            return
+        pan = button in (self.wnd.mouse.right, self.wnd.mouse.middle) or bool(self.wnd.modifiers.shift)
+        self._drag = (button, pan)
+        self.touch()
+
+    def on_mouse_drag_event(self, x, y, dx, dy):
+        self.gui.mouse_drag_event(x, y, dx, dy)
+        if self._drag is None:
+            return
+        if self._drag[1]:
+            self.pan_px(dx, dy)
+        else:
+            self.orbit(dx, dy)
+
+    def on_mouse_release_event(self, x, y, button):
+        self.gui.mouse_release_event(x, y, button)
+        if self._drag is not None and self._drag[0] == button:
+            self._drag = None
+            self.touch()
+
+    def on_mouse_scroll_event(self, x_offset, y_offset):
+        self.gui.mouse_scroll_event(x_offset, y_offset)
+        if self.io.want_capture_mouse:
+            return
+        self.zoom_by(y_offset)
+
+    def on_key_event(self, key, action, modifiers):
+        self.gui.key_event(key, action, modifiers)
+        if action != self.wnd.keys.ACTION_PRESS or self.io.want_text_input:
+            return
+        k = self.wnd.keys
+        if key == k.ESCAPE:
+            self.quit()
+        elif key == k.PAGE_DOWN:
+            self.next_preset(1)
+        elif key == k.PAGE_UP:
+            self.next_preset(-1)
+        elif key in (k.LEFT, k.RIGHT, k.UP, k.DOWN):
+            d = 5.0 / DEG_PER_PX
+            self.orbit(*{k.LEFT: (d, 0), k.RIGHT: (-d, 0), k.UP: (0, d), k.DOWN: (0, -d)}[key])
+
+    def on_unicode_char_entered(self, char):
+        self.gui.unicode_char_entered(char)
+        if self.io.want_text_input:
+            return
+        actions = {
+            "1": lambda: self.set_mode("nb"), "2": lambda: self.set_mode("ii"), "3": lambda: self.set_mode("full"),
+            "m": self.cycle_mode, "p": lambda: self.next_preset(1), "P": lambda: self.next_preset(-1),
+            "+": lambda: self.change_budget(2.0), "=": lambda: self.change_budget(2.0),
+            "-": lambda: self.change_budget(0.5), "_": lambda: self.change_budget(0.5),
+            "l": lambda: self.set_shading(not self.shading), "r": self.reset_view,
+            "i": self._toggle_lod, "s": lambda: self.save_screenshot(),
+            "S": lambda: self.request_window_screenshot(), "h": self._toggle_panel, "q": self.quit,
+        }
+        fn = actions.get(char)
+        if fn is not None:
+            fn()
+
+    def _toggle_lod(self):
+        self.interaction_lod = not self.interaction_lod
+        self.status("interaction LOD " + ("on" if self.interaction_lod else "off"))
+
+    def show_key_help(self, on: bool = True) -> None:
+        """Open (or close) the panel's Keys section on the next frame."""
+        self.panel.keys_open = bool(on)
+
+    def _toggle_panel(self):
+        self.show_panel = not self.show_panel
+
+    def on_resize(self, width, height):
+        self.gui.resize(width, height)
+
+    def on_close(self):
+        self.quit_requested = True
+
+    def attach(self) -> None:
+        """Make this viewer the window's event handler."""
+        w = self.wnd
+        w.key_event_func = self.on_key_event
+        w.unicode_char_entered_func = self.on_unicode_char_entered
+        w.mouse_position_event_func = self.on_mouse_position_event
+        w.mouse_press_event_func = self.on_mouse_press_event
+        w.mouse_release_event_func = self.on_mouse_release_event
+        w.mouse_drag_event_func = self.on_mouse_drag_event
+        w.mouse_scroll_event_func = self.on_mouse_scroll_event
+        w.resize_func = self.on_resize
+        w.close_func = self.on_close
+
+    # -- rendering ---------------------------------------------------------------------------
+    def _settings(self, lo: bool):
+        return render_settings(self.mode, self.step, self.shading, self.background, lo)
+
+    def _keys(self):
+        aw, ah = self.area_px()
+        c = self.camera
+        common = (c.azimuth, c.elevation, c.zoom, tuple(c.pan), aw, ah, self.shading, self.background,
+                  self.repacker.tf_version, self.repacker.pack_version)
+        return common + ("lo",), common + (self.mode, self.step)
+
+    def interacting(self) -> bool:
+        return (self._drag is not None or self.editor.dragging
+                or time.perf_counter() - self._last_input < self.settle_s)
+
+    def settled(self) -> bool:
+        """The refined image of the current state is on screen and nothing is pending."""
+        return (self.repacker.job is None and not self.interacting() and self.refiner.shown_key == self._keys()[1]
+                and self.refiner.swaps_since_shown >= 2)
+
+    def _view_key(self):
+        c = self.camera
+        return (c.azimuth, c.elevation, c.zoom, tuple(c.pan), tuple(self.area_px()))
+
+    def _update_volume(self) -> None:
+        if self.repacker.relod_if_view_moved(self.camera, self.area_px(), self._view_key(), self.interacting()):
+            self.status(f"LOD chosen for this view in {self.repacker.last_relod * 1000:.0f} ms")
+        self.refiner.update(self.camera, self.area_px(), self._keys(), self._settings, self.interaction_lod,
+                            self.interacting)
+
+    def _blit(self) -> None:
+        if self.refiner.shown is not None:
+            self._blitter.draw(self.wnd, self.refiner.shown.tex, self.area_px())
+
+    # -- screenshots -------------------------------------------------------------------------
+    def screenshot_path(self, path=None, what: str = "volume") -> Path:
+        """Where a screenshot goes: a relative ``path`` inside ``--screenshot-dir`` (its sub-folders
+        made), an absolute one as it is, none a timestamped name in ``--screenshot-dir``."""
+        return screenshot_path(self.screenshot_dir, self.volume.source, path, what)
+
+    def save_screenshot(self, path=None) -> Path:
+        """The volume at refined quality (the cached image when current, else rendered now) as PNG
+        (``path``: see :meth:`screenshot_path`)."""
+        path = self.screenshot_path(path, "volume")
+        lo_key, hi_key = self._keys()
+        aw, ah = self.area_px()
+        if self.refiner.shown_key == hi_key:
+            img = texture_image(self.refiner.shown.tex, (aw, ah))
+        else:
+            img = self.rc.render(self.obj, self.camera, (aw, ah), self._settings(lo=False))
+        write_screenshot(path, img)
+        self.status(f"wrote {path}")
+        return path
+
+    def request_window_screenshot(self, path=None) -> None:
+        """The whole window (volume and panel) from the GL back buffer, at the end of this frame
+        (``path``: see :meth:`screenshot_path`)."""
+        self._window_shot = self.screenshot_path(path, "window")
+
+    def _take_window_screenshot(self) -> None:
+        path, self._window_shot = self._window_shot, None
+        write_screenshot(path, window_image(self.wnd))
+        self.status(f"wrote {path}")
+
+    def sync_display(self) -> None:
+        """glFinish and XSync: what was swapped is on the X server."""
+        sync_display(self.wnd)
+
+    # -- state for the HUD and the script --------------------------------------------------------
+    def state(self) -> dict:
+        r = self.obj.report
+        c = self.camera
+        return {
+            "preset": self.tf.name, "mode": self.mode, "step": self.step, "shading": self.shading,
+            "backend": self.rc.backend, "backend_label": self.backend_label(), "gl_version": int(self.ctx.version_code),
+            "gl_renderer": str(self.ctx.info.get("GL_RENDERER", "")),
+            "budget_mb": self.budget, "camera": [c.azimuth, c.elevation, c.zoom, list(c.pan)],
+            "blocks_per_level": list(map(int, r.counts)), "invisible": int(r.invisible),
+            "reduction": float(r.reduction), "atlas_mb": float(r.atlas_mb),
+            "last_repack_s": None if self.repacker.last_repack is None else self.repacker.last_repack[1],
+            "last_repack": dict(self.obj.last_repack), "lod": self.obj.lod, "last_relod_s": self.repacker.last_relod,
+            "lo": self.refiner.lo_info, "refined": self.refiner.refined_info, "fps": self.fps,
+            "window": list(self.wnd.size), "buffer": list(self.wnd.buffer_size), "area_px": list(self.area_px()),
+            "panel_px": int(round(self.panel_width() * self.wnd.pixel_ratio)),
+            "tf_points": len(self.tf.opacity), "interaction_lod": self.interaction_lod,
+            "tf_canvas": {"rect": None if self.canvas.rect is None else [float(v) for v in self.canvas.rect],
+                          "range": [self.canvas.lo, self.canvas.hi]},
+            "panel_fit": self.panel.fit, "panel_fit_worst": self.panel.fit_worst,
+        }
+
+    def backend_label(self) -> str:
+        """The ray caster's backend and its GLSL: ``compute (GLSL 4.3)`` or ``fragment (GLSL 3.3)``."""
+        return f"{self.rc.backend} (GLSL {'4.3' if self.rc.backend == 'compute' else '3.3'})"
+
+    def canvas_tolerances(self):
+        w = max(100.0, self.panel_width() - 20.0)
+        return 7.0 / w * (self.canvas.hi - self.canvas.lo), 7.0 / 130.0
+
+    # -- the frame loop -------------------------------------------------------------------------
+    def busy(self) -> bool:
+        return (self.repacker.job is not None or self.refiner.refine is not None or self.interacting()
+                or self.refiner.shown_key != self._keys()[1] or (self.script is not None and not self.script.done))
+
+    def frame(self) -> None:
+        from imgui_bundle import imgui
+        t0 = time.perf_counter()
+        dt = max(1e-6, t0 - self._t_last)
+        self._t_last = t0
+        self._frame_times.append(t0)
+        while len(self._frame_times) > 2 and t0 - self._frame_times[0] > 1.0:
+            self._frame_times.popleft()
+        if len(self._frame_times) > 1:        # frames over the last second
+            self.fps = (len(self._frame_times) - 1) / max(1e-6, t0 - self._frame_times[0])
+        self.io.delta_time = min(dt, 1.0)
+        if self.script is not None:
+            self.script.step(self)
+        if self.quit_requested:
+            return
+        self._run_job()
+        self._update_volume()
+        self.wnd.use()
+        self.ctx.scissor = None
+        self.wnd.clear(*self.background[:3], 1.0)
+        self._blit()
+        imgui.new_frame()
+        self.panel.draw()
+        imgui.render()
+        self.gui.render(imgui.get_draw_data())
+        if self._window_shot is not None:
+            self._take_window_screenshot()
+        self.frame_ms = 0.9 * self.frame_ms + 0.1 * (time.perf_counter() - t0) * 1000 if self.frames else \
+            (time.perf_counter() - t0) * 1000
+        self.wnd.swap_buffers()          # also dispatches the window's events to the handlers
+        self.refiner.swaps_since_shown += 1
+        self.frames += 1
+
+    def run(self) -> None:
+        self.attach()
+        try:
+            while not self.wnd.is_closing and not self.quit_requested:
+                t0 = time.perf_counter()
+                self.frame()
+                spent = time.perf_counter() - t0
+                if not self.busy() and spent < 1 / 60:
+                    time.sleep(1 / 60 - spent)
+        finally:
+            self.release()
+
+    def release(self) -> None:
+        """Free every GL object the viewer made (textures, framebuffers, programs, atlas) and imgui."""
+        from imgui_bundle import imgui
+        self.refiner.release()
+        self._blitter.release()
+        self.rc.release()
+        self.obj.release()
+        try:
+            self.gui.shutdown()
+        finally:
+            imgui.destroy_context()
+
+
+def run_viewer(volume, tf, args) -> int:
+    """``mrviewer view``: open the window, run until quit, release everything. Returns 0."""
+    from ..camera import Camera
+    script = Script.load(args.script) if getattr(args, "script", None) else None
+    backend = getattr(args, "backend", "auto")
+    if backend not in ("auto", "fragment", "compute"):
+        raise InputError(f"--backend {backend}: use auto, fragment or compute")
+    check_display()
+    title = f"mrviewer: {Path(volume.source).name if volume.source else 'volume'}"
+    wnd = open_window(args.size, title, window_gl_versions(backend))
+    try:
+        viewer = Viewer(wnd, volume, tf, mode=args.mode, budget_mb=args.budget, block_size=args.block,
+                        use_cache=not args.no_cache, step=args.step, shading=not args.no_shading,
+                        background=args.background,
+                        camera=Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom),
+                        interaction_lod=not args.no_interaction_lod, screenshot_dir=args.screenshot_dir,
+                        script=script, backend=backend, lod=args.lod)
+        for note in volume.notes + viewer.obj.report.warnings:
+            print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
+        viewer.run()
+        if script is not None:
+            print(f"mrviewer: script: closed after {viewer.frames} frames; GL resources released", flush=True)
+    finally:
+        wnd.close()
+        wnd.destroy()
+    return 0

@@ -1,0 +1,24 @@
+"""The viewer's controls: orbit and zoom speeds, the texture budget's range, the sampling modes,
+and the key help the panel shows (the bindings are :meth:`Viewer.on_unicode_char_entered
+<mrviewer.viewer.app.Viewer.on_unicode_char_entered>` and ``on_key_event``)."""
+
+DEG_PER_PX = 0.4          # orbit speed
+ZOOM_PER_CLICK = 1.12     # wheel
+BUDGET_MIN_MB, BUDGET_MAX_MB = 0.25, 4096.0
+MODES = ("nb", "ii", "full")
+
+KEY_HELP = [
+    ("left drag", "rotate (orbit about the volume centre)"),
+    ("right/middle drag, shift+left", "pan"),
+    ("wheel", "zoom"),
+    ("arrows", "rotate by 5 degrees"),
+    ("1 / 2 / 3, m", "mode nb / ii / full, cycle"),
+    ("p / P, PgDn / PgUp", "next / previous preset"),
+    ("+ / -", "texture budget x2 / /2 (re-pack)"),
+    ("l", "shading on/off"),
+    ("i", "interaction LOD on/off"),
+    ("r", "reset view"),
+    ("s / S", "save the volume / the whole window as PNG"),
+    ("h", "hide/show the panel"),
+    ("q, Esc", "quit"),
+]
