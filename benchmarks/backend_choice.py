@@ -63,7 +63,8 @@ def measure(ctx, vol, name: str, sizes, modes, shadings, pairs: int, budget: flo
                                "ratio_median": float(np.median(f / c))}
                         rows.append(row)
                         print(f"{name:7s} {size:5d}^2 {mode:4s} {'shaded' if shading else 'unshaded':8s} "
-                              f"fragment {row['fragment_median_ms']:9.1f} ms  compute {row['compute_median_ms']:9.1f} ms"
+                              f"fragment {row['fragment_median_ms']:9.1f} ms  "
+                              f"compute {row['compute_median_ms']:9.1f} ms"
                               f"  fragment/compute {row['ratio_median']:5.2f}", flush=True)
         finally:
             for rc in casters.values():

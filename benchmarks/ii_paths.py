@@ -188,7 +188,7 @@ def main(argv=None) -> int:
             ls, ws, ts, tw = r["lane_share"], r["warp_step_share"], r["tap_share"], r["tap_warp_step_share"]
             print(f"{name} {a.size}^2 azimuth {az:g}: lanes " + " ".join(f"{p} {ls[p]:.3f}" for p in PATHS)
                   + "; warp-steps with " + " ".join(f"{p} {ws[p]:.3f}" for p in PATHS[1:]))
-            print(f"    taps " + " ".join(f"{p} {ts[p]:.3f}" for p in PATHS) + "; tap warp-steps with "
+            print("    taps " + " ".join(f"{p} {ts[p]:.3f}" for p in PATHS) + "; tap warp-steps with "
                   + " ".join(f"{p} {tw[p]:.3f}" for p in PATHS[1:]) + f"; opaque samples {r['opaque_per_sample']:.3f}")
     out = a.out or HERE / "results" / f"ii-paths-{socket.gethostname()}-{_dt.date.today().isoformat()}.json"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -117,7 +117,8 @@ def run(volume: str, preset: str, ratios, azimuths, size: int, data_dir=None, el
                                                progress=False) as obj:
                         row[name] = psnr(rc.render(obj, cam, sz, mode="ii"), ref)
                 rows.append(row)
-                print(f"{volume} {preset} {ratio:g}:1 az {az:5.0f}: thesis {row['thesis']:5.2f}  view {row['view']:5.2f}"
+                print(f"{volume} {preset} {ratio:g}:1 az {az:5.0f}: thesis {row['thesis']:5.2f}  "
+                      f"view {row['view']:5.2f}"
                       f"  oracle {row['oracle']:5.2f} dB  (oracle costs {oracle_s:.1f} s)", flush=True)
     finally:
         strategy.block_costs = real_costs

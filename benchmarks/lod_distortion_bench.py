@@ -96,7 +96,8 @@ def main(argv=None) -> int:
                 a, b = De[vis, 1:].ravel(), Df[vis, 1:].ravel()
                 big = a >= 0.01 * a.max() if a.size else a.astype(bool)
                 row = {"data": name, "tf": tfname, "reconstruction": rec, "visible_blocks": int(vis.sum()),
-                       "n_blocks": pyr.n_blocks, "table_ms_best": 1e3 * min(tt), "table_ms_median": 1e3 * float(np.median(tt)),
+                       "n_blocks": pyr.n_blocks, "table_ms_best": 1e3 * min(tt),
+                       "table_ms_median": 1e3 * float(np.median(tt)),
                        "exact_s": te[0], "spearman_fast_exact": spearman(a, b),
                        "rel_l1": float(np.abs(a - b).sum() / max(a.sum(), 1e-300)),
                        "max_rel_big": float((np.abs(a - b)[big] / a[big]).max()) if big.any() else 0.0,

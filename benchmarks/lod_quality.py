@@ -26,9 +26,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mrviewer.camera import Camera, model_matrix  # noqa: E402
+from mrviewer.camera import Camera  # noqa: E402
 from mrviewer.context import create_context, gl_info  # noqa: E402
-from mrviewer.lod.strategy import View  # noqa: E402
 from mrviewer.metrics import compare  # noqa: E402
 from mrviewer.objects import MultiResolutionObject, VolumeRenderObject  # noqa: E402
 from mrviewer.pipeline import load_or_build_pyramid  # noqa: E402
@@ -63,8 +62,7 @@ def run(volumes, presets=("CT-Bone", "skin"), ratios=(8.0, 30.0), azimuths=AZIMU
     try:
         for vname in volumes:
             vol = load(vname, data_dir)
-            pyramid = load_or_build_pyramid(vol, 16, use_cache=True, progress=False)
-            model = model_matrix(vol.shape_xyz, vol.affine)
+            load_or_build_pyramid(vol, 16, use_cache=True, progress=False)   # cached: lod_s times the LOD alone
             for preset in presets:
                 tf = load_preset(preset)
                 cams = [Camera(azimuth=a, elevation=elevation, zoom=zoom) for a in azimuths]

@@ -373,15 +373,19 @@ def check_targets(volumes: list[dict]) -> list[dict]:
     out = []
     for r in volumes:
         if r["shape_zyx"] == [512, 512, 512]:
-            out.append({"what": f"{r['name']}: total", "value": r["total_s"], "target": f"<= {TARGETS['total_s_512^3']} s",
+            out.append({"what": f"{r['name']}: total", "value": r["total_s"],
+                        "target": f"<= {TARGETS['total_s_512^3']} s",
                         "met": r["total_s"] <= TARGETS["total_s_512^3"]})
         out.append({"what": f"{r['name']}: tracemalloc peak / volume bytes", "value": r["tracemalloc_peak_x"],
-                    "target": f"<= {TARGETS['peak_x_volume']}", "met": r["tracemalloc_peak_x"] <= TARGETS["peak_x_volume"]})
+                    "target": f"<= {TARGETS['peak_x_volume']}",
+                    "met": r["tracemalloc_peak_x"] <= TARGETS["peak_x_volume"]})
         if r["maxrss_delta_x"] is not None:
             out.append({"what": f"{r['name']}: ru_maxrss growth / volume bytes", "value": r["maxrss_delta_x"],
-                        "target": f"<= {TARGETS['peak_x_volume']}", "met": r["maxrss_delta_x"] <= TARGETS["peak_x_volume"]})
+                        "target": f"<= {TARGETS['peak_x_volume']}",
+                        "met": r["maxrss_delta_x"] <= TARGETS["peak_x_volume"]})
         out.append({"what": f"{r['name']}: cached reload", "value": r["cached_reload_s"],
-                    "target": f"<= {TARGETS['cached_reload_s']} s", "met": r["cached_reload_s"] <= TARGETS["cached_reload_s"]})
+                    "target": f"<= {TARGETS['cached_reload_s']} s",
+                    "met": r["cached_reload_s"] <= TARGETS["cached_reload_s"]})
     return out
 
 

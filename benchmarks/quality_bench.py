@@ -129,7 +129,8 @@ def run(volumes: dict, *, ctx=None, presets=PRESETS, budgets_pct=BUDGETS_PCT, si
                         case["rows"].append(row)
                         if verbose:
                             print(f"  quality {vname:10s} {preset:8s} {b:5.1f} % ({mb:7.2f} MB, B {r.counts}, "
-                                  f"{r.reduction:6.1f}:1): NB {row['nb']['psnr']:5.1f} dB dE {row['nb']['mean_de']:.2f} "
+                                  f"{r.reduction:6.1f}:1): NB {row['nb']['psnr']:5.1f} dB "
+                                  f"dE {row['nb']['mean_de']:.2f} "
                                   f"| II {row['ii']['psnr']:5.1f} dB dE {row['ii']['mean_de']:.2f}",
                                   file=sys.stderr, flush=True)
             finally:
@@ -244,7 +245,8 @@ def markdown(res: dict) -> str:
                 ps = "∞" if not np.isfinite(p) else f"{p:.1f}"
                 return f"{ps} | {r[m]['mean_de']:.2f} | {100 * r[m]['share_de_gt6']:.1f} %"
             lines.append(f"| {c.get('label', c['volume'])} | {c['preset']} | {r['budget_pct']:g} | "
-                         f"{r['budget_mb']:.1f} | " + " | ".join(str(b) for b in B) + f" | {r['reduction']:.1f}:1 | {f('nb')} | {f('ii')} |")
+                         f"{r['budget_mb']:.1f} | " + " | ".join(str(b) for b in B)
+                         + f" | {r['reduction']:.1f}:1 | {f('nb')} | {f('ii')} |")
     return "\n".join(lines)
 
 

@@ -117,7 +117,7 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset,
                             rc.render(obj, cam, (size, size), readback=False, **opts)
                             times.append(rc.last_seconds)
                         row = {"volume": name, "dims": list(vol.shape_xyz), "backend": backend, "size": size,
-                               "shading": shading, "ii_corners": rc.ii_corners, 
+                               "shading": shading, "ii_corners": rc.ii_corners,
                                "mode": mode, "frames": len(times), "fps": len(times) / sum(times),
                                "median_ms": 1000 * float(np.median(times)), "first_frame_s": first,
                                "budget_mb": budget, "preset": preset, "B": r.counts, "invisible": r.invisible,

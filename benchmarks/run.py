@@ -261,7 +261,8 @@ def markdown(results: dict) -> str:
                 return "–" if r is None or "skipped" in r else f"{r['first_frame_s']:.2f}"
             out.append(f"| {vol} | " + " | ".join(str(b) for b in B) + f" | {any_r['invisible']} | "
                        f"{any_r['reduction']:.1f}:1 | {any_r['budget_mb']:g} | {backend} | {size}² | {fps('nb')} | "
-                       f"{fps('ii')} | {fps('full')} | {fps('full-noskip')} | {first('nb')} / {first('ii')} / {first('full')} |")
+                       f"{fps('ii')} | {fps('full')} | {fps('full-noskip')} | "
+                       f"{first('nb')} / {first('ii')} / {first('full')} |")
         out.append("")
     q = results.get("quality")
     if q and q.get("cases"):
@@ -278,19 +279,21 @@ def markdown(results: dict) -> str:
         out += [f"Peer on {p['volume']} ({'×'.join(map(str, p['dims_xyz']))}), {p['preset']}, "
                 f"{p['frames']} frames; mrviewer: {mrv.get('status')}; VTK {vt}.", ""]
         if p.get("ratios"):
-            out += ["| viewport | mode | backend | mrviewer fps | VTK fps | **mrviewer / VTK** | first frame mrviewer / "
-                    "VTK (s) |", "|" + "---|" * 7]
+            out += ["| viewport | mode | backend | mrviewer fps | VTK fps | **mrviewer / VTK** | "
+                    "first frame mrviewer / VTK (s) |", "|" + "---|" * 7]
             for r in p["ratios"]:
                 out.append(f"| {r['size'][0]}² | {r['mode']} | {r['backend']} ({r['api']}) | {r['mrviewer_fps']:.2f} | "
                            f"{r['vtk_fps']:.2f} | **{r['ratio']:.2f}** | {_f(r.get('first_frame_mrviewer_s'))} / "
                            f"{_f(r.get('first_frame_vtk_s'))} |")
             out.append("")
         if p.get("compare"):
-            out += ["| viewport | mrviewer mode vs VTK | PSNR | mean ΔE | ΔE>6 | silhouette IoU | centroid offset (px) |",
+            out += ["| viewport | mrviewer mode vs VTK | PSNR | mean ΔE | ΔE>6 | silhouette IoU | "
+                    "centroid offset (px) |",
                     "|" + "---|" * 7]
             for c in p["compare"]:
                 off = c.get("centroid_offset_px") or [float("nan")] * 2
-                out.append(f"| {c['size'][0]}² | {c['mode']} vs VTK ({c['api']}) | {c['psnr']:.1f} | {c['mean_de']:.2f} | "
+                out.append(f"| {c['size'][0]}² | {c['mode']} vs VTK ({c['api']}) | {c['psnr']:.1f} | "
+                           f"{c['mean_de']:.2f} | "
                            f"{100 * c['share_de_gt6']:.1f} % | {_f(c.get('silhouette_iou'), 3)} | "
                            f"{off[0]:+.2f}, {off[1]:+.2f} |")
             out.append("")
@@ -321,7 +324,8 @@ def _peer_memory(p: dict) -> list[str]:
             gd = None
             if g0 and g1 and g0.get("device_used_bytes") is not None and g1.get("device_used_bytes") is not None:
                 gd = g1["device_used_bytes"] - g0["device_used_bytes"]
-            lines.append(f"| mrviewer ({'full texture' if kind == 'full' else 'atlas, ' + str(p['budget_mb']) + ' MB'}) | "
+            lines.append("| mrviewer ("
+                         f"{'full texture' if kind == 'full' else 'atlas, ' + str(p['budget_mb']) + ' MB'}) | "
                          f"{_mib(before)} | {_mib(a.get('VmRSS'))} | {_mib(a.get('VmHWM'))} | {_mib(gd)} |")
     for api, v in p.get("vtk", {}).items():
         if v.get("status") != "ok":
@@ -412,7 +416,8 @@ def run(argv=None, ctx=None) -> dict:
                "python_executable": sys.executable, "json_name": json_path.name,
                "conditions": {"step_voxels": 0.5, "shading": True, "zoom": 1.3, "elevation": 10,
                               "camera_path": "azimuth (i+1)*360/frames", "preset": a.preset,
-                              "budget_rule": f"{a.budget_mb:g} MB up to 512^3 voxels, scaled with the voxel count above"},
+                              "budget_rule": f"{a.budget_mb:g} MB up to 512^3 voxels, "
+                                             "scaled with the voxel count above"},
                "volumes": [], "table_5_1": [], "table_5_2": [], "quality": None, "peer": [], "skipped": []}
     print(f"mrviewer benchmarks, profile {a.profile}; GL: {results['gl'].get('GL_RENDERER')} "
           f"({results['gl'].get('GL_VERSION')}); time budget {a.budget_seconds:.0f} s", flush=True)
@@ -523,7 +528,8 @@ def run(argv=None, ctx=None) -> dict:
                                            f"NB (dashed) and II (solid) against full, {q['size'][0]}x{q['size'][1]}, "
                                            f"{len(q['cameras'])} cameras; {gl}")
             q["examples"] = quality_bench.plot_examples(q, img_dir / f"quality_examples_{a.profile}{tag}.png",
-                                                        f"at {quality_bench.EXAMPLE_PCT:g} % of the volume's bytes; {gl}")
+                                                        f"at {quality_bench.EXAMPLE_PCT:g} % of the volume's "
+                                                        f"bytes; {gl}")
     finally:
         if own_ctx:
             ctx.release()

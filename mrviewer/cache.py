@@ -362,7 +362,8 @@ def _validate(m: dict, files: list[str], key: str, shape, dtype, block_size) -> 
     want_ldt = vdt if np.issubdtype(vdt, np.integer) else np.dtype(np.float32)
     _check(ldt == want_ldt, f"level dtype {ldt} does not follow from the volume dtype {vdt}")
     if shape is not None:
-        _check(tuple(m["shape"]) == tuple(int(s) for s in shape), f"shape {m['shape']} is not the volume's {tuple(shape)}")
+        _check(tuple(m["shape"]) == tuple(int(s) for s in shape),
+               f"shape {m['shape']} is not the volume's {tuple(shape)}")
     if dtype is not None:
         _check(vdt == np.dtype(dtype), f"volume dtype {vdt} is not the volume's {np.dtype(dtype)}")
     if block_size is not None:

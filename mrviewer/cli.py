@@ -11,6 +11,7 @@ import os
 import sys
 
 from .errors import InputError, printable
+from .shaders import MODES
 
 #: Voxel spacings outside this range (mm) are refused: 1 nm .. 10 m covers electron microscopy to
 #: whole-body CT; beyond it the physical box overflows or the numbers are a typo.
@@ -19,7 +20,8 @@ SPACING_RANGE_MM = (1e-6, 1e4)
 
 def _add_volume_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("path", nargs="?", default=None,
-                   help="volume: DICOM folder, .nii/.nii.gz, .nrrd, .mha/.mhd, .vti, .npy (default: the embedded sample)")
+                   help="volume: DICOM folder, .nii/.nii.gz, .nrrd, .mha/.mhd, .vti, .npy "
+                        "(default: the embedded sample)")
     p.add_argument("--series", default=None, help="DICOM SeriesInstanceUID to read when a folder holds several")
     p.add_argument("--spacing", default=None,
                    help="voxel spacing 'sx,sy,sz' in mm (required for .npy, overrides nothing else)")
@@ -122,11 +124,13 @@ def _add_view_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--azimuth", type=_degrees, default=0.0, help="degrees; 0 = anterior view (default)")
     p.add_argument("--elevation", type=_degrees, default=0.0, help="degrees; positive looks from above")
     p.add_argument("--zoom", type=_positive, default=1.0, help="1 fits the volume's bounding sphere")
-    p.add_argument("--step", type=_positive, default=0.5, help="ray step in voxels of the smallest spacing (default 0.5)")
+    p.add_argument("--step", type=_positive, default=0.5,
+                   help="ray step in voxels of the smallest spacing (default 0.5)")
 
 
 def _add_pre_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default=None, help="TF preset name or JSON file (default CT-Bone / MR-Default); see `mrviewer presets`")
+    p.add_argument("--preset", default=None,
+                   help="TF preset name or JSON file (default CT-Bone / MR-Default); see `mrviewer presets`")
     p.add_argument("--budget", type=_budget, default=32.0, help="texture budget in MB of atlas data (default 32)")
     p.add_argument("--block", type=_block, default=16, help="block edge in voxels, a power of two 2..128 (default 16)")
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the pre-processing cache")
@@ -156,7 +160,8 @@ def cmd_preprocess(args) -> int:
         print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
     total = t_read + pre.timings["metadata"] + pre.timings["pack"]
     nx, ny, nz = vol.shape_xyz
-    print(f"volume   {printable(vol.source)}: {nx}x{ny}x{nz} {vol.voxels.dtype}, preset {tf.name}, budget {args.budget:g} MB")
+    print(f"volume   {printable(vol.source)}: {nx}x{ny}x{nz} {vol.voxels.dtype}, preset {tf.name}, "
+          f"budget {args.budget:g} MB")
     print(f"cache    {_cache_status(pre, args.no_cache)}")
     print("pre-processing times  read (s)  block meta-data (s)  LOD + packing (s)  total (s)  reduction")
     print(f"                      {t_read:8.2f}  {pre.timings['metadata']:19.2f}  {pre.timings['pack']:17.2f}"
@@ -202,7 +207,6 @@ def cmd_snapshot(args) -> int:
     from .images import check_output_path, write_image
     from .objects import MultiResolutionObject, VolumeRenderObject
     from .raycast import RayCaster
-    from pathlib import Path
 
     out = check_output_path(args.output)          # before any reading or rendering
     ctx = create_context(430 if args.backend == "compute" else 330)   # fail fast without GL
@@ -341,7 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("presets", help="list the transfer-function presets (mrviewer's and 3D Slicer's)")
     p.set_defaults(func=cmd_presets)
 
-    p = sub.add_parser("preprocess", help="blocking, pyramid, LOD and packing; prints the times and the blocks per level")
+    p = sub.add_parser("preprocess",
+                       help="blocking, pyramid, LOD and packing; prints the times and the blocks per level")
     _add_volume_args(p)
     _add_pre_args(p)
     _add_view_args(p)                  # the camera of --lod view
@@ -355,10 +360,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_volume_args(p)
     _add_pre_args(p)
     p.add_argument("-o", "--output", required=True, help="output image (.png 8-bit RGBA, .exr float RGBA)")
-    p.add_argument("--mode", choices=("full", "nb", "ii"), default="ii", help="sampling (default ii)")
+    p.add_argument("--mode", choices=MODES, default="ii", help="sampling (default ii)")
     p.add_argument("--size", type=_size, default=(512, 512), help="WxH pixels (default 512x512)")
     _add_view_args(p)
-    p.add_argument("--background", type=_color, default=(0.0, 0.0, 0.0, 1.0), help="black, white, transparent, #rrggbb, r,g,b[,a]")
+    p.add_argument("--background", type=_color, default=(0.0, 0.0, 0.0, 1.0),
+                   help="black, white, transparent, #rrggbb, r,g,b[,a]")
     p.add_argument("--no-shading", action="store_true", help="no gradient shading")
     _add_backend_arg(p)
     p.add_argument("--repeat", action="store_true", help="render twice and report the second (warm) frame time")
@@ -367,7 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("view", help="desktop viewer: a window with the TF presets, TF editor and LOD report")
     _add_volume_args(p)
     _add_pre_args(p)
-    p.add_argument("--mode", choices=("full", "nb", "ii"), default="ii", help="sampling of the refined image (default ii)")
+    p.add_argument("--mode", choices=MODES, default="ii",
+                   help="sampling of the refined image (default ii)")
     p.add_argument("--size", type=_size, default=(1280, 800), help="window WxH (default 1280x800)")
     _add_view_args(p)
     p.add_argument("--background", type=_color, default=(0.10, 0.10, 0.12, 1.0),

@@ -290,7 +290,8 @@ class MultiResolutionObject(VolumeRenderObject):
             from .packing import repack
             from .pipeline import bytes_per_voxel
             levels, report = select_levels(self.pre.pyramid, self.tf, self.budget_mb, strategy=self.lod,
-                                           view=self._lod_view(), bytes_per_voxel=bytes_per_voxel(self.volume.voxels.dtype),
+                                           view=self._lod_view(),
+                                           bytes_per_voxel=bytes_per_voxel(self.volume.voxels.dtype),
                                            max_texture=self.max_texture, memo=self._lod_memo)
             res = repack(self.pre.atlas, self.volume.voxels, self.pre.pyramid, levels, report)
             if res is not None:

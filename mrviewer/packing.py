@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .atlas_format import INDEX_INVISIBLE, atlas_dims, index_levels, index_reach  # noqa: F401 (re-exported)
-from .blocking import BlockPyramid, block_coords, gather_level0
+from .blocking import BlockPyramid, gather_level0
 from .lod.report import LodReport
 from .skipping import neighbourhood_reduce
 

@@ -15,9 +15,8 @@ import numpy as np
 
 from .camera import Camera
 from .errors import InputError
-from .shaders import SAMPLING_FILES, raycast_sources
+from .shaders import MODES, raycast_sources
 
-MODES = tuple(SAMPLING_FILES)
 II_CORNERS = {"sparse": (), "dense": ("II_DENSE",)}
 BACKENDS = ("auto", "fragment", "compute")
 

@@ -10,7 +10,10 @@ import re
 
 from .resources import glsl_dir
 
-SAMPLING_FILES = {"full": "sampling_full.glsl", "nb": "sampling_nb.glsl", "ii": "sampling_ii.glsl"}
+#: The sampling modes and the GLSL file implementing each; the one list of modes (the CLI, the
+#: ray caster and the viewer, which cycles through them in this order, all read it).
+SAMPLING_FILES = {"nb": "sampling_nb.glsl", "ii": "sampling_ii.glsl", "full": "sampling_full.glsl"}
+MODES = tuple(SAMPLING_FILES)
 _INCLUDE = re.compile(r'^\s*#include\s+(?:"([^"]+)"|(\w+))\s*$', re.M)
 
 

@@ -257,7 +257,8 @@ class TFCanvas:
         sy = y0 + h + 4                                    # colour strip
         for i in range(n):
             r, g, b, _ = self._cols[i]
-            dl.add_rect_filled(imgui.ImVec2(x0 + i * bw, sy), imgui.ImVec2(x0 + (i + 1) * bw, sy + strip), _col(r, g, b))
+            dl.add_rect_filled(imgui.ImVec2(x0 + i * bw, sy), imgui.ImVec2(x0 + (i + 1) * bw, sy + strip),
+                               _col(r, g, b))
         if m.target == "opacity":
             for i, (x, a) in enumerate(zip(xs, op[:, 1])):
                 c = imgui.ImVec2(float(x), float(y0 + h - a * h))

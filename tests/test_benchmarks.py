@@ -133,7 +133,8 @@ def test_compare_exports_a_revision_and_tabulates(tmp_path):
     tree = compare.export_rev("HEAD", tmp_path)
     assert (tree / "glsl" / "composite.glsl").is_file() and (tree / "benchmarks" / "render_bench.py").is_file()
     row = {"volume": "v", "backend": "compute", "size": 512, "shading": True, "mode": "ii"}
-    text = compare.table({"rows": [dict(row, median_ms=10.0)]}, {"rows": [dict(row, median_ms=4.0), dict(row, mode="nb")]})
+    text = compare.table({"rows": [dict(row, median_ms=10.0)]},
+                         {"rows": [dict(row, median_ms=4.0), dict(row, mode="nb")]})
     assert "| v | compute | 512² | shaded | ii | 10.00 | 4.00 | 2.50 |" in text and "| nb |" not in text
 
 

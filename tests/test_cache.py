@@ -456,7 +456,7 @@ EDITS.update({
     "dist-count-forged": (_dist_first("dist_count", lambda v, m: v + 1), "digest", "checksum mismatch in 'dist_count'"),
     "dist-count-zero": (_dist_first("dist_count", lambda v, m: 0), "all", "zero count"),
     "dist-count-huge": (_dist_first("dist_count", lambda v, m: 60000), "all", "more voxels than a block"),
-    "dist-pair-diagonal": (_dist_first("dist_pair", lambda v, m: (v // m["distortion"]["n_bins"]) * 
+    "dist-pair-diagonal": (_dist_first("dist_pair", lambda v, m: (v // m["distortion"]["n_bins"]) *
                                        (m["distortion"]["n_bins"] + 1)), "all", "not i < j"),
     "dist-indptr-start": (_dist_first("dist_indptr", lambda v, m: 1), "all", "row pointer"),
     "dist-level0": (_dist_level0, "all", "level 0"),

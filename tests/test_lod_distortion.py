@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mrviewer import cache
 from mrviewer.blocking import build_pyramid, downsample_volume
 from mrviewer.lod.distortion import binning_error, distortion_table, exact_distortion, premultiplied_rgba
 from mrviewer.lod.statistics import RECONSTRUCTIONS, default_value_range, distortion_stats, upsample_matrix

@@ -1,8 +1,6 @@
 """LOD selection under a texture budget and atlas packing, on synthetic volumes and one real CT."""
 from __future__ import annotations
 
-import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -184,7 +184,6 @@ def test_agrees_with_the_reference_ray_caster(phantom, az, el):
     cam = Camera(azimuth=az, elevation=el)
     size = (96, 96)
     con, tmax = block_contributions(vol, tf, cam, size, step=0.5, max_alpha=1.0)
-    w = block_weights(pyr, tf, cam, m, size)
     drawn, reached = con > 0, tmax > 0
     hidden = reached & (tmax ** 2 < 1e-4)
     top = con >= np.quantile(con[drawn], 0.9)

@@ -7,7 +7,6 @@ another Mesa's code generation; the measured values are listed beside each case.
 """
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from mrviewer.camera import Camera

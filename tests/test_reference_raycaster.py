@@ -33,8 +33,8 @@ and MEAN_TOL = 5e-6 (~50x the measured mean): room for Mesa 25's different code 
 every bug tried in ``test_reference_catches_bugs`` exceeds them by a factor of 10 or more
 (measured: x or y flipped 0.84 max, x/y spacing swapped 0.71, half-voxel offset 0.62, image upside
 down 0.84, opacity unit distance ignored 0.18, a quarter-voxel pan 0.15, 0.5 degree of azimuth
-0.029, step 10 % longer 5.4e-3 max / 1.3e-4 mean). The skip_empty bug that this test caught (skipping the half-voxel face shell of invisible
-blocks, since fixed in composite.glsl) gave 0.093.
+0.029, step 10 % longer 5.4e-3 max / 1.3e-4 mean). The skip_empty bug that this test caught
+(skipping the half-voxel face shell of invisible blocks, since fixed in composite.glsl) gave 0.093.
 
 On a GPU the texture unit's filter weights have about 8 fractional bits. Simulated in the reference
 (trilinear weights rounded to 1/256) that gives max 0.6e-3 .. 3.7e-3 and mean 5e-6 .. 1.7e-5 on

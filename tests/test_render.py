@@ -237,7 +237,8 @@ def test_orientation_anterior_view_markers(gl_ctx, rc):
         assert green[:, 1].mean() > 60 and green[:, 1].min() > 56, "patient-left marker must be on the right"
         back = rc.render(obj, Camera(azimuth=180, zoom=1.5), (96, 96), mode="full", shading=False)
         assert back[48, 48, 1] > 0.8 and back[48, 48, 0] < 0.2, "posterior view shows the posterior marker"
-        green_b = np.argwhere((back[..., 1] > 0.5) & (back[..., 0] < 0.3) & (np.abs(np.arange(96) - 48)[None, :, None][..., 0] > 10))
+        green_b = np.argwhere((back[..., 1] > 0.5) & (back[..., 0] < 0.3)
+                              & (np.abs(np.arange(96) - 48)[None, :, None][..., 0] > 10))
         assert green_b[:, 1].mean() < 36, "from behind, the patient's left is on the image's left"
     finally:
         obj.release()

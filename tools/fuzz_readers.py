@@ -1395,7 +1395,8 @@ class FuzzResult:
             c = bf[name]
             lines.append(f"| {name} | {sum(c.values())} | " + " | ".join(str(c.get(o, 0)) for o in cols) + " |")
         tot = self.counts
-        lines.append(f"| **all** | **{len(self.records)}** | " + " | ".join(f"**{tot.get(o, 0)}**" for o in cols) + " |")
+        lines.append(f"| **all** | **{len(self.records)}** | "
+                     + " | ".join(f"**{tot.get(o, 0)}**" for o in cols) + " |")
         return "\n".join(lines)
 
     def summary(self) -> str:

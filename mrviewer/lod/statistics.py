@@ -350,7 +350,8 @@ def distortion_stats(voxels: np.ndarray, pyramid: BlockPyramid, n_bins: int = DE
     np.cumsum(np.bincount(crow, minlength=n_cells), out=cell_indptr[1:])
     cell_bin = np.concatenate([p[4] for p in parts]) if parts else np.zeros(0, np.uint8)
     cell_count = (np.concatenate([p[5] for p in parts]) if parts else np.zeros(0, np.int64)).astype(np.uint16)
-    return DistortionStats(n_bins=k, value_range=(vmin, vmax), data_range=data_range, integer=bool(np.issubdtype(voxels.dtype, np.integer)),
+    return DistortionStats(n_bins=k, value_range=(vmin, vmax), data_range=data_range,
+                           integer=bool(np.issubdtype(voxels.dtype, np.integer)),
                            reconstruction=reconstruction, block_size=bs, n_blocks=nb, n_levels=nl,
                            indptr=indptr, pair=pair, count=count, bmin=pyramid.bmin, bmax=pyramid.bmax,
                            cell_level=cl, cell_indptr=cell_indptr, cell_bin=cell_bin, cell_count=cell_count)

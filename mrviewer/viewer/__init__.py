@@ -27,10 +27,12 @@ The modules:
 * :mod:`~mrviewer.viewer.script`: :class:`Script`, the ``--script`` actions;
 * :mod:`~mrviewer.viewer.window`: opening the window, imgui's input, the image pass, X11 details;
 * :mod:`~mrviewer.viewer.screenshots`: where screenshots go and their pixels;
-* :mod:`~mrviewer.viewer.controls`: orbit and zoom speeds, budget range, modes, the key help.
+* :mod:`~mrviewer.viewer.controls`: orbit and zoom speeds, budget range, the key help (the modes,
+  cycled in their order by "m", are :data:`mrviewer.shaders.MODES`).
 """
 from .app import Viewer, run_viewer
-from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, KEY_HELP, MODES, ZOOM_PER_CLICK
+from ..shaders import MODES
+from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, KEY_HELP, ZOOM_PER_CLICK
 from .panel import imgui_overflow
 from .refinement import FAST_REPACK_S
 from .script import Script

@@ -11,7 +11,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..errors import InputError, printable
-from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, MODES, ZOOM_PER_CLICK
+from ..shaders import MODES
+from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, ZOOM_PER_CLICK
 from .panel import Panel, editor_range
 from .refinement import Refiner, Repacker, render_settings
 from .script import Script

@@ -1,11 +1,10 @@
-"""The viewer's controls: orbit and zoom speeds, the texture budget's range, the sampling modes,
-and the key help the panel shows (the bindings are :meth:`Viewer.on_unicode_char_entered
+"""The viewer's controls: orbit and zoom speeds, the texture budget's range and the key help the
+panel shows (the bindings are :meth:`Viewer.on_unicode_char_entered
 <mrviewer.viewer.app.Viewer.on_unicode_char_entered>` and ``on_key_event``)."""
 
 DEG_PER_PX = 0.4          # orbit speed
 ZOOM_PER_CLICK = 1.12     # wheel
 BUDGET_MIN_MB, BUDGET_MAX_MB = 0.25, 4096.0
-MODES = ("nb", "ii", "full")
 
 KEY_HELP = [
     ("left drag", "rotate (orbit about the volume centre)"),

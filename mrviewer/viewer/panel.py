@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .controls import KEY_HELP, MODES
+from ..shaders import MODES
+from .controls import KEY_HELP
 
 
 def imgui_overflow() -> tuple[float, float, float]:
