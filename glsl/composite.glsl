@@ -9,6 +9,16 @@
 // full and II where the neighbourhood is transparent too, mrviewer/skipping.py).
 // The index entry of the current block is kept while consecutive samples stay in it (one
 // index fetch per block visited, not per sample).
+//
+// What it uses, each file included once (compose skips a repeat): block addressing and the
+// sampling interface (common.glsl; sample_block and skip_whole_block come from the sampling file
+// the entry shader includes), the TF (transfer.glsl), tap_offset and shade (shading.glsl), the
+// ray and the slab test (ray_setup.glsl).
+#include "common.glsl"
+#include "transfer.glsl"
+#include "shading.glsl"
+#include "ray_setup.glsl"
+
 uniform float u_step;          // step length dt in mm
 uniform float u_max_alpha;     // early ray termination threshold (0.99)
 uniform bool u_skip_empty;

@@ -1,4 +1,6 @@
 // `full`: the whole volume as one 3-D texture, hardware trilinear (the reference path).
+#include "common.glsl"
+
 uniform sampler3D u_volume;
 
 float sample_block(vec3 v, ivec3 b, uvec4 e) {

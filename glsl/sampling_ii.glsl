@@ -13,9 +13,13 @@
 // edge between a visible and an invisible block both sides use the level-0 boundary
 // delta_0 = 1 / (2 block_size), so the blend toward the mean spans the half-voxel shell around
 // the face, as trilinear interpolation at full resolution does, instead of eroding up to
-// delta of a coarse visible block (measured: up to +0.4 dB PSNR on the head CT at 2 MB).
-#define SAMPLING_II
-#include "sampling_nb.glsl"
+// delta of a coarse visible block. It brings II closer to full; the choice is in
+// docs/architecture.md, "Choices beyond the thesis", II's measured quality in docs/benchmarks.md,
+// "Quality against budget" (figures live there, not here: they change with the code).
+//
+// The per-block NB samples phi_b, the sample-boundary deltas and the atlas fetch come from
+// atlas.glsl (shared with NB).
+#include "atlas.glsl"
 
 // Maximum-distance edge weight of the upper block on an edge (eq. 4.5),
 // e = clamp((rho + delta_lo) / (delta_lo + delta_hi), 0, 1); an edge touching an invisible

@@ -1,49 +1,9 @@
 // Nearest Block sampling (thesis eq. 3.2, 4.2-4.4): one trilinear fetch inside the sample's
 // own block, its local coordinate clamped to the block's sample boundary [delta, 1 - delta],
-// delta = 1 / (2 s) for a block of s samples per edge, so the fetch never reads a neighbour.
-uniform sampler3D u_atlas;
-uniform vec3 u_atlas_inv;     // 1 / atlas size in texels (x, y, z)
+// delta = 1 / (2 s) for a block of s samples per edge, so the fetch never reads a neighbour
+// (the fetch and the per-block NB sample live in atlas.glsl, shared with II).
+#include "atlas.glsl"
 
-// 2^n for an integer n in [-126, 127], exact, from the float's exponent bits (no division).
-float pow2i(int n) { return intBitsToFloat((127 + n) << 23); }
-
-// Level of an entry as an int, invisible (255) clamped to 15 (finite arithmetic either way).
-int entry_level_i(uvec4 e) { return int(min(entry_level(e), 15u)); }
-
-// Samples per edge of a block entry (level l: block_size >> l).
-float block_samples(uvec4 e) {
-    return u_block_size * pow2i(-entry_level_i(e));
-}
-
-// Sample boundary delta of a block in block-local units, 1 / (2 s) = delta_0 2^l; invisible
-// blocks count as level 0.
-float block_delta(uvec4 e) {
-    return u_block_delta0 * pow2i(entry_invisible(e) ? 0 : entry_level_i(e));
-}
-
-// Trilinear fetch in the atlas of the block with entry e (visible) at block-local coordinate
-// `local`, clamped to the block's sample boundary.
-float atlas_sample(uvec4 e, vec3 local) {
-    float s = max(block_samples(e), 1.0);                 // (finite for invisible entries too)
-    float d = min(u_block_delta0 * pow2i(entry_level_i(e)), 0.5);
-    vec3 lc = clamp(local, vec3(d), vec3(1.0 - d));
-    return textureLod(u_atlas, (vec3(e.xyz) + lc * s) * u_atlas_inv, 0.0).r;
-}
-
-// NB sample of the block with entry e at block-local coordinate `local`.
-float nb_block_sample(uvec4 e, vec3 local) {
-    if (entry_invisible(e))
-        return entry_mean(e);                          // invisible: the block mean, no atlas fetch
-    return atlas_sample(e, local);
-}
-
-// The same without a branch (the fetch, then a select): for SIMT GPUs in dense II.
-float nb_block_sample_select(uvec4 e, vec3 local) {
-    float a = atlas_sample(e, local);
-    return entry_invisible(e) ? entry_mean(e) : a;
-}
-
-#ifndef SAMPLING_II
 float sample_block(vec3 v, ivec3 b, uvec4 e) {
     return nb_block_sample(e, v / u_block_size - vec3(b));
 }
@@ -51,4 +11,3 @@ float sample_block(vec3 v, ivec3 b, uvec4 e) {
 // NB's every sample in an invisible block is the block's mean, which lies in the block's own
 // (transparent) value range: the whole block can be skipped, face shell included.
 bool skip_whole_block(uvec4 e) { return true; }
-#endif

@@ -1,10 +1,12 @@
 // Blinn-Phong shading with a headlight (light = view direction, two-sided). The gradient comes
 // from central differences through the active sampling mode (sample_differences in
-// composite.glsl: the six taps f(p +- h), h one voxel along x, y, z).
+// composite.glsl: the six taps f(p +- h), h one voxel along x, y, z, at tap_offset below).
+#include "common.glsl"
+
 uniform bool u_shading;
 uniform vec4 u_material;           // ambient, diffuse, specular, specular power
 uniform mat3 u_normal_matrix;      // texture-space gradient -> world (patient mm) gradient
-// (u_texel, one voxel in texture coordinates, is declared in common.glsl.)
+// (u_texel, one voxel in texture coordinates, comes from common.glsl.)
 
 // Offset of central-difference tap i (0..5: +x, -x, +y, -y, +z, -z) in texture coordinates.
 vec3 tap_offset(int i) {

@@ -317,8 +317,8 @@ class RayCaster:
             raise ValueError("sample_points needs OpenGL 4.3")
         key = ("probe", mode)
         if key not in self._programs:
-            src = ("#version 430\nlayout(local_size_x = 64) in;\n" + compose("common.glsl")
-                   + compose(SAMPLING_FILES[mode]) + """
+            # The sampling file includes common.glsl (sample_value, the uniforms) itself.
+            src = ("#version 430\nlayout(local_size_x = 64) in;\n" + compose(SAMPLING_FILES[mode]) + """
 layout(std430, binding = 0) readonly buffer Points { vec4 points[]; };
 layout(std430, binding = 1) writeonly buffer Values { float values[]; };
 uniform uint u_count;

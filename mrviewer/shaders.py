@@ -1,12 +1,19 @@
 """Shader composition: a tiny ``#include`` step over the files in ``glsl/``.
 
-``#include "file.glsl"`` is replaced by the file's text, recursively, each file at most once
-(include guards are implicit). ``#include SAMPLING_FILE`` takes the sampling file of the
-requested mode. The result is plain GLSL for moderngl.
+``#include "file.glsl"`` is replaced by the file's text, recursively, in place. Each file is
+inlined at most once (include guards are implicit): a repeated include becomes a one-line
+marker comment, so a file may name every file it uses whatever the includer already pulled in.
+``#include NAME`` takes the file that ``defines[NAME]`` names (``SAMPLING_FILE``: the sampling
+file of the requested mode). Paths are relative to the GLSL folder, not to the including file.
+The step knows nothing of the preprocessor: an ``#include`` inside ``#ifdef`` is expanded all
+the same. A missing file, an undefined NAME, an include cycle or a malformed ``#include`` line
+raise :class:`ShaderIncludeError`. The result is plain GLSL for moderngl.
 """
 from __future__ import annotations
 
+import posixpath
 import re
+from pathlib import Path
 
 from .resources import glsl_dir
 
@@ -14,32 +21,56 @@ from .resources import glsl_dir
 #: ray caster and the viewer, which cycles through them in this order, all read it).
 SAMPLING_FILES = {"nb": "sampling_nb.glsl", "ii": "sampling_ii.glsl", "full": "sampling_full.glsl"}
 MODES = tuple(SAMPLING_FILES)
-_INCLUDE = re.compile(r'^\s*#include\s+(?:"([^"]+)"|(\w+))\s*$', re.M)
+#: ``#include "file"`` or ``#include NAME`` alone on its line (a trailing ``//`` comment allowed).
+_INCLUDE = re.compile(r'^[ \t]*#[ \t]*include[ \t]+(?:"([^"]+)"|(\w+))[ \t]*(?://[^\n]*)?$', re.M)
+#: Any ``#include`` line, to catch those ``_INCLUDE`` does not understand.
+_ANY_INCLUDE = re.compile(r'^[ \t]*#[ \t]*include\b[^\n]*$', re.M)
 
 
-def compose(name: str, defines: dict[str, str] | None = None) -> str:
-    """The source of ``glsl/name`` with its includes expanded.
+class ShaderIncludeError(ValueError):
+    """A broken ``#include``: a missing file, an undefined NAME, a cycle or a malformed line."""
 
-    ``defines`` maps macro names used in ``#include NAME`` lines to file names.
+
+def compose(name: str, defines: dict[str, str] | None = None, root: str | Path | None = None) -> str:
+    """The source of ``name`` in the GLSL folder with its includes expanded.
+
+    ``defines`` maps macro names used in ``#include NAME`` lines to file names. ``root`` is the
+    folder the file names are relative to (default: the package's ``glsl/``, :func:`glsl_dir`).
     """
-    folder = glsl_dir()
+    folder = Path(root) if root is not None else glsl_dir()
     defines = defines or {}
     seen: set[str] = set()
+    stack: list[str] = []           # the files being expanded, outermost first
 
-    def expand(fname: str) -> str:
-        if fname in seen:
-            return ""
+    def expand(fname: str, includer: str | None) -> str:
+        path = folder / fname
+        if not path.is_file():
+            where = f'{includer}: #include "{fname}"' if includer else f'"{fname}"'
+            raise ShaderIncludeError(f"{where}: no such GLSL file {path}")
         seen.add(fname)
-        text = (folder / fname).read_text()
+        stack.append(fname)
+        text = path.read_text()
+        bad = _ANY_INCLUDE.findall(_INCLUDE.sub("", text))
+        if bad:
+            raise ShaderIncludeError(f'{fname}: malformed include line {bad[0].strip()!r} (use #include "file" '
+                                     "or #include NAME, alone on the line)")
 
         def repl(m):
             target = m.group(1) or defines.get(m.group(2))
             if target is None:
-                raise KeyError(f"{fname}: #include {m.group(2)} is not defined")
-            return f"// ---- {target}\n" + expand(target) + f"\n// ---- end {target}"
-        return _INCLUDE.sub(repl, text)
+                raise ShaderIncludeError(f"{fname}: #include {m.group(2)} is not defined")
+            target = posixpath.normpath(target)
+            if target in stack:
+                chain = " -> ".join(stack[stack.index(target):] + [target])
+                raise ShaderIncludeError(f"include cycle: {chain}")
+            if target in seen:
+                return f"// ---- {target} (included above)"
+            return f"// ---- {target}\n" + expand(target, fname) + f"\n// ---- end {target}"
+        out = _INCLUDE.sub(repl, text)
+        stack.pop()
+        return out
 
-    return expand(name)
+    return expand(posixpath.normpath(name), None)
 
 
 def _with_defines(src: str, flags) -> str:
