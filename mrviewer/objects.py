@@ -19,10 +19,15 @@ from .blocking import block_grid, block_min_max
 from .camera import Camera, model_matrix
 from .errors import InputError
 from .packing import INDEX_INVISIBLE
-from .pipeline import preprocess
+from .pipeline import update
 from .skipping import INDEX_SKIP_WHOLE, skippable_blocks
 
 LUT_SIZE = 4096
+
+
+def max_texture_size(ctx) -> int:
+    """GL_MAX_3D_TEXTURE_SIZE of the context (2048 where the driver does not say)."""
+    return int(ctx.info.get("GL_MAX_3D_TEXTURE_SIZE", 2048))
 
 
 def texel_encoding(dtype, vmin: float, vmax: float):
@@ -87,7 +92,7 @@ class VolumeRenderObject:
         self.encoding = texel_encoding(volume.voxels.dtype, self.vmin, self.vmax)
         self.value_scale = value_scale(self.vmin, self.vmax, self.encoding)
         self.grid = block_grid(volume.voxels.shape, block_size)      # (nbz, nby, nbx)
-        self.max_texture = int(ctx.info.get("GL_MAX_3D_TEXTURE_SIZE", 2048))
+        self.max_texture = max_texture_size(ctx)
         self._stats = block_stats
         self._full = None
         self._lut = None
@@ -250,28 +255,26 @@ class MultiResolutionObject(VolumeRenderObject):
                  levels=None, pack_invisible: bool = False, progress: bool = True, incremental: bool = False,
                  lod: str | None = None, lod_size=(512, 512)):
         from .lod.strategy import check_strategy, default_strategy
+        # This class's own state first; the base's __init__ then sets the shared state and uploads
+        # the textures, through the _upload_index below (which needs the pre-processing done).
         self.lod = check_strategy(lod or default_strategy(camera))
         self.lod_camera = camera
         self.lod_size = tuple(int(v) for v in lod_size)
-        self._lod_memo = {}        # D and the floor of the current TF (lod.strategy.block_costs)
+        self._lod_memo = {}        # D, the cells' extinction and the floor of the current TF (lod.strategy.block_costs)
         self.incremental = incremental
-        self._written = None       # block ids the last incremental re-pack wrote (only those are uploaded)
-        #: What the last re-pack did: incremental (bool), blocks written, LOD + pack and upload seconds.
-        self.last_repack = {}
         self.budget_mb = budget_mb
         self.force_level = force_level
         self.levels_override = levels
         self.pack_invisible = pack_invisible
         self.use_cache = use_cache
         self.progress = progress
-        self.pre = None
         self._atlas = None
-        self.ctx = ctx
-        self.volume = volume
-        self.block_size = block_size
-        self.tf = tf
-        self.max_texture = int(ctx.info.get("GL_MAX_3D_TEXTURE_SIZE", 2048))
-        self._repack()
+        #: The pre-processing result; ``_written``: the block ids the last incremental re-pack wrote
+        #: (only those are uploaded); ``last_repack``: what it did (incremental, blocks written,
+        #: LOD + pack and upload seconds).
+        self.pre, self._written, self.last_repack = update(None, volume, tf, budget_mb,
+                                                           **self._update_args(volume, block_size,
+                                                                               max_texture_size(ctx)))
         p = self.pre.pyramid
         super().__init__(ctx, volume, tf, camera, block_size=block_size, block_stats=(p.bmin, p.bmax, p.bmean))
 
@@ -279,44 +282,25 @@ class MultiResolutionObject(VolumeRenderObject):
     def report(self):
         return self.pre.report
 
-    def _repack(self) -> None:
-        import time
-        self._written = None
-        t0 = time.perf_counter()
-        if (self.incremental and self.pre is not None and self._atlas is not None and self.force_level is None
-                and self.levels_override is None):
-            from dataclasses import replace
-            from .lod.strategy import select_levels
-            from .packing import repack
-            from .pipeline import bytes_per_voxel
-            levels, report = select_levels(self.pre.pyramid, self.tf, self.budget_mb, strategy=self.lod,
-                                           view=self._lod_view(),
-                                           bytes_per_voxel=bytes_per_voxel(self.volume.voxels.dtype),
-                                           max_texture=self.max_texture, memo=self._lod_memo)
-            res = repack(self.pre.atlas, self.volume.voxels, self.pre.pyramid, levels, report)
-            if res is not None:
-                atlas, self._written = res
-                dt = time.perf_counter() - t0
-                self.pre = replace(self.pre, atlas=atlas, report=atlas.report, timings={"metadata": 0.0, "pack": dt})
-                self.last_repack = {"incremental": True, "written": int(len(self._written)), "pack_s": dt}
-                return
-        self.pre = preprocess(self.volume, self.tf, self.budget_mb, block_size=self.block_size,
-                              use_cache=self.use_cache, max_texture=self.max_texture,
-                              force_level=self.force_level, levels=self.levels_override,
-                              pack_invisible=self.pack_invisible, progress=self.progress,
-                              pyramid=self.pre.pyramid if self.pre is not None else None,
-                              lod=self.lod, view=self._lod_view())
-        self.last_repack = {"incremental": False, "written": int((self.pre.atlas.levels >= 0).sum()),
-                            "pack_s": time.perf_counter() - t0}
+    def _update_args(self, volume, block_size: int, max_texture: int) -> dict:
+        return dict(incremental=self.incremental, lod=self.lod, view=self._lod_view(volume), memo=self._lod_memo,
+                    block_size=block_size, max_texture=max_texture, force_level=self.force_level,
+                    levels=self.levels_override, pack_invisible=self.pack_invisible, use_cache=self.use_cache,
+                    progress=self.progress)
 
-    def _lod_view(self):
+    def _repack(self) -> None:
+        """The pre-processing again after a TF, budget or view change (:func:`mrviewer.pipeline.update`)."""
+        self.pre, self._written, self.last_repack = update(
+            self.pre, self.volume, self.tf, self.budget_mb,
+            **self._update_args(self.volume, self.block_size, self.max_texture))
+
+    def _lod_view(self, volume):
         """The View the ``view`` strategy chooses for (None for the other strategies)."""
         if self.lod != "view":
             return None
-        from .camera import model_matrix
         from .lod.strategy import View
         camera = self.lod_camera if self.lod_camera is not None else Camera()
-        return View(camera, model_matrix(self.volume.shape_xyz, self.volume.affine), self.lod_size)
+        return View(camera, model_matrix(volume.shape_xyz, volume.affine), self.lod_size)
 
     def set_view(self, camera: Camera, size=None) -> None:
         """Choose the ``view`` LOD again for ``camera`` (and viewport ``size``) and re-pack (incrementally

@@ -101,7 +101,7 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
 def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use_cache: bool = True,
                max_texture: int = 2048, force_level: int | None = None, progress: bool = True,
                pyramid: BlockPyramid | None = None, levels=None, pack_invisible: bool = False,
-               lod: str | None = None, view=None) -> Preprocessed:
+               lod: str | None = None, view=None, memo: dict | None = None) -> Preprocessed:
     """Run blocking/pyramid (or the cache), LOD selection under ``budget_mb`` and packing.
 
     ``lod`` is the strategy (:mod:`mrviewer.lod.strategy`: ``thesis``, ``tf``, ``view``; default
@@ -109,7 +109,8 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
 
     ``levels`` (n_blocks,) overrides the LOD selection for visible blocks (tests, experiments):
     invisible blocks stay invisible, visible ones take the given level; with ``pack_invisible``
-    every block is packed at the given level (an int sets one level for all).
+    every block is packed at the given level (an int sets one level for all). ``memo``: see
+    :func:`mrviewer.lod.strategy.block_costs`.
     """
     t0 = time.perf_counter()
     status, path = "off", None
@@ -122,7 +123,7 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
     t1 = time.perf_counter()
     levels_sel, report = select_levels(pyramid, tf, budget_mb, strategy=strategy, view=view,
                                        bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
-                                       max_texture=max_texture, force_level=force_level)
+                                       max_texture=max_texture, force_level=force_level, memo=memo)
     if levels is not None:
         from .lod import relevel
         if np.ndim(levels) == 0:
@@ -133,3 +134,44 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
     return Preprocessed(pyramid=pyramid, atlas=atlas, report=report, cache_hit=status == "hit", cache_path=path,
                         cache_status=status,
                         timings={"metadata": t1 - t0, "pack": t2 - t1})
+
+
+def update(previous: Preprocessed | None, volume, tf, budget_mb: float, *, incremental: bool = False,
+           lod: str | None = None, view=None, memo: dict | None = None, block_size: int = 16,
+           max_texture: int = 2048, force_level: int | None = None, levels=None, pack_invisible: bool = False,
+           use_cache: bool = True, progress: bool = True):
+    """The pre-processing after a TF, budget or view change: the re-pack policy.
+
+    Incremental (:func:`mrviewer.packing.repack`: blocks whose level is unchanged stay in place,
+    only the changed ones are written) where ``incremental`` is asked for, a ``previous`` result
+    exists and the strategy chooses the levels (no ``force_level`` or ``levels``); otherwise, and
+    when the incremental re-pack cannot place the changed blocks, a full :func:`preprocess` that
+    reuses the previous pyramid.
+
+    Returns
+    -------
+    pre : Preprocessed
+    written : ndarray or None
+        The ids of the blocks an incremental re-pack wrote (only those need uploading); None
+        after a full pack (upload everything).
+    info : dict
+        ``incremental`` (bool), ``written`` (blocks written), ``pack_s`` (LOD + packing seconds).
+    """
+    t0 = time.perf_counter()
+    if incremental and previous is not None and force_level is None and levels is None:
+        from dataclasses import replace
+        from .packing import repack
+        levels_sel, report = select_levels(previous.pyramid, tf, budget_mb, strategy=lod or default_strategy(view),
+                                           view=view, bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
+                                           max_texture=max_texture, memo=memo)
+        res = repack(previous.atlas, volume.voxels, previous.pyramid, levels_sel, report)
+        if res is not None:
+            atlas, written = res
+            dt = time.perf_counter() - t0
+            pre = replace(previous, atlas=atlas, report=atlas.report, timings={"metadata": 0.0, "pack": dt})
+            return pre, written, {"incremental": True, "written": int(len(written)), "pack_s": dt}
+    pre = preprocess(volume, tf, budget_mb, block_size=block_size, use_cache=use_cache, max_texture=max_texture,
+                     force_level=force_level, levels=levels, pack_invisible=pack_invisible, progress=progress,
+                     pyramid=previous.pyramid if previous is not None else None, lod=lod, view=view, memo=memo)
+    return pre, None, {"incremental": False, "written": int((pre.atlas.levels >= 0).sum()),
+                       "pack_s": time.perf_counter() - t0}
