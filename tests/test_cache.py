@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import mrviewer
-from mrviewer import cache
+from mrviewer import cache, cache_entry
 from mrviewer.blocking import build_pyramid
 from mrviewer.errors import InputError
 from mrviewer.pipeline import preprocess
@@ -321,9 +321,9 @@ def _edit(path: Path, mutate, reseal: str = "all"):
     m = json.loads(bytes(arrays.pop("manifest")).decode())
     mutate(m, arrays)
     if reseal == "all" and isinstance(m.get("sha256"), dict):
-        m["sha256"] = {k: cache._sha(a) for k, a in arrays.items()}
+        m["sha256"] = {k: cache_entry.array_sha(a) for k, a in arrays.items()}
     if reseal in ("all", "digest"):
-        m["manifest_sha256"] = cache.manifest_digest(m)
+        m["manifest_sha256"] = cache_entry.manifest_digest(m)
     blob = m if isinstance(m, bytes) else json.dumps(m).encode()
     with open(path, "wb") as f:
         np.savez(f, manifest=np.frombuffer(blob, dtype=np.uint8), **arrays)
@@ -748,7 +748,7 @@ def test_invalid_entry_replaced_meanwhile_is_not_deleted(cache_env, monkeypatch,
     path = Path(run(vol).cache_path)
     good_bytes = path.read_bytes()
     _edit(path, EDITS["grid-doubled"][0])
-    validate = cache._validate
+    validate = cache_entry._validate
 
     def racing(*a, **k):                                     # a concurrent writer lands a good entry now
         tmp = path.with_name(".tmp-race.npz")
@@ -756,9 +756,9 @@ def test_invalid_entry_replaced_meanwhile_is_not_deleted(cache_env, monkeypatch,
         os.replace(tmp, path)
         return validate(*a, **k)
 
-    monkeypatch.setattr(cache, "_validate", racing)
+    monkeypatch.setattr(cache_entry, "_validate", racing)
     assert cache.load(_key(vol)) is None                     # this reader saw the bad entry ...
     assert "does not cover shape" in capsys.readouterr().err
     assert path.read_bytes() == good_bytes                   # ... and left the new one alone
-    monkeypatch.setattr(cache, "_validate", validate)
+    monkeypatch.setattr(cache_entry, "_validate", validate)
     assert run(vol).cache_hit
