@@ -5,8 +5,8 @@ backends render the same frames *interleaved* (fragment, compute, fragment, ...)
 from other processes on a shared machine falls on both alike; the figure that counts is the
 median of the per-pair ratios fragment ms / compute ms (> 1: compute is faster).
 
-    python benchmarks/backend_choice.py                    # the sample CT, 256^2, nb ii full, shaded and not
-    python benchmarks/backend_choice.py --volumes chest head --sizes 512
+    python -m benchmarks.backend_choice                    # the sample CT, 256^2, nb ii full, shaded and not
+    python -m benchmarks.backend_choice --volumes chest head --sizes 512
 
 Prints a table and writes JSON (machine, GL, every frame time) with ``--out``.
 """
@@ -20,24 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from mrviewer.camera import Camera  # noqa: E402
-from mrviewer.context import create_context, gl_info  # noqa: E402
-from mrviewer.objects import MultiResolutionObject  # noqa: E402
-from mrviewer.raycast import RayCaster, choose_backend  # noqa: E402
-from mrviewer.transfer import load_preset  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from render_bench import load, machine  # noqa: E402
-
-
-def _volume(name: str, data_dir):
-    if name == "sample":
-        from mrviewer.reading import read_volume, sample_path
-        return read_volume(sample_path())
-    return load(name, data_dir)
+from benchmarks.data import load_volume
+from benchmarks.render_bench import machine
+from mrviewer.camera import Camera
+from mrviewer.context import create_context, gl_info
+from mrviewer.objects import MultiResolutionObject
+from mrviewer.raycast import RayCaster, choose_backend
+from mrviewer.transfer import load_preset
 
 
 def measure(ctx, vol, name: str, sizes, modes, shadings, pairs: int, budget: float, preset: str) -> list[dict]:
@@ -92,7 +81,7 @@ def main(argv=None) -> int:
               "auto": choose_backend(ctx), "rows": []}
     print(f"GL: {result['gl']['GL_RENDERER']} ({result['gl']['GL_VERSION']}); auto picks {result['auto']}")
     for name in a.volumes:
-        result["rows"] += measure(ctx, _volume(name, a.data_dir), name, a.sizes, a.modes,
+        result["rows"] += measure(ctx, load_volume(name, a.data_dir), name, a.sizes, a.modes,
                                   [s == "on" for s in a.shading], a.pairs, a.budget, a.preset)
     ratios = np.array([r["ratio_median"] for r in result["rows"]])
     faster = "compute" if np.median(ratios) > 1 else "fragment"

@@ -1,8 +1,8 @@
 """Render speed of two versions of mrviewer in one run (same machine, same minute): a base and this tree.
 
-    python benchmarks/compare.py --base-rev HEAD~1 -- --data-dir .devdata --sizes 512 --frames 12
-    python benchmarks/compare.py --base-dir /tmp/old -- --quick
-    python benchmarks/compare.py --base-rev 7bf2979 --patch /tmp/block-cursor-faces.patch -- --sizes 512
+    python -m benchmarks.compare --base-rev HEAD~1 -- --data-dir .devdata --sizes 512 --frames 12
+    python -m benchmarks.compare --base-dir /tmp/old -- --quick
+    python -m benchmarks.compare --base-rev 7bf2979 --patch /tmp/block-cursor-faces.patch -- --sizes 512
 
 The base is a git revision (``git archive`` of mrviewer/, glsl/, presets/ and benchmarks/ into a
 temporary folder) or a folder holding such a copy (for machines without the repository's .git).
@@ -11,14 +11,17 @@ apply -p1``, paths from the repository root): an experiment measured against the
 was written for, without landing in the tree.
 
 Arguments after ``--`` go to ``render_bench.py`` for both runs, each in its own process (its own
-GL context and imports). Prints median frame times side by side with the ratio base / this, and
-writes both JSON files and the table to ``--out`` (default benchmarks/results/compare-<host>-<date>).
+GL context and imports): ``python -m benchmarks.render_bench`` run in the tree's root, so that the
+tree's own benchmarks/ and mrviewer/ are imported (``--data-dir`` is made absolute first). Prints
+median frame times side by side with the ratio base / this, and writes both JSON files and the
+table to ``--out`` (default benchmarks/results/compare-<host>-<date>).
 """
 from __future__ import annotations
 
 import argparse
 import datetime as _dt
 import json
+import os
 import shutil
 import socket
 import subprocess
@@ -53,9 +56,27 @@ def patched_copy(tree: Path, patch: Path, dest: Path) -> Path:
     return dest
 
 
+def absolute_paths(args: list[str]) -> list[str]:
+    """``args`` with the folder of ``--data-dir`` made absolute (render_bench runs in another folder)."""
+    out = []
+    for i, a in enumerate(args):
+        if i and args[i - 1] == "--data-dir":
+            out.append(str(Path(a).resolve()))
+        elif a.startswith("--data-dir="):
+            out.append("--data-dir=" + str(Path(a.split("=", 1)[1]).resolve()))
+        else:
+            out.append(a)
+    return out
+
+
 def bench(tree: Path, args: list[str], out: Path) -> dict:
-    subprocess.run([sys.executable, str(tree / "benchmarks" / "render_bench.py"), *args, "--out", str(out)],
-                   check=True)
+    """``python -m benchmarks.render_bench ARGS --out OUT`` in ``tree``: the tree's benchmarks/ and
+    mrviewer/ come first on sys.path (the working folder), not this checkout's."""
+    out = Path(out).resolve()
+    env = dict(os.environ)
+    env.pop("PYTHONSAFEPATH", None)             # it would keep the working folder off sys.path
+    subprocess.run([sys.executable, "-m", "benchmarks.render_bench", *absolute_paths(args), "--out", str(out)],
+                   check=True, cwd=Path(tree).resolve(), env=env)
     return json.loads(out.read_text())
 
 

@@ -3,24 +3,24 @@
 On llvmpipe the texture filter works in float and the residual is ~1e-6; a GPU's texture unit
 interpolates with few-bit fixed-point weights, which this measures. Also checks that the compute
 backend gives the fragment backend's image. Prints and writes JSON.
+
+    python -m benchmarks.identity_residual                     # prints the cases
+    python -m benchmarks.identity_residual /tmp/identity.json  # and writes them as JSON
 """
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from mrviewer.camera import Camera  # noqa: E402
-from mrviewer.context import create_context, gl_info  # noqa: E402
-from mrviewer.objects import MultiResolutionObject, VolumeRenderObject  # noqa: E402
-from mrviewer.raycast import RayCaster  # noqa: E402
-from mrviewer.reading import read_volume, sample_path  # noqa: E402
-from mrviewer.transfer import load_preset  # noqa: E402
+from mrviewer.camera import Camera
+from mrviewer.context import create_context, gl_info
+from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
+from mrviewer.raycast import RayCaster
+from mrviewer.reading import read_volume, sample_path
+from mrviewer.transfer import load_preset
 
 
 def main(out=None) -> dict:
@@ -71,4 +71,6 @@ def main(out=None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else None)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("out", nargs="?", default=None, help="write the results as JSON here")
+    main(ap.parse_args().out)

@@ -1,4 +1,3 @@
-#!/usr/bin/env python
 """Which II path each sample takes, and what a SIMT warp pays for it: a CPU emulation.
 
 Interblock Interpolation (glsl/sampling_ii.glsl) has four paths: *fast* (at least D from every
@@ -7,9 +6,9 @@ block), *edge* (two faces: four blocks) and *corner* (three: eight blocks). A GP
 in lockstep and pays, at every step of the compositing loop, for each path that any lane of
 the warp takes. This tool marches the benchmark's rays in numpy with the ray caster's rules
 (render_bench's camera, 0.5-voxel steps, empty-space skipping of interiors and of whole blocks,
-early ray termination) and groups the lanes into the warps of the compute shader (8x8 work
-groups: warps of 8 x 4 pixels). It reports, for the samples and for the six gradient taps of
-each opaque sample:
+early ray termination; the rays and the lattice march of :mod:`mrviewer.reference`) and groups
+the lanes into the warps of the compute shader (8x8 work groups: warps of 8 x 4 pixels). It
+reports, for the samples and for the six gradient taps of each opaque sample:
 
 * the share of lanes on each path;
 * the share of warp-steps in which at least one lane takes each path.
@@ -18,8 +17,8 @@ Approximations: the opacity that drives early termination (and decides which sam
 opaque, i.e. shaded) is that of the full-resolution trilinear value, not of II's value; skipped
 steps count as steps of the loop, as on the GPU.
 
-    python benchmarks/ii_paths.py --data-dir .devdata                 # chest and head, 512^2
-    python benchmarks/ii_paths.py --volumes chest --size 256 --azimuth 0 30 60
+    python -m benchmarks.ii_paths --data-dir .devdata                 # chest and head, 512^2
+    python -m benchmarks.ii_paths --volumes chest --size 256 --azimuth 0 30 60
 
 Writes JSON (every figure and the settings) to benchmarks/results/.
 """
@@ -29,24 +28,20 @@ import argparse
 import datetime as _dt
 import json
 import socket
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-for p in (str(ROOT), str(HERE)):
-    if p not in sys.path:
-        sys.path.insert(0, p)
+from benchmarks.data import load_volume
+from mrviewer.camera import Camera
+from mrviewer.packing import INDEX_INVISIBLE, index_levels, index_reach
+from mrviewer.pipeline import preprocess
+from mrviewer.reference import _march, _rays, intersect_unit_box, trilinear
+from mrviewer.skipping import skippable_blocks
+from mrviewer.transfer import correct_opacity, load_preset
 
-from mrviewer.camera import Camera, model_matrix  # noqa: E402
-from mrviewer.packing import INDEX_INVISIBLE, index_levels, index_reach  # noqa: E402
-from mrviewer.pipeline import preprocess  # noqa: E402
-from mrviewer.reference import intersect_unit_box, make_rays, trilinear  # noqa: E402
-from mrviewer.skipping import skippable_blocks  # noqa: E402
-from mrviewer.transfer import correct_opacity, load_preset  # noqa: E402
+HERE = Path(__file__).resolve().parent
 
 PATHS = ("fast", "face", "edge", "corner")
 WARP = (8, 4)          # pixels (x, y) of one 32-lane warp in an 8x8 work group
@@ -82,17 +77,15 @@ def analyse(volume, tf, camera: Camera, size: int = 512, budget_mb: float = 32.0
     whole = skippable_blocks(invisible, pre.pyramid.bmin, pre.pyramid.bmax, tf)
     grid = np.array(invisible.shape[::-1])
     dims = np.array(volume.shape_xyz, dtype=np.float64)
-    o, d, _ = make_rays(model_matrix(volume.shape_xyz, volume.affine), camera, size, size)
-    t_near, t_far = intersect_unit_box(o, d)
-    dt = step * float(min(volume.spacing))
+    _, o, d, _, dt, _ = _rays(volume, tf, camera, size, size, step)
+    t_near = intersect_unit_box(o, d)[0]                        # where a skip's jump counts from
     vox = np.asarray(volume.voxels)
     n = o.shape[0]
     px, py = np.arange(n) % size, np.arange(n) // size
     warp = (py // WARP[1]) * (-(-size // WARP[0])) + px // WARP[0]
     n_warps = int(warp.max()) + 1
-    k = np.zeros(n)
+    k = np.zeros(n)                                             # each ray's lattice index (skips jump it)
     alpha = np.zeros(n)
-    active = np.flatnonzero(t_near <= t_far)
     lanes = np.zeros(4, np.int64)
     taps = np.zeros(4, np.int64)
     warp_any = np.zeros(4, np.int64)
@@ -105,15 +98,8 @@ def analyse(volume, tf, camera: Camera, size: int = 512, budget_mb: float = 32.0
         hit[warp[rays[mask]]] = True
         return int(hit.sum())
 
-    while active.size and it < max_iterations:
-        t = t_near[active] + k[active] * dt
-        keep = (t <= t_far[active]) & (alpha[active] < max_alpha)
-        active, t = active[keep], t[keep]
-        if not active.size:
-            break
+    for active, p in _march(o, d, dt, alpha, max_alpha, k):
         it += 1
-        p = o[active] + t[:, None] * d[active]
-        k[active] += 1
         v = np.clip(p * dims, 0.5, dims - 0.5)
         b = np.clip(np.floor(v / block_size).astype(np.int64), 0, grid - 1)
         inv = invisible[b[:, 2], b[:, 1], b[:, 0]]
@@ -126,7 +112,7 @@ def analyse(volume, tf, camera: Camera, size: int = 512, budget_mb: float = 32.0
                 t1 = (lo[skip] / dims - o[r]) / d[r]
                 t2 = (hi[skip] / dims - o[r]) / d[r]
             t_exit = np.nanmin(np.where(np.isnan(t1), np.inf, np.maximum(t1, t2)), axis=1)
-            k[r] = np.maximum(k[r], np.floor((t_exit - t_near[r]) / dt) + 1)
+            k[r] = np.maximum(k[r], np.floor((t_exit - t_near[r]) / dt))     # _march adds this step's 1
         warp_steps += warps_with(np.ones(active.size, bool), active)
         skipped += int(skip.sum())
         rays, vs = active[~skip], v[~skip]
@@ -149,6 +135,8 @@ def analyse(volume, tf, camera: Camera, size: int = 512, budget_mb: float = 32.0
             taps += per_ray.sum(axis=0)
             for j in range(4):
                 tap_warp_any[j] += warps_with(per_ray[:, j] > 0, ro)
+        if it >= max_iterations:
+            break
     rep = pre.report
     return {
         "size": size, "azimuth": camera.azimuth, "elevation": camera.elevation, "zoom": camera.zoom,
@@ -175,11 +163,10 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="CT-Bone")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
-    from render_bench import load
     tf = load_preset(a.preset)
     rows = []
     for name in a.volumes:
-        vol = load(name, a.data_dir)
+        vol = load_volume(name, a.data_dir)
         for az in a.azimuth:
             t0 = time.perf_counter()
             r = analyse(vol, tf, Camera(azimuth=az, elevation=10, zoom=1.3), a.size, a.budget)

@@ -15,7 +15,7 @@ goes through the same allocation (:func:`mrviewer.lod.allocation.allocate`) at t
 It costs a numpy ray march per level at the render's resolution (seconds at 128^2, against the
 tens of milliseconds of ``view``): a ceiling to measure against, not a strategy.
 
-    python benchmarks/lod_ceiling.py --data-dir .devdata --volume chest --preset CT-Bone --ratios 8 30
+    python -m benchmarks.lod_ceiling --data-dir .devdata --volume chest --preset CT-Bone --ratios 8 30
 
 Prints PSNR of II against full for thesis, view and the oracle per camera.
 """
@@ -29,20 +29,18 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from lod_quality import load  # noqa: E402
-from mrviewer import reference  # noqa: E402
-from mrviewer.camera import Camera  # noqa: E402
-from mrviewer.context import create_context  # noqa: E402
-from mrviewer.lod import strategy  # noqa: E402
-from mrviewer.lod.distortion import premultiplied_rgba  # noqa: E402
-from mrviewer.lod.statistics import reconstruct_level  # noqa: E402
-from mrviewer.metrics import psnr  # noqa: E402
-from mrviewer.objects import MultiResolutionObject, VolumeRenderObject  # noqa: E402
-from mrviewer.pipeline import load_or_build_pyramid  # noqa: E402
-from mrviewer.raycast import RayCaster  # noqa: E402
-from mrviewer.transfer import load_preset  # noqa: E402
+from benchmarks.data import load_volume
+from mrviewer import reference
+from mrviewer.camera import Camera
+from mrviewer.context import create_context
+from mrviewer.lod import strategy
+from mrviewer.lod.distortion import premultiplied_rgba
+from mrviewer.lod.statistics import reconstruct_level
+from mrviewer.metrics import psnr
+from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
+from mrviewer.pipeline import load_or_build_pyramid
+from mrviewer.raycast import RayCaster
+from mrviewer.transfer import load_preset
 
 
 def level_volume(pyramid, level: int, shape) -> np.ndarray:
@@ -91,7 +89,7 @@ def oracle_costs(vol, pyramid, tf, camera: Camera, size, step: float = 0.5, max_
 
 
 def run(volume: str, preset: str, ratios, azimuths, size: int, data_dir=None, elevation=10.0, zoom=1.2) -> dict:
-    vol = load(volume, data_dir)
+    vol = load_volume(volume, data_dir)
     tf = load_preset(preset)
     pyramid = load_or_build_pyramid(vol, 16, use_cache=True, progress=False)[0]
     ctx = create_context()

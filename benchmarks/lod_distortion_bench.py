@@ -9,7 +9,7 @@ For each real CT (LIDC-IDRI-0001 chest, CPTAC-GBM head) and each TF (CT-Bone, sk
   D >= 1 % of the largest;
 * nearest vs trilinear exact: Spearman rank correlation (does nearest rank blocks like trilinear?).
 
-Usage: ``python benchmarks/lod_distortion_bench.py [--data DIR] [--bins 256] [--out results.json]``.
+Usage: ``python -m benchmarks.lod_distortion_bench [--data DIR] [--bins 256] [--out results.json]``.
 """
 from __future__ import annotations
 
@@ -23,13 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.data import SERIES, SHARED_DATA, load_volume
 from mrviewer.blocking import build_pyramid
-from mrviewer.lod.distortion import binning_error, distortion_table, exact_distortion  # noqa: E402
-from mrviewer.lod.statistics import RECONSTRUCTIONS, default_value_range, distortion_stats  # noqa: E402
-from mrviewer.reading import read_volume
+from mrviewer.lod.distortion import binning_error, distortion_table, exact_distortion
+from mrviewer.lod.statistics import RECONSTRUCTIONS, default_value_range, distortion_stats
 from mrviewer.transfer import load_preset
 
-DATASETS = ("lidc-idri-0001_chest_ct", "cptac-gbm_c3n-01192_head_ct")
+DATASETS = tuple(SERIES.values())
 TFS = ("CT-Bone", "skin")
 
 
@@ -60,7 +60,7 @@ def timed(f, repeats: int = 1):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data"))
+    ap.add_argument("--data", default=str(SHARED_DATA))
     ap.add_argument("--bins", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--datasets", nargs="*", default=list(DATASETS))
@@ -73,7 +73,7 @@ def main(argv=None) -> int:
     except ImportError:
         allocate = None
     for name in args.datasets:
-        vol = read_volume(Path(args.data) / name)
+        vol = load_volume(name, args.data)
         v = vol.voxels
         pyr, tp = timed(lambda: build_pyramid(v, 16))
         vr = default_value_range(pyr, vol.modality)

@@ -7,9 +7,9 @@ Metrics (:mod:`mrviewer.metrics`): PSNR (dB), mean CIELUV Delta E*uv, share of p
 Delta E > 6. For ``view`` the same levels are also rendered from a camera 45 degrees of azimuth
 away (``view+45``): the view-independent floor must keep that within 1 dB of ``thesis`` there.
 
-    python benchmarks/lod_quality.py --size 256 --out results.json     # both real CTs
-    python benchmarks/lod_quality.py --volumes sample --size 128        # the embedded sample
-    python benchmarks/lod_quality.py --data-dir .devdata --size 512     # CTs packed by transport.py
+    python -m benchmarks.lod_quality --size 256 --out results.json     # both real CTs
+    python -m benchmarks.lod_quality --volumes sample --size 128        # the embedded sample
+    python -m benchmarks.lod_quality --data-dir .devdata --size 512     # CTs packed by transport.py
 
 Prints one line per case and a markdown table; ``--plot`` draws PSNR against budget.
 """
@@ -23,32 +23,18 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from benchmarks.data import load_volume
+from mrviewer.camera import Camera
+from mrviewer.context import create_context, gl_info
+from mrviewer.metrics import compare
+from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
+from mrviewer.pipeline import load_or_build_pyramid
+from mrviewer.raycast import RayCaster
+from mrviewer.transfer import load_preset
 
-from mrviewer.camera import Camera  # noqa: E402
-from mrviewer.context import create_context, gl_info  # noqa: E402
-from mrviewer.metrics import compare  # noqa: E402
-from mrviewer.objects import MultiResolutionObject, VolumeRenderObject  # noqa: E402
-from mrviewer.pipeline import load_or_build_pyramid  # noqa: E402
-from mrviewer.raycast import RayCaster  # noqa: E402
-from mrviewer.transfer import load_preset  # noqa: E402
-
-SERIES = {"chest": "lidc-idri-0001_chest_ct", "head": "cptac-gbm_c3n-01192_head_ct"}
 STRATEGIES = ("thesis", "tf", "view")
 AZIMUTHS = (0.0, 90.0, 180.0, 270.0)
 OFFSET_DEG = 45.0
-
-
-def load(name: str, data_dir: Path | None):
-    """``sample``, ``chest`` or ``head`` (or a series name); ``DATA_DIR/NAME.vol`` (transport.py) first."""
-    from mrviewer.reading import read_volume, sample_path
-    if name == "sample":
-        return read_volume(sample_path())
-    if data_dir is not None and (Path(data_dir) / f"{name}.vol").exists():
-        from transport import unpack_volume
-        return unpack_volume(Path(data_dir) / f"{name}.vol")
-    return read_volume((data_dir or ROOT.parent / "shared" / "data") / SERIES.get(name, name))
 
 
 def run(volumes, presets=("CT-Bone", "skin"), ratios=(8.0, 30.0), azimuths=AZIMUTHS, size: int = 256,
@@ -61,7 +47,7 @@ def run(volumes, presets=("CT-Bone", "skin"), ratios=(8.0, 30.0), azimuths=AZIMU
            "date": time.strftime("%Y-%m-%d"), "rows": []}
     try:
         for vname in volumes:
-            vol = load(vname, data_dir)
+            vol = load_volume(vname, data_dir)
             load_or_build_pyramid(vol, 16, use_cache=True, progress=False)   # cached: lod_s times the LOD alone
             for preset in presets:
                 tf = load_preset(preset)

@@ -1,4 +1,3 @@
-#!/usr/bin/env python
 """Visibility weights benchmark (issue 13, point 3): time and agreement of ``block_weights``.
 
 Target: :func:`mrviewer.lod.visibility.block_weights` <= 20 ms for a 512^3 volume (32^3 blocks)
@@ -19,8 +18,8 @@ also for ``reduce="sum"``.
 
 Usage::
 
-    python benchmarks/lod_visibility_bench.py [--out benchmarks/results/lod-visibility-vm.json]
-    python benchmarks/lod_visibility_bench.py --quick       # 128^3 phantom only, fewer cases
+    python -m benchmarks.lod_visibility_bench [--out benchmarks/results/lod-visibility-vm.json]
+    python -m benchmarks.lod_visibility_bench --quick       # 128^3 phantom only, fewer cases
 """
 from __future__ import annotations
 
@@ -29,21 +28,14 @@ import json
 import os
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-REPO = HERE.parent
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(HERE))
-DATA = REPO.parent / "shared" / "data"
-REAL_CTS = {
-    "chest CT (LIDC-IDRI-0001)": DATA / "lidc-idri-0001_chest_ct",
-    "head CT (CPTAC-GBM C3N-01192)": DATA / "cptac-gbm_c3n-01192_head_ct",
-}
+from benchmarks.data import LABELS, SERIES, load_volume, series_path
+from benchmarks.phantom import phantom_volume
+
 PRESETS = ("bone", "skin")
 VIEWS = ((0, 0), (90, 0), (180, 0), (60, 20))
 SIZE = (512, 512)
@@ -150,9 +142,6 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="a 128^3 phantom, one sweep view")
     a = ap.parse_args(argv)
-    from phantom import phantom_volume
-    from mrviewer.reading import read_volume
-
     res = {"benchmark": "lod_visibility", "target_ms_512^3": TARGET_MS, "viewport": list(SIZE),
            "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                        "python": platform.python_version(), "numpy": np.__version__},
@@ -162,9 +151,10 @@ def main(argv=None):
     else:
         res["volumes"].append(run_volume("phantom 512^3", phantom_volume(512), a.repeats,
                                          [(0, 0), (90, 20)], (192, 192)))
-        for name, path in REAL_CTS.items():
+        for short in SERIES:
+            name, path = LABELS[short], series_path(short)
             if path.is_dir():
-                res["volumes"].append(run_volume(name, read_volume(str(path)), a.repeats, [(0, 0)], (192, 192)))
+                res["volumes"].append(run_volume(name, load_volume(short), a.repeats, [(0, 0)], (192, 192)))
             else:
                 print(f"skipping {name}: {path} not found")
     worst = max(c["weights_ms"] for v in res["volumes"] for c in v["cases"])

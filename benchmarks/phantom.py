@@ -1,4 +1,3 @@
-#!/usr/bin/env python
 """A deterministic synthetic CT-like phantom of the upper body, int16 HU, at any n^3.
 
 The anatomy is defined in millimetres (patient LPS: +x left, +y posterior, +z superior, origin
@@ -43,8 +42,8 @@ the temporaries are a few slices' worth, so a 1024^3 phantom (2 GiB) needs 2 GiB
 
 Usage::
 
-    python benchmarks/phantom.py 512 -o phantom512.npy      # writes .npy, prints the time
-    from phantom import phantom_volume; vol = phantom_volume(512)   # a mrviewer Volume
+    python -m benchmarks.phantom 512 -o phantom512.npy      # writes .npy, prints the time
+    from benchmarks.phantom import phantom_volume; vol = phantom_volume(512)   # a mrviewer Volume
 """
 from __future__ import annotations
 
@@ -54,13 +53,8 @@ import os
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 FOV_MM = 360.0
 NOISE_SD = 10.0

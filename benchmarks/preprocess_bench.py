@@ -1,20 +1,19 @@
-#!/usr/bin/env python
 """Pre-processing benchmark: blocking + pyramid + stats, LOD, packing, peak memory, cached reload.
 
 Issue 2, "Speed and memory": on the 2-core machine, for the 512x512x133 and 512x512x160 real
-CTs and a 512^3 int16 volume, blocking + pyramid + stats + LOD + pack (file reading excluded)
-<= 2 s for 512^3 with peak memory <= 2.5x the volume's bytes; cached reload <= 0.3 s. Every time
-is printed beside one plain ``arr.copy()`` of the same array, so the ratios carry over to other
-machines.
+CTs and a 512^3 int16 volume (here the phantom of ``benchmarks/phantom.py``), blocking + pyramid
++ stats + LOD + pack (file reading excluded) <= 2 s for 512^3 with peak memory <= 2.5x the
+volume's bytes; cached reload <= 0.3 s. Every time is printed beside one plain ``arr.copy()`` of
+the same array, so the ratios carry over to other machines.
 
 Usage::
 
-    python benchmarks/preprocess_bench.py            # full run, writes benchmarks/results/*.json
-    python benchmarks/preprocess_bench.py --quick    # a tiny synthetic volume, nothing written
+    python -m benchmarks.preprocess_bench            # full run, writes benchmarks/results/*.json
+    python -m benchmarks.preprocess_bench --quick    # a tiny phantom, nothing written
 
 From Python (a smoke test)::
 
-    from preprocess_bench import run
+    from benchmarks.preprocess_bench import run
     results = run(quick=True)        # returns the dict that the JSON file would hold
 
 Method: each timing is the median of ``repeats`` runs (3). ``metadata`` is
@@ -46,63 +45,15 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.data import LABELS, SERIES, load_with_info, series_path
+from benchmarks.phantom import phantom_volume
+
 HERE = Path(__file__).resolve().parent
-REPO = HERE.parent
-sys.path.insert(0, str(REPO))      # this checkout's mrviewer, also in the peak-RSS child process
-DATA = REPO.parent / "shared" / "data"
-REAL_CTS = {
-    "chest CT (LIDC-IDRI-0001)": DATA / "lidc-idri-0001_chest_ct",
-    "head CT (CPTAC-GBM C3N-01192)": DATA / "cptac-gbm_c3n-01192_head_ct",
-}
+REPO = HERE.parent               # the peak-RSS child runs from here: this checkout's mrviewer and benchmarks
 PRESET = "bone"
 BUDGET_MB = 32.0
 BLOCK = 16
 TARGETS = {"total_s_512^3": 2.0, "peak_x_volume": 2.5, "cached_reload_s": 0.3}
-
-
-# --------------------------------------------------------------------------------------------
-# data
-# --------------------------------------------------------------------------------------------
-def synthetic_ct(n: int = 512, seed: int = 0) -> np.ndarray:
-    """A deterministic CT-like int16 volume [z, y, x] of n^3 voxels, HU.
-
-    Air -1000 (noise sd 10) outside a body ellipsoid of soft tissue (40 HU, sd 20); a bone
-    shell under the skin (a rib cage: 700 HU rising to 1500 HU towards its middle layer), a
-    spine (1200 HU) behind, two lungs (-850 HU, sd 30) inside. Built slab by slab in float32.
-    """
-    rng = np.random.default_rng(seed)
-    out = np.empty((n, n, n), np.int16)
-    c = (n - 1) / 2.0
-    y = ((np.arange(n, dtype=np.float32) - c) / (0.36 * n))[:, None]
-    x = ((np.arange(n, dtype=np.float32) - c) / (0.45 * n))[None, :]
-    slab = 32
-    for z0 in range(0, n, slab):
-        z = ((np.arange(z0, min(z0 + slab, n), dtype=np.float32) - c) / (0.48 * n))[:, None, None]
-        r = z * z + y * y + x * x                       # body ellipsoid: r < 1
-        v = np.full(r.shape, -1000.0, np.float32)
-        v += rng.normal(0, 10, r.shape).astype(np.float32)
-        body = r < 1
-        v[body] = 40 + rng.normal(0, 20, int(body.sum())).astype(np.float32)
-        shell = (r > 0.78) & (r < 0.86)                 # bone shell
-        mid = 1 - np.abs(r - 0.82) / 0.04               # 0 at its faces, 1 in the middle
-        v[shell] = (700 + 800 * mid[shell]).astype(np.float32)
-        for sx in (-0.45, 0.45):                        # lungs
-            lr = ((z / 0.75) ** 2 + ((y + 0.05) / 0.55) ** 2 + ((x - sx) / 0.33) ** 2)
-            lung = lr < 1
-            v[lung] = -850 + rng.normal(0, 30, int(lung.sum())).astype(np.float32)
-        spine = ((y - 0.62) ** 2 + x ** 2 < 0.012) & (np.abs(z) < 0.95)
-        v[spine] = 1200
-        np.clip(np.rint(v), -1024, 3071, out=v)
-        out[z0:z0 + slab] = v
-    return out
-
-
-def read_real(path: Path):
-    """(Volume, read seconds) through mrviewer.reading.read_volume."""
-    from mrviewer.reading import read_volume
-    t = time.perf_counter()
-    vol = read_volume(path)
-    return vol, time.perf_counter() - t
 
 
 # --------------------------------------------------------------------------------------------
@@ -202,11 +153,10 @@ def _rss_delta(voxels: np.ndarray, preset: str | None = None,
         # Through a shell that *forks* python: a process exec'd straight from this (large) one
         # inherits its ru_maxrss (Linux keeps the high-water mark across execve), which would
         # hide the child's own peak; a forked grandchild of a small shell starts from zero.
-        cmd = ['/bin/sh', '-c', '"$0" "$1" --rss-child "$2" --preset "$3" --budget "$4"; exit $?',
-               sys.executable, str(Path(__file__).resolve()), npy, preset or PRESET,
-               str(BUDGET_MB if budget_mb is None else budget_mb)]
+        cmd = ['/bin/sh', '-c', '"$0" -m benchmarks.preprocess_bench --rss-child "$1" --preset "$2" --budget "$3"; '
+               'exit $?', sys.executable, npy, preset or PRESET, str(BUDGET_MB if budget_mb is None else budget_mb)]
         try:
-            out = subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600).stdout
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600, cwd=REPO).stdout
         except (subprocess.SubprocessError, OSError) as exc:
             print(f"  (peak-RSS child failed: {exc})", file=sys.stderr)
             return None, None
@@ -394,12 +344,11 @@ def run(quick: bool = False, *, repeats: int | None = None, write: bool | None =
         real: bool | None = None, rss: bool | None = None, verbose: bool = True, tag: str = "") -> dict:
     """Run the benchmark; returns the results dict (what the JSON file holds).
 
-    ``quick``: a tiny synthetic volume (48^3 unless ``synthetic_n``), one run, no real CTs, no
-    child process, nothing written (unless ``write``). Otherwise: the two real CTs (when found)
-    and a 512^3 synthetic CT, 3 runs each, JSON written to ``benchmarks/results/``.
+    ``quick``: a tiny phantom (48^3 unless ``synthetic_n``), one run, no real CTs, no child
+    process, nothing written (unless ``write``). Otherwise: the two real CTs (when found) and the
+    512^3 phantom (``benchmarks/phantom.py``), 3 runs each, JSON written to ``benchmarks/results/``.
     """
     from mrviewer.transfer import load_preset
-    from mrviewer.volume import Volume
     repeats = repeats or (1 if quick else 3)
     write = (not quick) if write is None else write
     real = (not quick) if real is None else real
@@ -409,21 +358,22 @@ def run(quick: bool = False, *, repeats: int | None = None, write: bool | None =
     volumes = []
     load_start = os.getloadavg()
     if real:
-        for name, path in REAL_CTS.items():
+        for short in SERIES:
+            name, path = LABELS[short], series_path(short)
             if not path.is_dir():
                 print(f"  skipping {name}: {path} not found", file=sys.stderr)
                 continue
-            vol, read_s = read_real(path)
+            vol, info = load_with_info(short)
+            read_s = info["read_s"]
             if verbose:
                 print(f"  {name}: read in {read_s:.2f} s, benchmarking ...", file=sys.stderr)
             volumes.append(bench_volume(name, vol, tf, repeats, read_s=read_s, rss=rss))
             del vol
             gc.collect()
     if verbose:
-        print(f"  synthetic {n}^3: generating ...", file=sys.stderr)
-    vox = synthetic_ct(n)
-    vol = Volume(vox, (1.0, 1.0, 1.0), modality="CT", unit="HU", source="synthetic")
-    volumes.append(bench_volume(f"synthetic CT {n}^3", vol, tf, repeats, rss=rss))
+        print(f"  phantom {n}^3: generating ...", file=sys.stderr)
+    vol = phantom_volume(n)
+    volumes.append(bench_volume(f"phantom {n}^3", vol, tf, repeats, rss=rss))
     import mrviewer
     results = {"benchmark": "preprocess", "date": _dt.datetime.now().isoformat(timespec="seconds"),
                "mrviewer": str(Path(mrviewer.__file__).resolve().parent), "tag": tag,
@@ -446,11 +396,11 @@ def run(quick: bool = False, *, repeats: int | None = None, write: bool | None =
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="a tiny synthetic volume, one run, nothing written")
+    ap.add_argument("--quick", action="store_true", help="a tiny phantom, one run, nothing written")
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--no-real", action="store_true", help="skip the real CTs")
-    ap.add_argument("--n", type=int, default=None, help="edge of the synthetic volume (default 512)")
+    ap.add_argument("--n", type=int, default=None, help="edge of the phantom (default 512)")
     ap.add_argument("--tag", default="", help="suffix of the JSON file name (e.g. 'before')")
     ap.add_argument("--rss-child", metavar="NPY", help=argparse.SUPPRESS)
     ap.add_argument("--preset", default=None, help=argparse.SUPPRESS)

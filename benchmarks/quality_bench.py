@@ -1,4 +1,3 @@
-#!/usr/bin/env python
 """Quality against budget: NB and II against the full-resolution render, budgets 100 % .. 1 %.
 
 For each volume and TF preset: one full-resolution reference per camera (``full`` mode, one
@@ -9,8 +8,8 @@ built once and reused) and the NB and II renders of the same cameras. Metrics
 the share of pixels with Delta E > 6 (clearly visible), over the whole image; the mean Delta E
 over the foreground (pixels not background in either image) is recorded too.
 
-    python benchmarks/quality_bench.py --size 192              # the real CTs, CT-Bone and skin
-    python benchmarks/quality_bench.py --data-dir .devdata     # CTs packed by transport.py
+    python -m benchmarks.quality_bench --size 192              # the real CTs, CT-Bone and skin
+    python -m benchmarks.quality_bench --data-dir .devdata     # CTs packed by transport.py
 
 From Python: ``run({"chest": vol}, ctx=ctx, size=128)`` returns the dict the JSON holds;
 ``plot(result, path)`` draws the PNG, ``markdown(result)`` the table.
@@ -25,11 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-for p in (str(ROOT), str(HERE)):
-    if p not in sys.path:
-        sys.path.insert(0, p)
+from benchmarks.data import load_volume
 
 BUDGETS_PCT = (100.0, 50.0, 25.0, 12.0, 6.0, 3.0, 1.5, 1.0)
 PRESETS = ("CT-Bone", "skin")
@@ -260,8 +255,7 @@ def main(argv=None) -> int:
     ap.add_argument("--plot", type=Path, default=None)
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
-    from run import load_volume
-    vols = {n: load_volume(n, a.data_dir)[0] for n in a.volumes}
+    vols = {n: load_volume(n, a.data_dir) for n in a.volumes}
     res = run(vols, presets=a.presets, budgets_pct=a.budgets, size=a.size)
     print(markdown(res))
     if a.plot:

@@ -5,8 +5,8 @@ visibility from the new camera, the weighted distortion, the allocation, the inc
 (only blocks whose level changed are packed) and the upload of the changed cells. Timed over an
 orbit of cameras, 30 degrees apart, after a first view; the parts are timed separately.
 
-    python benchmarks/relod_bench.py                     # the head CT, CT-Bone and skin, 32 MB
-    python benchmarks/relod_bench.py --volume sample
+    python -m benchmarks.relod_bench                     # the head CT, CT-Bone and skin, 32 MB
+    python -m benchmarks.relod_bench --volume sample
 
 Prints medians and writes JSON with ``--out``.
 """
@@ -20,16 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from mrviewer.camera import Camera  # noqa: E402
-from mrviewer.context import create_context, gl_info  # noqa: E402
-from mrviewer.objects import MultiResolutionObject  # noqa: E402
-from mrviewer.transfer import load_preset  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from lod_quality import load  # noqa: E402
+from benchmarks.data import load_volume
+from mrviewer.camera import Camera
+from mrviewer.context import create_context, gl_info
+from mrviewer.objects import MultiResolutionObject
+from mrviewer.transfer import load_preset
 
 
 def measure(ctx, vol, preset: str, budget_mb: float, views: int, size) -> dict:
@@ -64,7 +59,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
     ctx = create_context()
-    vol = load(a.volume, a.data_dir)
+    vol = load_volume(a.volume, a.data_dir)
     res = {"gl": gl_info(ctx), "volume": a.volume, "dims_xyz": list(vol.shape_xyz), "rows": []}
     for preset in a.presets:
         row = measure(ctx, vol, preset, a.budget, a.views, (a.size, a.size))

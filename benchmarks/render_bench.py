@@ -4,9 +4,9 @@ Thesis Table 5.2 conditions: shading on, the volume filling the viewport (zoom 1
 camera (azimuth steps over the frames), first frame (program compile + texture upload) timed
 separately. Both backends: the GLSL 3.3 fragment pass and the same GLSL as a 4.3 compute shader.
 
-    python benchmarks/render_bench.py                       # the two real CTs, 512 and 1024
-    python benchmarks/render_bench.py --quick               # tiny synthetic volume (CI smoke test)
-    python benchmarks/render_bench.py --data-dir .devdata   # volumes packed by transport.py
+    python -m benchmarks.render_bench                       # the two real CTs, 512 and 1024
+    python -m benchmarks.render_bench --quick               # tiny synthetic volume (CI smoke test)
+    python -m benchmarks.render_bench --data-dir .devdata   # volumes packed by transport.py
 
 Writes a JSON file (machine, GL strings, package versions, every figure) to benchmarks/results/.
 """
@@ -24,17 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.data import load_volume
+from mrviewer.camera import Camera
+from mrviewer.context import create_context, gl_info
+from mrviewer.objects import MultiResolutionObject
+from mrviewer.raycast import RayCaster
+from mrviewer.transfer import load_preset
+from mrviewer.volume import Volume
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from mrviewer.camera import Camera  # noqa: E402
-from mrviewer.context import create_context, gl_info  # noqa: E402
-from mrviewer.objects import MultiResolutionObject  # noqa: E402
-from mrviewer.raycast import RayCaster  # noqa: E402
-from mrviewer.transfer import load_preset  # noqa: E402
-from mrviewer.volume import Volume  # noqa: E402
-
-SERIES = {"chest": "lidc-idri-0001_chest_ct", "head": "cptac-gbm_c3n-01192_head_ct"}
 
 
 def machine() -> dict:
@@ -56,14 +54,6 @@ def synthetic(n: int = 48) -> Volume:
     r = np.sqrt((x - n / 2) ** 2 + (y - n / 2) ** 2 + (z - n / 2) ** 2)
     vox = np.where(r < n * 0.4, 40, -1000) + np.where(np.abs(r - n * 0.3) < 2, 900, 0)
     return Volume(vox.astype(np.int16), (1.0, 1.0, 1.0), np.eye(4), "CT", "HU", "synthetic sphere")
-
-
-def load(name: str, data_dir: Path | None) -> Volume:
-    if data_dir is not None and (data_dir / f"{name}.vol").exists():
-        from transport import unpack_volume
-        return unpack_volume(data_dir / f"{name}.vol")
-    from mrviewer.reading import read_volume
-    return read_volume(ROOT.parent / "shared" / "data" / SERIES.get(name, name))
 
 
 def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset, shading=True, *,
@@ -152,7 +142,7 @@ def run(quick: bool = False, volumes=("chest", "head"), sizes=(512, 1024), modes
         result["rows"] += bench_volume(ctx, synthetic(), "synthetic48", (64,), modes, backends, 3, 1.0, preset)
     else:
         for name in volumes:
-            vol = load(name, data_dir)
+            vol = load_volume(name, data_dir)
             for sh in shading:
                 result["rows"] += bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset, sh,
                                                ii_corners=ii_corners)
@@ -189,5 +179,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     sys.exit(main())

@@ -1,4 +1,3 @@
-#!/usr/bin/env python
 """The benchmark, in one run: thesis Tables 5.1 and 5.2, quality against budget, VTK side by side.
 
 Parts (``--parts``, default all):
@@ -15,10 +14,10 @@ Parts (``--parts``, default all):
   VTK's GPU ray cast mapper (raw VTK, optionally through PyVista), fps, first frame, memory,
   the two pictures side by side; "vtk not available" when VTK does not import.
 
-Volumes (``--volumes``): ``chest`` and ``head`` (the real CTs: ``--data-dir DIR`` holding
-``chest.vol`` / ``head.vol`` from ``transport.py``, else ../shared/data through
-``mrviewer.reading.read_volume``) and ``phantomN`` (``benchmarks/phantom.py`` at N^3, generated
-here). One volume is in memory at a time.
+Volumes (``--volumes``, loaded by ``benchmarks/data.py``): ``chest`` and ``head`` (the real CTs:
+``--data-dir DIR`` holding ``chest.vol`` / ``head.vol`` from ``transport.py``, else ../shared/data
+through ``mrviewer.reading.read_volume``) and ``phantomN`` (``benchmarks/phantom.py`` at N^3,
+generated here). One volume is in memory at a time.
 
 Profiles: the default is the CPU one (small viewports and few frames, so that a 2-core llvmpipe
 machine finishes in minutes); ``--gpu`` is the thesis's conditions (512^2 and 1024^2 viewports,
@@ -35,9 +34,9 @@ benchmarks/results/), PNGs (``quality_budget_<profile>.png``, ``quality_examples
 ``peer_side_by_side_<profile>.png``) in ``--images`` (default docs/images/, or ``--out`` when
 given).
 
-    python benchmarks/run.py                                          # CPU run, everything
-    python benchmarks/run.py --gpu --data-dir .devdata --out $OUT/bench --budget-seconds 480
-    python benchmarks/run.py --quick --out /tmp/q                     # smoke test
+    python -m benchmarks.run                                          # CPU run, everything
+    python -m benchmarks.run --gpu --data-dir .devdata --out $OUT/bench --budget-seconds 480
+    python -m benchmarks.run --quick --out /tmp/q                     # smoke test
 """
 from __future__ import annotations
 
@@ -58,15 +57,11 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import preprocess_bench, quality_bench, render_bench, vtk_peer
+from benchmarks.data import load_with_info
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-for p in (str(ROOT), str(HERE)):
-    if p not in sys.path:
-        sys.path.insert(0, p)
-
-DATA = ROOT.parent / "shared" / "data"
-SERIES = {"chest": "lidc-idri-0001_chest_ct", "head": "cptac-gbm_c3n-01192_head_ct"}
-LABELS = {"chest": "chest CT (LIDC-IDRI-0001)", "head": "head CT (CPTAC-GBM C3N-01192)"}
 
 PROFILES = {
     "cpu": dict(volumes=["chest", "head", "phantom512", "phantom1024"], sizes=[64, 128], frames=3,
@@ -91,34 +86,6 @@ PROFILES = {
 BASE_BUDGET_MB = 32.0          # Table 5.2 budget for volumes up to 512^3 (the thesis's 256^3 16-bit texture)
 
 
-# --------------------------------------------------------------------------------------------
-# volumes
-# --------------------------------------------------------------------------------------------
-def load_volume(name: str, data_dir: Path | None = None):
-    """(Volume, info) for ``chest``, ``head`` or ``phantomN``; info: source, how, read/generate seconds."""
-    if name.startswith("phantom"):
-        from phantom import phantom_volume
-        n = int(name[len("phantom"):] or 512)
-        t = time.perf_counter()
-        vol = phantom_volume(n)
-        return vol, {"source": "benchmarks/phantom.py", "how": "generated", "generate_s": time.perf_counter() - t,
-                     "read_s": None, "label": f"phantom {n}^3"}
-    if data_dir is not None and (Path(data_dir) / f"{name}.vol").exists():
-        from transport import unpack_volume
-        t = time.perf_counter()
-        vol = unpack_volume(Path(data_dir) / f"{name}.vol")
-        return vol, {"source": str(Path(data_dir) / f"{name}.vol"), "how": "unpacked (transport.py, LZMA)",
-                     "read_s": time.perf_counter() - t, "label": LABELS.get(name, name)}
-    path = DATA / SERIES.get(name, name)
-    if not path.exists():
-        raise FileNotFoundError(f"{name}: neither {data_dir}/{name}.vol nor {path}")
-    from mrviewer.reading import read_volume
-    t = time.perf_counter()
-    vol = read_volume(path)
-    return vol, {"source": str(path), "how": "DICOM (mrviewer.reading.read_volume)",
-                 "read_s": time.perf_counter() - t, "label": LABELS.get(name, name)}
-
-
 def budget_for(vol, base_mb: float) -> float:
     """``base_mb`` for volumes up to 512^3 voxels, scaled with the voxel count above (1024^3: 8x)."""
     return float(base_mb) * max(1.0, vol.voxels.size / 512 ** 3)
@@ -141,8 +108,7 @@ def _version(mod: str):
 def packages() -> dict:
     out = {k: _version(k) for k in ("numpy", "moderngl", "matplotlib", "tqdm", "pyvista", "pynvml",
                                     "nvidia-ml-py", "pydicom", "OpenImageIO")}
-    from vtk_peer import vtk_status
-    out["vtk"] = vtk_status().get("vtk")
+    out["vtk"] = vtk_peer.vtk_status().get("vtk")
     out["mrviewer"] = _version("mrviewer")
     return out
 
@@ -161,8 +127,7 @@ def git_info() -> dict:
 
 
 def machine() -> dict:
-    from preprocess_bench import machine_info
-    m = machine_info()
+    m = preprocess_bench.machine_info()
     try:
         for line in Path("/proc/meminfo").read_text().splitlines():
             if line.startswith("MemTotal:"):
@@ -266,9 +231,8 @@ def markdown(results: dict) -> str:
         out.append("")
     q = results.get("quality")
     if q and q.get("cases"):
-        from quality_bench import markdown as qmd
         out += [f"Quality against budget ({q['size'][0]}×{q['size'][1]}, {len(q['cameras'])} cameras pooled, "
-                "metrics against `full`; ΔE>6 = share of pixels):", "", qmd(q), ""]
+                "metrics against `full`; ΔE>6 = share of pixels):", "", quality_bench.markdown(q), ""]
     peers = results.get("peer") or []
     for p in peers:
         if "skipped" in p:
@@ -450,7 +414,7 @@ def run(argv=None, ctx=None) -> dict:
             if late(f"volume {name}"):
                 continue
             try:
-                vol, info = load_volume(name, a.data_dir)
+                vol, info = load_with_info(name, a.data_dir)
             except (FileNotFoundError, OSError) as exc:
                 results["skipped"].append(f"{name}: {exc}")
                 print(f"  skipped {name}: {exc}", file=sys.stderr)
@@ -463,7 +427,6 @@ def run(argv=None, ctx=None) -> dict:
                   f"{info['how']} in {info.get('read_s') or info.get('generate_s'):.2f} s", flush=True)
             budget = budget_for(vol, a.budget_mb)
             if want_tables and name in a.volumes and not late(f"Table 5.1 {name}"):
-                import preprocess_bench
                 from mrviewer.transfer import load_preset
                 r = preprocess_bench.bench_volume(label, vol, load_preset(a.preset), a.repeats, read_s=info["read_s"],
                                                   rss=a.rss, budget_mb=budget, preset=a.preset)
@@ -475,7 +438,6 @@ def run(argv=None, ctx=None) -> dict:
                       f"copy {r['copy_s']:.3f} s", flush=True)
                 save()
             if want_tables and name in a.volumes and not late(f"Table 5.2 {name}"):
-                import render_bench
                 skip = {}
                 if vol.voxels.size > a.full_max_voxels:
                     skip["full"] = skip["full-noskip"] = (f"skipped ({vol.voxels.nbytes / 2**30:.0f} GiB "
@@ -492,7 +454,6 @@ def run(argv=None, ctx=None) -> dict:
             if want_quality and name in a.quality_volumes:
                 # run it now: one volume in memory at a time
                 if not late(f"quality {name}"):
-                    import quality_bench
                     q = quality_bench.run({name: vol}, ctx=ctx, presets=a.quality_presets, budgets_pct=a.budgets,
                                           size=a.quality_size, deadline=deadline, labels={name: label})
                     if results["quality"] is None:
@@ -501,7 +462,6 @@ def run(argv=None, ctx=None) -> dict:
                         results["quality"]["cases"] += q["cases"]
                     save()
             if want_peer and name in a.peer_volumes and not late(f"peer {name}"):
-                import vtk_peer
                 if vol.voxels.size > a.peer_max_voxels:
                     results["peer"].append({"volume": label, "skipped": f"{'x'.join(map(str, vol.shape_xyz))} "
                                             f"is over this profile's peer limit (--peer-max-voxels)"})
@@ -521,7 +481,6 @@ def run(argv=None, ctx=None) -> dict:
             gc.collect()
         q = results["quality"]
         if q and write and q.get("cases"):
-            import quality_bench
             tag = f"_{a.tag}" if a.tag else ""
             gl = results["gl"].get("GL_RENDERER", "")
             q["plot"] = quality_bench.plot(q, img_dir / f"quality_budget_{a.profile}{tag}.png",

@@ -2,19 +2,20 @@
 
 ``pack_volume`` writes a JSON header line and the voxels split into high and low byte planes,
 LZMA-compressed (a 512x512x160 int16 CT: 82 MB -> about 25 MB); ``unpack_volume`` reads it
-back into a :class:`mrviewer.volume.Volume`. No pickle.
+back into a :class:`mrviewer.volume.Volume`. No pickle. The benchmarks' ``--data-dir DIR`` takes
+``DIR/chest.vol`` and ``DIR/head.vol`` (``benchmarks/data.py``).
+
+    python -m benchmarks.transport ../shared/data/lidc-idri-0001_chest_ct .devdata/chest.vol
 """
 from __future__ import annotations
 
+import argparse
 import json
 import lzma
-import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from mrviewer.volume import Volume  # noqa: E402
+from mrviewer.volume import Volume
 
 
 def pack_volume(vol: Volume, path) -> None:
@@ -41,7 +42,15 @@ def unpack_volume(path) -> Volume:
                   head["unit"], head["source"])
 
 
-if __name__ == "__main__":
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("src", help="a volume mrviewer.reading.read_volume reads (a DICOM folder, NIfTI, ...)")
+    ap.add_argument("dst", help="the .vol file to write")
+    a = ap.parse_args(argv)
     from mrviewer.reading import read_volume
-    src, dst = sys.argv[1], sys.argv[2]
-    pack_volume(read_volume(src), dst)
+    pack_volume(read_volume(a.src), a.dst)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,4 +1,3 @@
-#!/usr/bin/env python
 """The peer: VTK's GPU ray cast mapper (what PyVista's ``add_volume`` uses) beside mrviewer.
 
 Same volume, same TF (control points of a mrviewer :class:`~mrviewer.transfer.TransferFunction`,
@@ -25,7 +24,7 @@ Headless VTK: ``VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow`` (set for the chil
 uses ``pyvista.Plotter(off_screen=True).add_volume(..., mapper='gpu')`` and then sets the same
 property and mapper settings.
 
-    python benchmarks/vtk_peer.py --phantom 256 --size 192 --frames 4     # parent: both children
+    python -m benchmarks.vtk_peer --phantom 256 --size 192 --frames 4     # parent: both children
 """
 from __future__ import annotations
 
@@ -43,12 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-for p in (str(ROOT), str(HERE)):
-    if p not in sys.path:
-        sys.path.insert(0, p)
+from benchmarks.phantom import phantom_volume
 
+ROOT = Path(__file__).resolve().parents[1]      # the children run here: this checkout's mrviewer and benchmarks
 PICTURE = {"azimuth": 30.0, "elevation": 10.0, "zoom": 1.3}
 
 
@@ -467,11 +463,11 @@ def _run_child(kind: str, spec: dict, workdir: Path, timeout: float) -> dict:
     spec_path.write_text(json.dumps(spec))
     env = dict(os.environ)
     env.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", kind, "--spec", str(spec_path),
-           "--result", str(out_path)]
+    cmd = [sys.executable, "-m", "benchmarks.vtk_peer", "--child", kind, "--spec", str(spec_path.resolve()),
+           "--result", str(out_path.resolve())]
     t = time.perf_counter()
     try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(timeout, 5.0), env=env)
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(timeout, 5.0), env=env, cwd=ROOT)
     except subprocess.TimeoutExpired as exc:
         tail = (exc.stderr or b"")[-2000:] if isinstance(exc.stderr, bytes) else (exc.stderr or "")[-2000:]
         return {"status": f"timeout after {timeout:.0f} s", "stderr_tail": str(tail)}
@@ -699,7 +695,6 @@ def main(argv=None) -> int:
         res = child_vtk(spec) if a.child == "vtk" else child_mrviewer(spec)
         Path(a.result).write_text(json.dumps(res))
         return 0
-    from phantom import phantom_volume
     vol = phantom_volume(a.phantom)
     out = run_peer(vol, f"phantom {a.phantom}^3", preset=a.preset, sizes=[(s, s) for s in a.size],
                    frames=a.frames, apis=a.api, image_path=a.image)

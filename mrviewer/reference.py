@@ -137,21 +137,28 @@ def _rays(volume, tf, camera: Camera, width: int, height: int, step: float):
     return model, o_tex, d_tex, d_world, dt, dt / float(tf.unit_distance_mm)
 
 
-def _march(o_tex, d_tex, dt: float, alpha: np.ndarray, max_alpha: float):
+def _march(o_tex, d_tex, dt: float, alpha: np.ndarray, max_alpha: float, k: np.ndarray | None = None):
     """Front-to-back lattice samples ``t = t_near + k dt`` inside the unit box: yields (ray ids,
     points (n, 3)) per step, for the rays still inside and below ``max_alpha`` (early ray
-    termination). ``alpha`` is the caller's accumulated opacity, updated between steps."""
+    termination). ``alpha`` is the caller's accumulated opacity, updated between steps.
+
+    ``k``: the caller's per-ray lattice index (float array, one per ray, usually zeros) instead of
+    one count for all rays: the yielded rays' entries are advanced by one after each step, and the
+    caller may advance them further between steps (empty-space skipping, benchmarks/ii_paths.py)."""
     t_near, t_far = intersect_unit_box(o_tex, d_tex)
     active = np.flatnonzero(t_near <= t_far)
-    k = 0
+    step = 0
     while active.size:
-        t = t_near[active] + k * dt
+        t = t_near[active] + (step if k is None else k[active]) * dt
         keep = (t <= t_far[active]) & (alpha[active] < max_alpha)
         active, t = active[keep], t[keep]
         if not active.size:
             return
         yield active, o_tex[active] + t[:, None] * d_tex[active]
-        k += 1
+        if k is None:
+            step += 1
+        else:
+            k[active] += 1
 
 
 def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), step: float = 0.5,

@@ -7,12 +7,9 @@ from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-sys.path.insert(0, str(BENCH))
+from benchmarks import preprocess_bench, render_bench, transport
 
-import preprocess_bench  # noqa: E402
-import render_bench  # noqa: E402
-import transport  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_preprocess_bench_quick():
@@ -42,10 +39,9 @@ def test_transport_round_trip(tmp_path):
 
 # --- issue 5: phantom, quality against budget, the VTK peer, the one-run entry point -----------
 import numpy as np  # noqa: E402
-import phantom  # noqa: E402
-import quality_bench  # noqa: E402
-import vtk_peer  # noqa: E402
-import run as bench_run  # noqa: E402
+
+from benchmarks import phantom, quality_bench, vtk_peer  # noqa: E402
+from benchmarks import run as bench_run  # noqa: E402
 
 
 def test_phantom_deterministic_and_ct_like():
@@ -120,16 +116,16 @@ def test_run_quick(gl_ctx, tmp_path):
 
 
 def test_benchmark_scripts_print_their_help():
-    """Every benchmark script's -h works (argparse help strings are %-formatted)."""
+    """Every benchmark's ``python -m benchmarks.NAME -h`` works (argparse help strings are %-formatted)."""
     import subprocess
-    for script in ("run.py", "render_bench.py", "preprocess_bench.py", "quality_bench.py", "vtk_peer.py",
-                   "phantom.py", "compare.py"):
-        r = subprocess.run([sys.executable, str(BENCH / script), "-h"], capture_output=True, text=True, timeout=120)
-        assert r.returncode == 0 and "usage" in r.stdout, (script, r.stderr[-500:])
+    for name in ("run", "render_bench", "preprocess_bench", "quality_bench", "vtk_peer", "phantom", "compare"):
+        r = subprocess.run([sys.executable, "-m", f"benchmarks.{name}", "-h"], capture_output=True, text=True,
+                           timeout=120, cwd=REPO)
+        assert r.returncode == 0 and "usage" in r.stdout, (name, r.stderr[-500:])
 
 
 def test_compare_exports_a_revision_and_tabulates(tmp_path):
-    import compare
+    from benchmarks import compare
     tree = compare.export_rev("HEAD", tmp_path)
     assert (tree / "glsl" / "composite.glsl").is_file() and (tree / "benchmarks" / "render_bench.py").is_file()
     row = {"volume": "v", "backend": "compute", "size": 512, "shading": True, "mode": "ii"}
@@ -139,7 +135,7 @@ def test_compare_exports_a_revision_and_tabulates(tmp_path):
 
 
 def test_compare_applies_a_patch_to_a_copy_of_the_base(tmp_path, capsys):
-    import compare
+    from benchmarks import compare
     base = compare.export_rev("HEAD", tmp_path / "base")
     patch = tmp_path / "p.patch"
     old = (base / "glsl" / "sampling_full.glsl").read_text().splitlines()
@@ -157,7 +153,7 @@ def test_compare_applies_a_patch_to_a_copy_of_the_base(tmp_path, capsys):
 
 
 
-import ii_paths  # noqa: E402
+from benchmarks import ii_paths  # noqa: E402
 
 
 @pytest.mark.parametrize("level,reach,axis_share", [(0, 0, 1 / 16), (1, 0, 1 / 8), (0, 1, 1 / 8), (2, 1, 1 / 4)])
@@ -177,7 +173,7 @@ def test_ii_paths_shell_axes_match_the_shell_volume(level, reach, axis_share):
 def test_ii_paths_on_a_small_volume(tmp_path, monkeypatch):
     """The emulation runs end to end; samples of a blocky sphere take every path but the corner often."""
     vol = render_bench.synthetic(48)
-    monkeypatch.setattr(render_bench, "load", lambda name, data_dir: vol)
+    monkeypatch.setattr(ii_paths, "load_volume", lambda name, data_dir: vol)
     out = tmp_path / "paths.json"
     assert ii_paths.main(["--volumes", "sphere", "--size", "48", "--out", str(out)]) == 0
     r = json.loads(out.read_text())["rows"][0]

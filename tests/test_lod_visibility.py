@@ -23,9 +23,6 @@ with a margin of 0.1 or more, and each failed by the wrong camera.
 """
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -37,7 +34,6 @@ from mrviewer.reference import block_contributions, make_rays, render_reference
 from mrviewer.transfer import TransferFunction, load_preset
 from mrviewer.volume import Volume
 
-REPO = Path(__file__).resolve().parents[1]
 
 #: Opaque above 400 HU: 0.9 per mm (16 mm of it leave T = 1e-16).
 OPAQUE = TransferFunction.from_points("opaque", [[-1000, 1, 1, 1, 0.0], [200, 1, 1, 1, 0.0],
@@ -166,8 +162,7 @@ def test_reference_contributions_sum_to_the_image_alpha(slab):
 
 @pytest.fixture(scope="module")
 def phantom():
-    sys.path.insert(0, str(REPO / "benchmarks"))
-    from phantom import phantom_volume
+    from benchmarks.phantom import phantom_volume
     vol = phantom_volume(160)
     return vol, build_pyramid(vol.voxels), model_matrix(vol.shape_xyz, vol.affine)
 
