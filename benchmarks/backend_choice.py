@@ -1,6 +1,6 @@
 """Which backend is faster on this GL: the GLSL 3.3 fragment pass or the same GLSL as a 4.3 compute shader.
 
-The measurement behind ``--backend auto`` (:func:`mrviewer.raycast.choose_backend`). The two
+The measurement behind ``--backend auto`` (:func:`mrviewer.render.raycast.choose_backend`). The two
 backends render the same frames *interleaved* (fragment, compute, fragment, ...), so that load
 from other processes on a shared machine falls on both alike; the figure that counts is the
 median of the per-pair ratios fragment ms / compute ms (> 1: compute is faster).
@@ -23,9 +23,9 @@ import numpy as np
 from benchmarks.data import load_volume
 from benchmarks.render_bench import machine
 from mrviewer.camera import Camera
-from mrviewer.context import create_context, gl_info
-from mrviewer.objects import MultiResolutionObject
-from mrviewer.raycast import RayCaster, choose_backend
+from mrviewer.render.context import create_context, gl_info
+from mrviewer.render.volume_object import MultiResolutionObject
+from mrviewer.render.raycast import RayCaster, choose_backend
 from mrviewer.transfer import load_preset
 
 

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from mrviewer.camera import Camera
-from mrviewer.context import create_context, gl_info
-from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
-from mrviewer.raycast import RayCaster
+from mrviewer.render.context import create_context, gl_info
+from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
+from mrviewer.render.raycast import RayCaster
 from mrviewer.reading import read_volume, sample_path
 from mrviewer.transfer import load_preset
 
@@ -55,7 +55,7 @@ def main(out=None) -> dict:
         full.release()
         multi.release()
     # II corner variants (sparse vs dense) on random mixed levels 0..4, shaded and unshaded.
-    from mrviewer.blocking import block_grid
+    from mrviewer.preprocess.blocking import block_grid
     nb = int(np.prod(block_grid(vol.voxels.shape, 16)))
     mixed = MultiResolutionObject(ctx, vol, load_preset("CT-Bone"), levels=np.random.default_rng(3).integers(0, 5, nb),
                                   use_cache=False, progress=False)

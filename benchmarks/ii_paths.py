@@ -35,10 +35,10 @@ import numpy as np
 
 from benchmarks.data import load_volume
 from mrviewer.camera import Camera
-from mrviewer.packing import INDEX_INVISIBLE, index_levels, index_reach
-from mrviewer.pipeline import preprocess
+from mrviewer.preprocess.packing import INDEX_INVISIBLE, index_levels, index_reach
+from mrviewer.preprocess.pipeline import preprocess
 from mrviewer.reference import _march, _rays, intersect_unit_box, trilinear
-from mrviewer.skipping import skippable_blocks
+from mrviewer.preprocess.skipping import skippable_blocks
 from mrviewer.transfer import correct_opacity, load_preset
 
 HERE = Path(__file__).resolve().parent

@@ -7,11 +7,11 @@ change alone, the transmittance of the full-resolution render) a pixel changes b
 ``sum over the ray's samples s in b of T_s (q_0(s) - q_l(s))``, with ``q`` the premultiplied RGBA of
 the opacity-corrected TF (eq. 3.1) at the sample's trilinear value in the full volume (``q_0``)
 and in the volume every block of which is reconstructed from level ``l`` (``q_l``, the clamped
-trilinear reconstruction of :func:`mrviewer.lod.statistics.reconstruct_level`). The oracle's cost
+trilinear reconstruction of :func:`mrviewer.preprocess.lod.statistics.reconstruct_level`). The oracle's cost
 
     E[b, l] = sum over pixels | sum_{s in b} T_s (q_0(s) - q_l(s)) |^2
 
-goes through the same allocation (:func:`mrviewer.lod.allocation.allocate`) at the same budget.
+goes through the same allocation (:func:`mrviewer.preprocess.lod.allocation.allocate`) at the same budget.
 It costs a numpy ray march per level at the render's resolution (seconds at 128^2, against the
 tens of milliseconds of ``view``): a ceiling to measure against, not a strategy.
 
@@ -32,14 +32,14 @@ import numpy as np
 from benchmarks.data import load_volume
 from mrviewer import reference
 from mrviewer.camera import Camera
-from mrviewer.context import create_context
-from mrviewer.lod import strategy
-from mrviewer.lod.distortion import premultiplied_rgba
-from mrviewer.lod.statistics import reconstruct_level
+from mrviewer.render.context import create_context
+from mrviewer.preprocess.lod import strategy
+from mrviewer.preprocess.lod.distortion import premultiplied_rgba
+from mrviewer.preprocess.lod.statistics import reconstruct_level
 from mrviewer.metrics import psnr
-from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
-from mrviewer.pipeline import load_or_build_pyramid
-from mrviewer.raycast import RayCaster
+from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
+from mrviewer.preprocess.pipeline import load_or_build_pyramid
+from mrviewer.render.raycast import RayCaster
 from mrviewer.transfer import load_preset
 
 

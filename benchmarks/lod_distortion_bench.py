@@ -1,4 +1,4 @@
-"""Distortion table D[b, l] (mrviewer.lod.distortion): speed of the fast path, agreement with the exact one.
+"""Distortion table D[b, l] (mrviewer.preprocess.lod.distortion): speed of the fast path, agreement with the exact one.
 
 For each real CT (LIDC-IDRI-0001 chest, CPTAC-GBM head) and each TF (CT-Bone, skin):
 
@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.data import SERIES, SHARED_DATA, load_volume
-from mrviewer.blocking import build_pyramid
-from mrviewer.lod.distortion import binning_error, distortion_table, exact_distortion
-from mrviewer.lod.statistics import RECONSTRUCTIONS, default_value_range, distortion_stats
+from mrviewer.preprocess.blocking import build_pyramid
+from mrviewer.preprocess.lod.distortion import binning_error, distortion_table, exact_distortion
+from mrviewer.preprocess.lod.statistics import RECONSTRUCTIONS, default_value_range, distortion_stats
 from mrviewer.transfer import load_preset
 
 DATASETS = tuple(SERIES.values())
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
 
     rows, builds, alloc_rows = [], [], []
     try:
-        from mrviewer.lod.allocation import allocate
+        from mrviewer.preprocess.lod.allocation import allocate
     except ImportError:
         allocate = None
     for name in args.datasets:
@@ -132,14 +132,15 @@ def main(argv=None) -> int:
               f"{r['max_rel_big']:8.4f} {r['eps']:6.3f} {r['spearman_nearest_trilinear']:8.4f}")
     if allocate is not None:
         psnr_note = ("LOD quality without rendering: the exact trilinear D summed over the levels that "
-                     "mrviewer.lod.allocation.allocate chooses from each table (no PSNR: that needs the renderer)")
+                     "mrviewer.preprocess.lod.allocation.allocate chooses from each table "
+                     "(no PSNR: that needs the renderer)")
         print(f"\n{'data':30s} {'TF':8s} {'ratio':>5s} " + " ".join(f"{k:>16s}" for k in
               ("exact trilinear", "exact nearest", "fast trilinear", "fast nearest")))
         for r in alloc_rows:
             print(f"{r['data']:30s} {r['tf']:8s} {r['reduction']:5d} " + " ".join(
                 f"{r[k]:16.5g}" for k in ("exact trilinear", "exact nearest", "fast trilinear", "fast nearest")))
     else:
-        psnr_note = "mrviewer.lod.allocation not available: the LOD each table gives is not compared"
+        psnr_note = "mrviewer.preprocess.lod.allocation not available: the LOD each table gives is not compared"
     print("\n" + psnr_note)
     if args.out:
         machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],

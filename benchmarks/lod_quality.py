@@ -25,11 +25,11 @@ import numpy as np
 
 from benchmarks.data import load_volume
 from mrviewer.camera import Camera
-from mrviewer.context import create_context, gl_info
+from mrviewer.render.context import create_context, gl_info
 from mrviewer.metrics import compare
-from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
-from mrviewer.pipeline import load_or_build_pyramid
-from mrviewer.raycast import RayCaster
+from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
+from mrviewer.preprocess.pipeline import load_or_build_pyramid
+from mrviewer.render.raycast import RayCaster
 from mrviewer.transfer import load_preset
 
 STRATEGIES = ("thesis", "tf", "view")

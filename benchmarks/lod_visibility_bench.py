@@ -1,6 +1,6 @@
 """Visibility weights benchmark (issue 13, point 3): time and agreement of ``block_weights``.
 
-Target: :func:`mrviewer.lod.visibility.block_weights` <= 20 ms for a 512^3 volume (32^3 blocks)
+Target: :func:`mrviewer.preprocess.lod.visibility.block_weights` <= 20 ms for a 512^3 volume (32^3 blocks)
 on the 2-core machine. Measured on the 512^3 phantom (benchmarks/phantom.py) and the two real CTs,
 presets bone and skin, several views; each time the median of ``--repeats`` runs (5):
 
@@ -74,10 +74,11 @@ def agreement(w, con, tmax):
 
 
 def run_volume(name, vol, repeats, sweep, ref_size):
-    from mrviewer.blocking import build_pyramid
+    from mrviewer.preprocess.blocking import build_pyramid
     from mrviewer.camera import Camera, model_matrix
-    from mrviewer.lod.statistics import default_value_range, distortion_stats
-    from mrviewer.lod.visibility import block_extinction, block_weights, cell_extinction, floor_weights, spacing_of
+    from mrviewer.preprocess.lod.statistics import default_value_range, distortion_stats
+    from mrviewer.preprocess.lod.visibility import (block_extinction, block_weights, cell_extinction, floor_weights,
+                                                    spacing_of)
     from mrviewer.reference import block_contributions
     from mrviewer.transfer import load_preset
 

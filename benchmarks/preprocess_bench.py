@@ -17,9 +17,9 @@ From Python (a smoke test)::
     results = run(quick=True)        # returns the dict that the JSON file would hold
 
 Method: each timing is the median of ``repeats`` runs (3). ``metadata`` is
-:func:`mrviewer.blocking.build_pyramid` (blocking, pyramid, min/max/mean, binary histograms);
-``lod`` is :func:`mrviewer.lod.select_lod`; ``pack`` is :func:`mrviewer.packing.pack`; ``total`` is
-the median of the per-run sums. Preset "bone", 32 MB budget, 16^3 blocks. Peak memory: the
+:func:`mrviewer.preprocess.blocking.build_pyramid` (blocking, pyramid, min/max/mean, binary histograms);
+``lod`` is :func:`mrviewer.preprocess.lod.select_lod`; ``pack`` is :func:`mrviewer.preprocess.packing.pack`;
+``total`` is the median of the per-run sums. Preset "bone", 32 MB budget, 16^3 blocks. Peak memory: the
 tracemalloc peak during one full pre-processing (numpy allocations are traced), and the growth of
 ru_maxrss in a fresh child process that only loads the volume (from a temporary .npy) and then
 pre-processes it. Cached reload: fingerprint (SHA-256 of the voxels) + ``cache.load`` (read and
@@ -96,9 +96,9 @@ def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
 
 
 def _preprocess_once(voxels, tf, budget_mb: float | None = None):
-    from mrviewer.blocking import build_pyramid
-    from mrviewer.lod import select_lod
-    from mrviewer.packing import pack
+    from mrviewer.preprocess.blocking import build_pyramid
+    from mrviewer.preprocess.lod import select_lod
+    from mrviewer.preprocess.packing import pack
     budget_mb = BUDGET_MB if budget_mb is None else budget_mb
     t0 = time.perf_counter()
     pyr = build_pyramid(voxels, BLOCK)
@@ -172,7 +172,7 @@ def bench_volume(name: str, vol, tf, repeats: int, read_s: float | None = None, 
     ``tf`` is the TransferFunction; ``preset`` its name (for the record and the peak-RSS child;
     default PRESET), ``budget_mb`` the texture budget (default BUDGET_MB).
     """
-    from mrviewer import cache
+    from mrviewer.preprocess import cache
     budget_mb = BUDGET_MB if budget_mb is None else float(budget_mb)
     preset = preset or PRESET
     voxels = vol.voxels
@@ -228,7 +228,7 @@ def bench_volume(name: str, vol, tf, repeats: int, read_s: float | None = None, 
     with tempfile.TemporaryDirectory() as d:
         os.environ["MRVIEWER_CACHE"] = d
         try:
-            from mrviewer.blocking import build_pyramid
+            from mrviewer.preprocess.blocking import build_pyramid
             pyr = build_pyramid(voxels, BLOCK)
             key = cache.fingerprint(voxels, vol.spacing, vol.affine, BLOCK)
             t = time.perf_counter()
@@ -245,8 +245,8 @@ def bench_volume(name: str, vol, tf, repeats: int, read_s: float | None = None, 
                 p = cache.load(k)
                 t2 = time.perf_counter()
                 assert p is not None, "warm cache entry did not load"
-                from mrviewer.lod import select_lod
-                from mrviewer.packing import pack
+                from mrviewer.preprocess.lod import select_lod
+                from mrviewer.preprocess.packing import pack
                 levels, report = select_lod(p, tf, budget_mb)
                 pack(voxels, p, levels, report)
                 t3 = time.perf_counter()

@@ -60,9 +60,9 @@ def run(volumes: dict, *, ctx=None, presets=PRESETS, budgets_pct=BUDGETS_PCT, si
     ``keep_examples`` each case holds (in ``_examples``, not JSON) the full, NB and II images of
     the first camera at ``example_pct`` (the nearest budget) for :func:`plot_examples`.
     """
-    from mrviewer.context import create_context, gl_info
-    from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
-    from mrviewer.raycast import RayCaster
+    from mrviewer.render.context import create_context, gl_info
+    from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
+    from mrviewer.render.raycast import RayCaster
     from mrviewer.transfer import load_preset
     own = ctx is None
     if own:

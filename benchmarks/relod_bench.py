@@ -1,6 +1,6 @@
 """Re-LOD on a settled view: the ``view`` levels chosen for a new camera plus the incremental re-pack.
 
-What the viewer does when the view settles (:meth:`mrviewer.objects.MultiResolutionObject.set_view`):
+What the viewer does when the view settles (:meth:`mrviewer.render.volume_object.MultiResolutionObject.set_view`):
 visibility from the new camera, the weighted distortion, the allocation, the incremental re-pack
 (only blocks whose level changed are packed) and the upload of the changed cells. Timed over an
 orbit of cameras, 30 degrees apart, after a first view; the parts are timed separately.
@@ -22,8 +22,8 @@ import numpy as np
 
 from benchmarks.data import load_volume
 from mrviewer.camera import Camera
-from mrviewer.context import create_context, gl_info
-from mrviewer.objects import MultiResolutionObject
+from mrviewer.render.context import create_context, gl_info
+from mrviewer.render.volume_object import MultiResolutionObject
 from mrviewer.transfer import load_preset
 
 

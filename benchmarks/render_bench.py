@@ -26,9 +26,9 @@ import numpy as np
 
 from benchmarks.data import load_volume
 from mrviewer.camera import Camera
-from mrviewer.context import create_context, gl_info
-from mrviewer.objects import MultiResolutionObject
-from mrviewer.raycast import RayCaster
+from mrviewer.render.context import create_context, gl_info
+from mrviewer.render.volume_object import MultiResolutionObject
+from mrviewer.render.raycast import RayCaster
 from mrviewer.transfer import load_preset
 from mrviewer.volume import Volume
 

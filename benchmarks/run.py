@@ -366,7 +366,7 @@ def run(argv=None, ctx=None) -> dict:
     stem = f"bench-{socket.gethostname()}-{_dt.date.today().isoformat()}-{a.profile}" + (f"-{a.tag}" if a.tag else "")
     json_path = out_dir / f"{stem}.json"
 
-    from mrviewer.context import create_context, gl_info
+    from mrviewer.render.context import create_context, gl_info
     own_ctx = ctx is None
     if own_ctx:
         try:

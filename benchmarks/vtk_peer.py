@@ -363,9 +363,9 @@ def child_vtk(spec: dict) -> dict:
 def child_mrviewer(spec: dict) -> dict:
     """Render with mrviewer (full / nb / ii, each backend) as ``spec`` says."""
     from mrviewer.camera import Camera
-    from mrviewer.context import create_context, gl_info
-    from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
-    from mrviewer.raycast import RayCaster
+    from mrviewer.render.context import create_context, gl_info
+    from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
+    from mrviewer.render.raycast import RayCaster
     from mrviewer.transfer import load_preset
     deadline = time.monotonic() + float(spec.get("time_s", 1e9))
     vol = _load_spec_volume(spec)

@@ -11,7 +11,7 @@ import os
 import sys
 
 from .errors import InputError, printable
-from .shaders import MODES
+from .render.shaders import MODES
 
 #: Voxel spacings outside this range (mm) are refused: 1 nm .. 10 m covers electron microscopy to
 #: whole-body CT; beyond it the physical box overflows or the numbers are a typo.
@@ -53,9 +53,9 @@ def cmd_info(args) -> int:
 
 def _auto_backend_words() -> str:
     """What ``--backend auto`` runs here (``info``): the backend and the GL, or why there is no GL."""
-    from .context import create_context
+    from .render.context import create_context
     from .errors import GLUnavailableError
-    from .raycast import RayCaster
+    from .render.raycast import RayCaster
     try:
         ctx = create_context()
     except GLUnavailableError as exc:
@@ -142,7 +142,7 @@ def _add_pre_args(p: argparse.ArgumentParser) -> None:
 
 def cmd_preprocess(args) -> int:
     import time
-    from .pipeline import preprocess
+    from .preprocess.pipeline import preprocess
     t0 = time.perf_counter()
     vol = _read(args)
     t_read = time.perf_counter() - t0
@@ -150,7 +150,7 @@ def cmd_preprocess(args) -> int:
     view = None
     if args.lod == "view":
         from .camera import Camera, model_matrix
-        from .lod.strategy import View
+        from .preprocess.lod.strategy import View
         view = View(Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom),
                     model_matrix(vol.shape_xyz, vol.affine), (512, 512))
     pre = preprocess(vol, tf, args.budget, block_size=args.block, use_cache=not args.no_cache,
@@ -203,10 +203,10 @@ def _color(text: str):
 def cmd_snapshot(args) -> int:
     import time
     from .camera import Camera
-    from .context import create_context
+    from .render.context import create_context
     from .images import check_output_path, write_image
-    from .objects import MultiResolutionObject, VolumeRenderObject
-    from .raycast import RayCaster
+    from .render.volume_object import MultiResolutionObject, VolumeRenderObject
+    from .render.raycast import RayCaster
 
     out = check_output_path(args.output)          # before any reading or rendering
     ctx = create_context(430 if args.backend == "compute" else 330)   # fail fast without GL
@@ -269,7 +269,7 @@ SLOW_SOFTWARE_PIXELS = 4096 * 4096
 
 
 def _note_slow_size(ctx, size) -> None:
-    from .raycast import is_software_gl
+    from .render.raycast import is_software_gl
     w, h = size
     if w * h >= SLOW_SOFTWARE_PIXELS and is_software_gl(ctx):
         print(f"mrviewer: note: {w}x{h} on software GL ({ctx.info.get('GL_RENDERER')}) takes minutes; "
@@ -299,7 +299,7 @@ def cmd_view(args) -> int:
 
 def cmd_cache(args) -> int:
     """``mrviewer cache info`` (folder, entries, size, limit) / ``mrviewer cache clear``."""
-    from . import cache
+    from .preprocess import cache
     if args.action == "info":
         print(cache.info().summary())
         return 0

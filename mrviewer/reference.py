@@ -46,7 +46,7 @@ def make_rays(model: np.ndarray, camera: Camera, width: int, height: int, grid=N
     Row ``j`` of the result (index ``j * width + i``) is the pixel at column ``i``, row ``j``
     counted from the bottom of the image (GL's window convention). ``grid = (gw, gh)`` casts
     the rays through the centres of a ``gw x gh`` grid of cells over the same ``width x height``
-    viewport instead (a coarse sampling of the same frustum: :mod:`mrviewer.lod.visibility`).
+    viewport instead (a coarse sampling of the same frustum: :mod:`mrviewer.preprocess.lod.visibility`).
     """
     view, proj, _ = camera.matrices(model, width, height)
     world_from_clip = np.linalg.inv(proj @ view)
@@ -263,7 +263,7 @@ def block_contributions(volume, tf, camera: Camera | None = None, size=(64, 64),
     The same rays, sample lattice, trilinear values, exact TF, eq. 3.1 opacity correction and
     early ray termination as :func:`render_reference` (without shading or background). Every
     sample ``s`` lies in the block ``floor(p * dims / block_size)`` (order
-    ``b = (bz * nby + by) * nbx + bx``, as :mod:`mrviewer.blocking`) and adds to it
+    ``b = (bz * nby + by) * nbx + bx``, as :mod:`mrviewer.preprocess.blocking`) and adds to it
 
     * ``contribution[b] += T_s * a_s``: the sample's compositing weight ``(1 - A) a`` (eq. 2.5-2.6),
       the share of the pixel's colour that the sample gives; summed over all rays, so a block's
@@ -271,7 +271,7 @@ def block_contributions(volume, tf, camera: Camera | None = None, size=(64, 64),
     * ``t_max[b] = max(t_max[b], T_s)``: the largest transmittance ``T_s = 1 - A`` (before the
       sample) with which any ray reaches the block; 0 where no sample of any ray falls in it.
 
-    The ground truth for the view-dependent block weights of :mod:`mrviewer.lod.visibility`
+    The ground truth for the view-dependent block weights of :mod:`mrviewer.preprocess.lod.visibility`
     (Crassin et al. 2009, GigaVoxels, and Hadwiger et al. 2012 measure block use the same way: by
     what the rays actually reach).
 

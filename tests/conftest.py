@@ -50,7 +50,7 @@ def pytest_report_header(config):
     """Name the GL the pixel tests run on (tolerances are stated for Mesa 22 and Mesa 25)."""
     lines = []
     try:
-        from mrviewer.context import create_context, gl_info
+        from mrviewer.render.context import create_context, gl_info
         ctx = create_context(330)
         info = gl_info(ctx)
         ctx.release()
@@ -66,7 +66,7 @@ def pytest_report_header(config):
 @pytest.fixture
 def cache_env(tmp_path, monkeypatch):
     """A private pre-processing cache folder (MRVIEWER_CACHE) with the default size limit."""
-    from mrviewer import cache
+    from mrviewer.preprocess import cache
     folder = tmp_path / "cache"
     monkeypatch.setenv("MRVIEWER_CACHE", str(folder))
     monkeypatch.delenv(cache.MAX_GB_ENV, raising=False)
@@ -76,7 +76,7 @@ def cache_env(tmp_path, monkeypatch):
 @pytest.fixture(scope="session")
 def gl_ctx():
     """A headless OpenGL 3.3+ context through EGL (Mesa llvmpipe on CI). Never skips: no GL fails."""
-    from mrviewer.context import create_context
+    from mrviewer.render.context import create_context
     ctx = create_context(330)
     yield ctx
     ctx.release()

@@ -1,7 +1,7 @@
 """Flat blocking: block grid, padding, per-block pyramid, block statistics, binary histograms.
 
 Every expectation here is computed independently with plain numpy (pad, cut into blocks,
-average (2^l)^3 cells in float64 straight from level 0) and compared with mrviewer.blocking.
+average (2^l)^3 cells in float64 straight from level 0) and compared with mrviewer.preprocess.blocking.
 """
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from mrviewer.blocking import (N_BINS, block_grid, block_min_max, build_pyramid, check_block_size,
+from mrviewer.preprocess.blocking import (N_BINS, block_grid, block_min_max, build_pyramid, check_block_size,
                                downsample_volume, gather_level0)
 from mrviewer.transfer import bin_index
 

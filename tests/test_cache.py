@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 import mrviewer
-from mrviewer import cache, cache_entry
-from mrviewer.blocking import build_pyramid
+from mrviewer.preprocess import cache, cache_entry
+from mrviewer.preprocess.blocking import build_pyramid
 from mrviewer.errors import InputError
-from mrviewer.pipeline import preprocess
+from mrviewer.preprocess.pipeline import preprocess
 from mrviewer.transfer import TransferFunction
 from mrviewer.volume import Volume
 
@@ -303,7 +303,7 @@ def test_package_source_never_unpickles():
                 offenders.append(f"{path.name}:{no}: {line.strip()}")
     assert not offenders, "\n".join(offenders)
     # and the cache's np.load passes allow_pickle=False explicitly
-    src = (root / "cache.py").read_text(encoding="utf-8")
+    src = (root / "preprocess" / "cache.py").read_text(encoding="utf-8")
     loads = re.findall(r"np\.load\(([^)]*)\)", src)
     assert loads and all("allow_pickle=False" in a for a in loads)
 
@@ -433,7 +433,7 @@ def _dist_first(name, f):
     return mutate
 
 
-# the distortion statistics (mrviewer.lod.statistics): resealed, so that only the structure can tell
+# the distortion statistics (mrviewer.preprocess.lod.statistics): resealed, so that only the structure can tell
 EDITS.update({
     "dist-dropped": (lambda m, a: a.pop("dist_pair"), "all", "manifest lists arrays"),
     "dist-dropped-kept-in-manifest": (lambda m, a: a.pop("dist_count"), "digest", "entry holds arrays"),
@@ -634,7 +634,7 @@ def test_bad_limit_is_a_clear_input_error(cache_env, monkeypatch, bad):
     with pytest.raises(InputError, match=cache.MAX_GB_ENV) as e:
         cache.max_bytes()
     assert repr(bad) in str(e.value) and "unset it" in str(e.value)
-    import mrviewer.pipeline as pipeline
+    import mrviewer.preprocess.pipeline as pipeline
     built = []
     monkeypatch.setattr(pipeline, "build_pyramid", lambda *a, **k: built.append(1))
     with pytest.raises(InputError, match=cache.MAX_GB_ENV):   # before any work

@@ -96,7 +96,7 @@ def test_snapshot_without_egl_says_how_to_install(tmp_path):
 
 
 def test_full_texture_over_the_gpu_limit_is_refused(gl_ctx):
-    from mrviewer.objects import VolumeRenderObject
+    from mrviewer.render.volume_object import VolumeRenderObject
     from mrviewer.reading import read_volume, sample_path
     from mrviewer.transfer import load_preset
     obj = VolumeRenderObject(gl_ctx, read_volume(sample_path()), load_preset("bone"))
@@ -109,8 +109,8 @@ def test_full_texture_over_the_gpu_limit_is_refused(gl_ctx):
 
 
 def test_atlas_budget_capped_to_the_texture_limit():
-    from mrviewer.blocking import build_pyramid
-    from mrviewer.lod import select_lod
+    from mrviewer.preprocess.blocking import build_pyramid
+    from mrviewer.preprocess.lod import select_lod
     from mrviewer.transfer import TransferFunction
     vox = np.random.default_rng(0).integers(0, 1000, (64, 64, 64)).astype(np.int16)
     pyr = build_pyramid(vox, 16)
@@ -176,7 +176,7 @@ def test_snapshot_unwritable_output_refused_before_rendering(tmp_path, where, wo
 def test_snapshot_size_beyond_the_gl_is_refused_before_rendering(tmp_path, gl_ctx):
     """16384^2 is inside llvmpipe's GL_MAX_TEXTURE_SIZE, but its 4 GiB float target is refused
     (framebuffer incomplete); a size past GL_MAX_TEXTURE_SIZE/GL_MAX_VIEWPORT_DIMS is named as such."""
-    from mrviewer.raycast import max_image_size
+    from mrviewer.render.raycast import max_image_size
     out = tmp_path / "x.png"
     mw, mh = max_image_size(gl_ctx)
     r = run_cli("snapshot", "-o", str(out), "--size", f"{mw + 1}x16")
@@ -226,7 +226,7 @@ def test_closed_stdout_pipe_is_quiet():
 
 
 def test_snapshot_says_preset_mode_and_backend(tmp_path, capsys, gl_ctx):
-    from mrviewer.raycast import choose_backend
+    from mrviewer.render.raycast import choose_backend
     assert main(["snapshot", "-o", str(tmp_path / "a.png"), "--size", "16x16", "--preset", "skin"]) == 0
     out = capsys.readouterr().out
     expect = choose_backend(gl_ctx)

@@ -1,13 +1,13 @@
-"""Level allocation under a voxel budget (mrviewer.lod.allocation) against brute force."""
+"""Level allocation under a voxel budget (mrviewer.preprocess.lod.allocation) against brute force."""
 import itertools
 import time
 
 import numpy as np
 import pytest
 
-from mrviewer.atlas_format import atlas_dims
-from mrviewer.lod.allocation import allocate, allocation_report, hull_steps, lagrangian_levels
-from mrviewer.lod.report import INVISIBLE, level_voxels
+from mrviewer.preprocess.atlas_format import atlas_dims
+from mrviewer.preprocess.lod.allocation import allocate, allocation_report, hull_steps, lagrangian_levels
+from mrviewer.preprocess.lod.report import INVISIBLE, level_voxels
 
 
 def random_cost(rng, n_blocks, n_levels, kind):
@@ -266,7 +266,7 @@ def test_level_bounds_and_invisible_blocks():
 
 
 def test_allocation_report_counts_levels():
-    from mrviewer.blocking import BlockPyramid
+    from mrviewer.preprocess.blocking import BlockPyramid
     rng = np.random.default_rng(9)
     grid = (2, 3, 4)
     n = int(np.prod(grid))

@@ -1,4 +1,4 @@
-"""The distortion table D[b, l] (mrviewer.lod.distortion; Ljung et al. 2004, DESIGN.md eq.):
+"""The distortion table D[b, l] (mrviewer.preprocess.lod.distortion; Ljung et al. 2004, DESIGN.md eq.):
 exact reference, fast statistics path against it within the binning bound, structural facts,
 TF changes without new statistics, and the statistics in the fingerprint cache."""
 from __future__ import annotations
@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mrviewer.blocking import build_pyramid, downsample_volume
-from mrviewer.lod.distortion import binning_error, distortion_table, exact_distortion, premultiplied_rgba
-from mrviewer.lod.statistics import RECONSTRUCTIONS, default_value_range, distortion_stats, upsample_matrix
-from mrviewer.pipeline import load_or_build_pyramid_status
+from mrviewer.preprocess.blocking import build_pyramid, downsample_volume
+from mrviewer.preprocess.lod.distortion import binning_error, distortion_table, exact_distortion, premultiplied_rgba
+from mrviewer.preprocess.lod.statistics import RECONSTRUCTIONS, default_value_range, distortion_stats, upsample_matrix
+from mrviewer.preprocess.pipeline import load_or_build_pyramid_status
 from mrviewer.transfer import TransferFunction, load_preset
 from mrviewer.volume import Volume
 

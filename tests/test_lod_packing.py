@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mrviewer.blocking import block_coords, build_pyramid
-from mrviewer.lod import INVISIBLE, LodReport, block_significance, level_voxels, select_lod
-from mrviewer.packing import INDEX_INVISIBLE, atlas_dims, block_placement, index_levels, index_reach, pack
+from mrviewer.preprocess.blocking import block_coords, build_pyramid
+from mrviewer.preprocess.lod import INVISIBLE, LodReport, block_significance, level_voxels, select_lod
+from mrviewer.preprocess.packing import INDEX_INVISIBLE, atlas_dims, block_placement, index_levels, index_reach, pack
 from mrviewer.transfer import TransferFunction, load_preset
 
 
@@ -381,7 +381,7 @@ def chest(shared_data):
 
 
 def test_real_chest_ct_end_to_end(chest):
-    from mrviewer.pipeline import preprocess
+    from mrviewer.preprocess.pipeline import preprocess
     v = chest.voxels
     assert v.shape == (133, 512, 512) and v.dtype == np.int16
     tf = load_preset("bone")
@@ -408,7 +408,7 @@ def test_real_chest_ct_end_to_end(chest):
 
 def test_first_free_is_argwhere_of_the_free_cells():
     """The re-pack's free-cell search reads z-slabs until it has enough: the same cells as argwhere."""
-    from mrviewer.packing import first_free
+    from mrviewer.preprocess.packing import first_free
     rng = np.random.default_rng(0)
     for shape, p in [((5, 7, 9), 0.5), ((64, 64, 64), 0.999), ((3, 1, 1), 0.0), ((10, 10, 10), 1.0),
                      ((40, 3, 5), 0.97)]:

@@ -6,9 +6,9 @@ import pytest
 
 from mrviewer.camera import Camera, model_matrix
 from mrviewer.cli import main
-from mrviewer.lod import INVISIBLE, level_voxels
-from mrviewer.lod.strategy import View, select_levels
-from mrviewer.pipeline import load_or_build_pyramid
+from mrviewer.preprocess.lod import INVISIBLE, level_voxels
+from mrviewer.preprocess.lod.strategy import View, select_levels
+from mrviewer.preprocess.pipeline import load_or_build_pyramid
 from mrviewer.transfer import TransferFunction
 from mrviewer.volume import Volume
 
@@ -97,8 +97,8 @@ def test_view_lod_beats_the_thesis_lod_on_the_real_cts(gl_ctx, shared_data, cach
     which leaves 3.3 dB or more for another Mesa's code generation. 45 degrees away view was
     better by 2.8 to 10.2 dB; asserted: not worse than thesis - 1 dB (the issue's floor)."""
     from mrviewer.metrics import psnr
-    from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
-    from mrviewer.raycast import RayCaster
+    from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
+    from mrviewer.render.raycast import RayCaster
     from mrviewer.reading import read_volume
     from mrviewer.transfer import load_preset
     vol = read_volume(shared_data / series)

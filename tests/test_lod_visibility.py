@@ -1,4 +1,4 @@
-"""Visibility weights W = T^2 from the camera (mrviewer.lod.visibility, issue 13 point 3).
+"""Visibility weights W = T^2 from the camera (mrviewer.preprocess.lod.visibility, issue 13 point 3).
 
 Checked against geometry that has one right answer (an opaque slab in front of the patient, seen
 from the front and from behind; a transparent TF) and against the numpy reference ray caster's
@@ -26,9 +26,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mrviewer.blocking import build_pyramid
+from mrviewer.preprocess.blocking import build_pyramid
 from mrviewer.camera import Camera, model_matrix
-from mrviewer.lod.visibility import (block_extinction, block_weights, coarse_rays, floor_weights,
+from mrviewer.preprocess.lod.visibility import (block_extinction, block_weights, coarse_rays, floor_weights,
                                      spacing_of)
 from mrviewer.reference import block_contributions, make_rays, render_reference
 from mrviewer.transfer import TransferFunction, load_preset
@@ -199,14 +199,14 @@ def test_agrees_with_the_reference_ray_caster(phantom, az, el):
 
 def _cells_brute(vol, pyr, fn):
     """Mean of fn(v) over each 8^3 cell of level-0 voxels (edge padding included): (n_blocks, 2, 2, 2)."""
-    from mrviewer.blocking import gather_level0
+    from mrviewer.preprocess.blocking import gather_level0
     v0 = gather_level0(vol.voxels, np.arange(pyr.n_blocks), 16, pyr.pad_value)
     return fn(v0.astype(np.float64)).reshape(-1, 2, 8, 2, 8, 2, 8).mean(axis=(2, 4, 6))
 
 
 def test_cell_extinction_is_the_transmittance_of_each_cell():
-    from mrviewer.lod.statistics import _bins, bin_average, distortion_stats
-    from mrviewer.lod.visibility import cell_extinction, extinction_of
+    from mrviewer.preprocess.lod.statistics import _bins, bin_average, distortion_stats
+    from mrviewer.preprocess.lod.visibility import cell_extinction, extinction_of
     rng = np.random.default_rng(4)
     # Values 0..200 (fewer integers than bins: every bin one integer, so the mean is exact), 40^3 with
     # edge blocks (padding counts, as in the pyramid's level-3 means).
@@ -239,8 +239,8 @@ def test_a_thin_plate_hides_what_is_behind_it_under_cell_extinction():
     """A 3-voxel bone plate in air inside 8-voxel cells: the cells' mean value (-250 HU) is clear under
     the TF, so the level-3 means let every ray through (W = 1 behind the plate). The cells'
     transmittance lets through the share of their voxels that are air: 5 of 8 (T = 5/8, W = 0.39)."""
-    from mrviewer.lod.statistics import distortion_stats
-    from mrviewer.lod.visibility import cell_extinction
+    from mrviewer.preprocess.lod.statistics import distortion_stats
+    from mrviewer.preprocess.lod.visibility import cell_extinction
     v = np.full((64, 64, 64), -1000, np.int16)
     v[:, 17:20, :] = 1000                                    # y 17..19, inside block row by = 1
     vol = Volume(v, (1.0, 1.0, 1.0), np.eye(4), "CT", "HU")

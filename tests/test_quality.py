@@ -11,8 +11,8 @@ import pytest
 
 from mrviewer.camera import Camera
 from mrviewer.metrics import compare
-from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
-from mrviewer.raycast import RayCaster
+from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
+from mrviewer.render.raycast import RayCaster
 from mrviewer.reading import read_volume
 from mrviewer.transfer import load_preset
 

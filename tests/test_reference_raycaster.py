@@ -49,11 +49,11 @@ import numpy as np
 import pytest
 
 import mrviewer.reference as reference
-from mrviewer.blocking import block_min_max
+from mrviewer.preprocess.blocking import block_min_max
 from mrviewer.camera import Camera
-from mrviewer.context import create_context
-from mrviewer.objects import VolumeRenderObject
-from mrviewer.raycast import RayCaster
+from mrviewer.render.context import create_context
+from mrviewer.render.volume_object import VolumeRenderObject
+from mrviewer.render.raycast import RayCaster
 from mrviewer.reference import render_reference
 from mrviewer.transfer import TransferFunction
 from mrviewer.volume import Volume

@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mrviewer.blocking import block_grid, downsample_volume
+from mrviewer.preprocess.blocking import block_grid, downsample_volume
 from mrviewer.camera import Camera
-from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
-from mrviewer.raycast import RayCaster
+from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
+from mrviewer.render.raycast import RayCaster
 from mrviewer.reading import read_volume, sample_path
 from mrviewer.transfer import TransferFunction, load_preset
 from mrviewer.volume import Volume
@@ -328,7 +328,7 @@ class _FakeContext:
 def test_auto_backend_is_compute_on_gpus_and_fragment_on_software_gl(version, renderer, expect):
     """``--backend auto``: compute where GL >= 4.3 runs on a GPU (13-30x the fragment pass on an
     H100), fragment on llvmpipe/softpipe (the faster there, docs/benchmarks.md) and below 4.3."""
-    from mrviewer.raycast import choose_backend
+    from mrviewer.render.raycast import choose_backend
     ctx = _FakeContext(version, renderer)
     assert choose_backend(ctx) == expect
     assert choose_backend(ctx, "fragment") == "fragment"

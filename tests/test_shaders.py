@@ -1,4 +1,4 @@
-"""The ``#include`` step (mrviewer/shaders.py) on its own, and the real sources it composes.
+"""The ``#include`` step (mrviewer/render/shaders.py) on its own, and the real sources it composes.
 
 The first tests run ``compose`` on throw-away GLSL files in a temporary folder (``root=``): an
 include is inlined in place, nested includes work, a file is inlined once however often it is
@@ -15,7 +15,7 @@ import re
 import pytest
 
 from mrviewer.resources import glsl_dir
-from mrviewer.shaders import (MODES, SAMPLING_FILES, ShaderIncludeError, _with_defines, compose,
+from mrviewer.render.shaders import (MODES, SAMPLING_FILES, ShaderIncludeError, _with_defines, compose,
                               raycast_sources)
 
 

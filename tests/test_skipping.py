@@ -1,4 +1,4 @@
-"""Empty-space skipping of whole invisible blocks (mrviewer/skipping.py, glsl/composite.glsl).
+"""Empty-space skipping of whole invisible blocks (mrviewer/preprocess/skipping.py, glsl/composite.glsl).
 
 The scene is built so that skipping too much shows: two invisible regions, -1000 and +1000,
 meet at a block face, and the TF is opaque only between them (|v| < 600). Neither region's
@@ -14,12 +14,12 @@ import itertools
 import numpy as np
 import pytest
 
-from mrviewer.blocking import block_min_max
+from mrviewer.preprocess.blocking import block_min_max
 from mrviewer.camera import Camera
-from mrviewer.objects import MultiResolutionObject, VolumeRenderObject
-from mrviewer.packing import INDEX_INVISIBLE
-from mrviewer.raycast import RayCaster
-from mrviewer.skipping import INDEX_SKIP_WHOLE, neighbourhood_reduce, skippable_blocks
+from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
+from mrviewer.preprocess.packing import INDEX_INVISIBLE
+from mrviewer.render.raycast import RayCaster
+from mrviewer.preprocess.skipping import INDEX_SKIP_WHOLE, neighbourhood_reduce, skippable_blocks
 from mrviewer.transfer import TransferFunction
 from mrviewer.volume import Volume
 
@@ -127,7 +127,7 @@ def test_skipping_whole_blocks_changes_no_pixel(scene, mode, backend):
 
 def test_skipping_the_sheet_blocks_would_show(gl_ctx, monkeypatch):
     """The test above can fail: flag every invisible block (NB's rule) and full and II lose the sheet."""
-    import mrviewer.objects as objects
+    import mrviewer.render.volume_object as objects
     vol, tf = make_volume(), make_tf()
     monkeypatch.setattr(objects, "skippable_blocks", lambda invisible, bmin, bmax, tf: invisible)
     rc = RayCaster(gl_ctx)

@@ -475,8 +475,8 @@ def test_draw_into_framebuffer_matches_render(gl_ctx, sample, backend):
     """RayCaster.draw (the window path) gives render()'s image, also when refined in scissored strips
     and placed at an offset viewport; the compute backend casts into its image and copies it over."""
     from mrviewer.camera import Camera
-    from mrviewer.objects import MultiResolutionObject
-    from mrviewer.raycast import RayCaster
+    from mrviewer.render.volume_object import MultiResolutionObject
+    from mrviewer.render.raycast import RayCaster
     from mrviewer.transfer import load_preset
     if backend == "compute":
         assert gl_ctx.version_code >= 430, f"GL {gl_ctx.version_code} < 4.3: the compute backend cannot be tested"
@@ -554,10 +554,10 @@ def test_draw_into_framebuffer_matches_render(gl_ctx, sample, backend):
 def test_incremental_repack_matches_full_repack(gl_ctx, sample):
     """Only changed blocks are written, yet every block's texels and the images equal a full pack's."""
     from mrviewer.camera import Camera
-    from mrviewer.objects import MultiResolutionObject
-    from mrviewer.raycast import RayCaster
+    from mrviewer.render.volume_object import MultiResolutionObject
+    from mrviewer.render.raycast import RayCaster
     from mrviewer.transfer import load_preset
-    from mrviewer.packing import index_levels
+    from mrviewer.preprocess.packing import index_levels
     seen_incremental = 0
     for budget in (32.0, 1.0):
         inc = MultiResolutionObject(gl_ctx, sample, load_preset("CT-Bone"), budget_mb=budget, progress=False,
@@ -595,7 +595,7 @@ def test_incremental_repack_matches_full_repack(gl_ctx, sample):
 
 
 def test_tf_editor_model_add_move_remove():
-    from mrviewer.tf_editor import TFEditModel
+    from mrviewer.viewer.tf_editor import TFEditModel
     from mrviewer.transfer import load_preset
     tf = load_preset("skin")
     changes = []

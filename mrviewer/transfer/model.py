@@ -67,7 +67,7 @@ def correct_opacity(alpha, step_mm, unit_distance_mm=1.0):
 
 
 # --------------------------------------------------------------------------------------------
-# bin mapping shared with the block histograms (mrviewer/blocking.py)
+# bin mapping shared with the block histograms (mrviewer/preprocess/blocking.py)
 # --------------------------------------------------------------------------------------------
 def _index_dtype(nbins: int):
     return np.int16 if nbins <= np.iinfo(np.int16).max else np.int32

@@ -1,10 +1,10 @@
 """The desktop viewer, ``mrviewer view [PATH]``: a moderngl-window window with an imgui panel.
 
-The volume is drawn by the same :class:`~mrviewer.raycast.RayCaster` as the snapshots
+The volume is drawn by the same :class:`~mrviewer.render.raycast.RayCaster` as the snapshots
 (:meth:`RayCaster.draw` into the viewer's own colour targets, then one textured pass into the
 window), next to a fixed panel on the right (Dear ImGui through imgui-bundle and
 ``moderngl_window.integrations.imgui_bundle``). Either backend draws: ``--backend auto`` (the
-default) is :func:`mrviewer.raycast.choose_backend`'s pick on the window's GL, the GLSL 4.3
+default) is :func:`mrviewer.render.raycast.choose_backend`'s pick on the window's GL, the GLSL 4.3
 compute shader (cast into an image, then copied into the target) on a GPU, the GLSL 3.3 fragment
 pass on llvmpipe or GL < 4.3; the window asks for GL 4.3 where compute may run, else 3.3, and
 the panel says which backend runs.
@@ -28,10 +28,10 @@ The modules:
 * :mod:`~mrviewer.viewer.window`: opening the window, imgui's input, the image pass, X11 details;
 * :mod:`~mrviewer.viewer.screenshots`: where screenshots go and their pixels;
 * :mod:`~mrviewer.viewer.controls`: orbit and zoom speeds, budget range, the key help (the modes,
-  cycled in their order by "m", are :data:`mrviewer.shaders.MODES`).
+  cycled in their order by "m", are :data:`mrviewer.render.shaders.MODES`).
 """
 from .app import Viewer, run_viewer
-from ..shaders import MODES
+from ..render.shaders import MODES
 from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, KEY_HELP, ZOOM_PER_CLICK
 from .panel import imgui_overflow
 from .refinement import FAST_REPACK_S

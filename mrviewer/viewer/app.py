@@ -11,7 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..errors import InputError, printable
-from ..shaders import MODES
+from ..render.shaders import MODES
 from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, ZOOM_PER_CLICK
 from .panel import Panel, editor_range
 from .refinement import Refiner, Repacker, render_settings
@@ -27,15 +27,15 @@ class Viewer:
                  step=0.5, shading=True, background=(0.10, 0.10, 0.12, 1.0), camera=None,
                  interaction_lod=True, screenshot_dir=".", script: Script | None = None, backend="auto",
                  lod: str | None = None):
-        """``backend``: the ray caster's, ``"auto"`` (:func:`mrviewer.raycast.choose_backend`: compute
+        """``backend``: the ray caster's, ``"auto"`` (:func:`mrviewer.render.raycast.choose_backend`: compute
         on a GPU with GL 4.3, fragment on llvmpipe or GL < 4.3), ``"fragment"`` or ``"compute"``.
-        ``lod``: the LOD strategy (:mod:`mrviewer.lod.strategy`), default ``view``: the levels are
+        ``lod``: the LOD strategy (:mod:`mrviewer.preprocess.lod.strategy`), default ``view``: the levels are
         chosen for the camera, and chosen again (an incremental re-pack) each time the view settles."""
         from imgui_bundle import imgui
         from ..camera import Camera
-        from ..objects import MultiResolutionObject
-        from ..raycast import RayCaster, choose_backend
-        from ..tf_editor import Histogram, TFCanvas, TFEditModel
+        from ..render.volume_object import MultiResolutionObject
+        from ..render.raycast import RayCaster, choose_backend
+        from .tf_editor import Histogram, TFCanvas, TFEditModel
         from ..transfer import list_presets
 
         if mode not in MODES:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..shaders import MODES
+from ..render.shaders import MODES
 from .controls import KEY_HELP
 
 

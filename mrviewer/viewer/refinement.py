@@ -15,7 +15,7 @@ Rendering policy (interaction LOD, as the thesis proposes):
   shown when complete.
 
 Re-packing (TF or budget changes: LOD selection + packing with the cached pyramid + atlas
-upload) is incremental (``MultiResolutionObject(incremental=True)``, :func:`mrviewer.packing.repack`):
+upload) is incremental (``MultiResolutionObject(incremental=True)``, :func:`mrviewer.preprocess.packing.repack`):
 only the blocks whose visibility or level changed are packed and written into the atlas
 texture; a full re-pack when the atlas's free cells do not suffice. It runs synchronously on
 the main thread, after one frame that shows "re-packing...".
@@ -35,7 +35,7 @@ FAST_REPACK_S = 0.06      # re-pack on every TF drag move when the last re-pack 
 def render_settings(mode: str, step: float, shading: bool, background, lo: bool):
     """The ray caster's settings of a frame: ``mode`` at ``step``, or for a cheap interaction frame
     (``lo``) ``nb`` (``full`` stays ``full``) at twice the step."""
-    from ..raycast import RenderSettings
+    from ..render.raycast import RenderSettings
     if lo:
         mode = "full" if mode == "full" else "nb"
         return RenderSettings(mode=mode, step=step * 2.0, shading=shading, background=background)
@@ -163,7 +163,7 @@ class Refiner:
 
 
 class Repacker:
-    """Re-packing of the viewer's :class:`~mrviewer.objects.MultiResolutionObject` on TF and budget
+    """Re-packing of the viewer's :class:`~mrviewer.render.volume_object.MultiResolutionObject` on TF and budget
     changes (scheduled: run a frame later), on TF drags, and re-LOD on a settled view; and the
     versions of the atlas and the TF table that the cached images are keyed on."""
 

@@ -15,7 +15,7 @@ import posixpath
 import re
 from pathlib import Path
 
-from .resources import glsl_dir
+from ..resources import glsl_dir
 
 #: The sampling modes and the GLSL file implementing each; the one list of modes (the CLI, the
 #: ray caster and the viewer, which cycles through them in this order, all read it).

@@ -13,7 +13,7 @@ low byte is the level (``INDEX_INVISIBLE`` for invisible blocks) and whose bits 
 *reach*: the coarsest level among the visible blocks of the 3x3x3 neighbourhood. Interblock
 interpolation needs it to know where a sample is far enough from every neighbour's sample
 boundary for the one-fetch fast path to be exact. (Bit 15 is set at upload for blocks that
-empty-space skipping may jump over whole: :mod:`mrviewer.skipping`.) :attr:`Atlas.means`
+empty-space skipping may jump over whole: :mod:`mrviewer.preprocess.skipping`.) :attr:`Atlas.means`
 holds the block means (used for invisible blocks).
 """
 from __future__ import annotations
@@ -98,7 +98,7 @@ def block_placement(levels: np.ndarray, block_size: int, atlas_shape: tuple[int,
 
 def pack(voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray, report: LodReport,
          *, chunk_blocks: int = 2048) -> Atlas:
-    """Build the atlas and index for the chosen ``levels`` (see :func:`mrviewer.lod.select_lod`)."""
+    """Build the atlas and index for the chosen ``levels`` (see :func:`mrviewer.preprocess.lod.select_lod`)."""
     bs = pyramid.block_size
     shape_xyz = report.atlas_shape
     data = np.full(shape_xyz[::-1], pyramid.pad_value, dtype=pyramid.dtype)

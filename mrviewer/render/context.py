@@ -1,7 +1,7 @@
 """OpenGL contexts: EGL headless through moderngl (Mesa llvmpipe on CPUs, the vendor's driver on GPUs)."""
 from __future__ import annotations
 
-from .errors import GLUnavailableError
+from ..errors import GLUnavailableError
 
 EGL_HINT = ("install Mesa's EGL and software GL (Debian/Ubuntu: apt-get install libegl1 libegl-mesa0 "
             "libgl1-mesa-dri) or run on a machine with a GPU driver")

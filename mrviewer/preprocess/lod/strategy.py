@@ -10,7 +10,7 @@
   et al. 2012): minimise sum_b W'[b] D[b, l_b] with W' = (1 - f) W + f W_floor, where the floor
   W_floor (the largest transmittance over the six axis directions) keeps views the levels were
   not chosen for from falling apart. Both march cells of 8 voxels whose extinction comes from
-  their voxels' transmittance (:func:`mrviewer.lod.visibility.cell_extinction`, from the cached
+  their voxels' transmittance (:func:`mrviewer.preprocess.lod.visibility.cell_extinction`, from the cached
   statistics).
 
 The default is ``view`` where a camera is known (snapshot, viewer) and ``tf`` otherwise
@@ -90,7 +90,7 @@ def pyramid_stats(pyramid):
     stats = getattr(pyramid, "distortion_stats", None)
     if stats is None:
         raise ValueError("this pyramid has no distortion statistics; build it with "
-                         "mrviewer.pipeline.load_or_build_pyramid")
+                         "mrviewer.preprocess.pipeline.load_or_build_pyramid")
     return stats
 
 
@@ -99,8 +99,8 @@ def select_levels(pyramid, tf, budget_mb: float, *, strategy: str = "thesis", vi
                   memo: dict | None = None) -> tuple[np.ndarray, LodReport]:
     """Levels per block (``INVISIBLE`` = -1) under ``budget_mb`` by ``strategy``, and the report.
 
-    ``thesis`` is :func:`mrviewer.lod.thesis.select_lod`; ``tf`` and ``view`` allocate by
-    :func:`mrviewer.lod.allocation.allocate` on :func:`block_costs` (``memo``: see there).
+    ``thesis`` is :func:`mrviewer.preprocess.lod.thesis.select_lod`; ``tf`` and ``view`` allocate by
+    :func:`mrviewer.preprocess.lod.allocation.allocate` on :func:`block_costs` (``memo``: see there).
     ``force_level`` puts every visible block at one level, whatever the strategy (tests; eq. 4.6).
     """
     from .thesis import block_visibility, select_lod

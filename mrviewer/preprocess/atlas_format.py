@@ -5,7 +5,7 @@ the index has one ``uint16`` RGBA texel per block: the atlas origin (x, y, z) in
 fourth word whose low byte is the level (:data:`INDEX_INVISIBLE` for invisible blocks), whose
 bits 8-14 hold the *reach* (the coarsest visible level in the block's 3x3x3 neighbourhood) and
 whose bit 15 marks blocks that empty-space skipping may jump over whole
-(:mod:`mrviewer.skipping`). It imports nothing of mrviewer's.
+(:mod:`mrviewer.preprocess.skipping`). It imports nothing of mrviewer's.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def index_levels(index: np.ndarray) -> np.ndarray:
 def index_reach(index: np.ndarray) -> np.ndarray:
     """The reach (bits 8-14): coarsest visible level in each block's 3x3x3 neighbourhood.
 
-    Bit 15 is the skip-whole flag of the uploaded index (:mod:`mrviewer.skipping`)."""
+    Bit 15 is the skip-whole flag of the uploaded index (:mod:`mrviewer.preprocess.skipping`)."""
     return (np.asarray(index)[..., 3] >> 8) & 0x7F
 
 

@@ -15,7 +15,7 @@ loaded on later runs; LOD selection and packing depend on the TF and are recompu
   the block size calls for (``bmin``, ``bmax``, ``bmean``, ``hist``, ``level1`` ..
   ``level{log2(block_size)-1}``, and when the manifest's ``distortion`` object describes them the
   distortion statistics ``dist_indptr``, ``dist_pair``, ``dist_count``: see
-  :mod:`mrviewer.lod.statistics`) with exactly their shapes and dtypes, every array's
+  :mod:`mrviewer.preprocess.lod.statistics`) with exactly their shapes and dtypes, every array's
   checksum, value range = (min of ``bmin``, max of ``bmax``), pad value = its minimum, and,
   when the caller passes them, the volume's own shape, dtype and block size; the statistics'
   structure (a row pointer from 0 to the stored pairs, nothing at level 0, pairs i < j < bins,
@@ -58,7 +58,7 @@ import numpy as np
 from .blocking import N_BINS, BlockPyramid
 from .cache_entry import (FORMAT_VERSION, BadEntry, array_sha, distortion_manifest, entry_arrays,
                           manifest_digest, read_entry)
-from .errors import InputError
+from ..errors import InputError
 
 
 #: Environment variable of the size limit, in gigabytes (10^9 bytes).

@@ -25,7 +25,7 @@ Reconstructions (what ``v_l`` is):
 Two ways to get D:
 
 * :func:`exact_distortion` -- eq. (1) by brute force over the voxels (the reference).
-* :func:`mrviewer.lod.statistics.distortion_stats` once per volume (TF-independent, cached
+* :func:`mrviewer.preprocess.lod.statistics.distortion_stats` once per volume (TF-independent, cached
   with the pyramid), then :func:`distortion_table` per TF. The values are quantised into ``K`` equal bins over the
   volume's value range; per block and level the statistics hold the sparse joint histogram
   ``H[b, l, i, j]`` = number of voxels with ``bin(v_0) = i`` and ``bin(v_l) = j``, folded to
@@ -50,7 +50,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..blocking import BlockPyramid, gather_level0
-from ..transfer import correct_opacity
+from ...transfer import correct_opacity
 from .statistics import (DistortionStats, _bin_edges, _bins, _check_reconstruction, _inside_mask,
                          _integer_values, reconstruct_level, bin_average)
 

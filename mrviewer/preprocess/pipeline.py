@@ -53,8 +53,9 @@ def load_or_build_pyramid(volume, block_size: int = 16, *, use_cache: bool = Tru
 
 
 def add_distortion_stats(volume, pyramid: BlockPyramid) -> BlockPyramid:
-    """Build the pyramid's TF-independent distortion statistics (:func:`mrviewer.lod.statistics.distortion_stats`,
-    trilinear, bins over :func:`~mrviewer.lod.statistics.default_value_range`) and keep them on it."""
+    """Build the pyramid's TF-independent distortion statistics
+    (:func:`mrviewer.preprocess.lod.statistics.distortion_stats`, trilinear, bins over
+    :func:`~mrviewer.preprocess.lod.statistics.default_value_range`) and keep them on it."""
     from .lod.statistics import default_value_range, distortion_stats
     pyramid.distortion_stats = distortion_stats(volume.voxels, pyramid,
                                                 value_range=default_value_range(pyramid, volume.modality))
@@ -66,9 +67,11 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
     """Like :func:`load_or_build_pyramid`, returning (pyramid, cache_status, path); path None unless stored.
 
     With ``distortion`` (default) the pyramid carries ``distortion_stats``
-    (:func:`mrviewer.lod.statistics.distortion_stats`, trilinear, :data:`~mrviewer.lod.statistics.DEFAULT_BINS`
-    bins over :func:`~mrviewer.lod.statistics.default_value_range`), built with it and stored in the same
-    cache entry; a cached entry without them gets them added and is written again (status "written").
+    (:func:`mrviewer.preprocess.lod.statistics.distortion_stats`, trilinear,
+    :data:`~mrviewer.preprocess.lod.statistics.DEFAULT_BINS` bins over
+    :func:`~mrviewer.preprocess.lod.statistics.default_value_range`), built with it and stored in
+    the same cache entry; a cached entry without them gets them added and is written again
+    (status "written").
 
     A failed write is reported on stderr and in the status, never raised; a bad
     ``$MRVIEWER_CACHE_MAX_GB`` raises InputError before any work.
@@ -104,13 +107,13 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
                lod: str | None = None, view=None, memo: dict | None = None) -> Preprocessed:
     """Run blocking/pyramid (or the cache), LOD selection under ``budget_mb`` and packing.
 
-    ``lod`` is the strategy (:mod:`mrviewer.lod.strategy`: ``thesis``, ``tf``, ``view``; default
-    ``view`` when a ``view`` (:class:`mrviewer.lod.strategy.View`) is given, else ``tf``).
+    ``lod`` is the strategy (:mod:`mrviewer.preprocess.lod.strategy`: ``thesis``, ``tf``, ``view``; default
+    ``view`` when a ``view`` (:class:`mrviewer.preprocess.lod.strategy.View`) is given, else ``tf``).
 
     ``levels`` (n_blocks,) overrides the LOD selection for visible blocks (tests, experiments):
     invisible blocks stay invisible, visible ones take the given level; with ``pack_invisible``
     every block is packed at the given level (an int sets one level for all). ``memo``: see
-    :func:`mrviewer.lod.strategy.block_costs`.
+    :func:`mrviewer.preprocess.lod.strategy.block_costs`.
     """
     t0 = time.perf_counter()
     status, path = "off", None
@@ -142,7 +145,7 @@ def update(previous: Preprocessed | None, volume, tf, budget_mb: float, *, incre
            use_cache: bool = True, progress: bool = True):
     """The pre-processing after a TF, budget or view change: the re-pack policy.
 
-    Incremental (:func:`mrviewer.packing.repack`: blocks whose level is unchanged stay in place,
+    Incremental (:func:`mrviewer.preprocess.packing.repack`: blocks whose level is unchanged stay in place,
     only the changed ones are written) where ``incremental`` is asked for, a ``previous`` result
     exists and the strategy chooses the levels (no ``force_level`` or ``levels``); otherwise, and
     when the incremental re-pack cannot place the changed blocks, a full :func:`preprocess` that

@@ -3,7 +3,7 @@
 The picture is made of what the rays reach (DESIGN.md, "Beyond the thesis"): a block behind opaque
 skin or bone contributes nothing to the image whatever its distortion. The view-weighted LOD
 minimises ``sum_b W[b] D[b, l_b]`` under the budget, with ``D`` the TF distortion of
-:mod:`mrviewer.lod.distortion` and
+:mod:`mrviewer.preprocess.lod.distortion` and
 
     ``W[b] = T_b^2``,
 
@@ -57,7 +57,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..blocking import BlockPyramid
-from ..camera import Camera
+from ...camera import Camera
 
 __all__ = ["block_extinction", "cell_extinction", "coarse_rays", "block_weights", "floor_weights", "spacing_of"]
 
@@ -109,7 +109,7 @@ def cell_extinction(stats, tf, length_mm: float) -> np.ndarray:
     ``sigma_cell = -ln(mean_v exp(-sigma(v) L)) / L`` with ``L = length_mm`` (the cell's edge,
     ``2^c`` times the smallest spacing): a cell passes the rays in the proportion its voxels
     would, each taken as a column of ``L`` mm. ``stats`` are the pyramid's
-    :class:`~mrviewer.lod.statistics.DistortionStats`; their cells are the samples of pyramid level
+    :class:`~mrviewer.preprocess.lod.statistics.DistortionStats`; their cells are the samples of pyramid level
     ``stats.cell_level``, so the result replaces :func:`block_extinction` at that level
     (``block_weights(..., level=stats.cell_level, extinction=...)``).
 
@@ -120,7 +120,7 @@ def cell_extinction(stats, tf, length_mm: float) -> np.ndarray:
     (docs/benchmarks.md, "Level of detail"): this form is never the worst of the three and the
     best on the phantom.
 
-    Cost per TF: the bins' mean transmittance (:func:`mrviewer.lod.statistics.bin_average`) and one
+    Cost per TF: the bins' mean transmittance (:func:`mrviewer.preprocess.lod.statistics.bin_average`) and one
     segmented sum over the stored (cell, bin) pairs (a few ms for a 512 x 512 x 160 CT).
     """
     from .statistics import bin_average, cell_mean
@@ -149,13 +149,13 @@ def coarse_rays(model: np.ndarray, camera: Camera, size, rays=64):
         gw, gh = int(rays[0]), int(rays[1])
     if gw < 1 or gh < 1:
         raise ValueError("rays must be >= 1 per side")
-    from ..reference import make_rays
+    from ...reference import make_rays
     return make_rays(model, camera, w, h, grid=(gw, gh))
 
 
 def _unit_box(o, d):
     """Slab test against [0, 1]^3 (as :func:`mrviewer.reference.intersect_unit_box`)."""
-    from ..reference import intersect_unit_box
+    from ...reference import intersect_unit_box
     return intersect_unit_box(o, d)
 
 

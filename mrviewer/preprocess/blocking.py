@@ -26,7 +26,7 @@ import os
 
 import numpy as np
 
-from .transfer import bin_index
+from ..transfer import bin_index
 
 #: Number of bins of the binary block histogram (thesis: 1024).
 N_BINS = 1024
@@ -58,10 +58,10 @@ class BlockPyramid:
         Block mean over its level-0 samples (padding included, as level ``n_levels-1``).
     hist : ndarray (n_blocks, N_BINS // 8) uint8
         Bit-packed binary histograms.
-    distortion_stats : mrviewer.lod.statistics.DistortionStats or None
+    distortion_stats : mrviewer.preprocess.lod.statistics.DistortionStats or None
         TF-independent statistics of the distortion table D[b, l] (per block and level the
         joint histogram of level-0 and level-l values), built by
-        :func:`mrviewer.pipeline.load_or_build_pyramid` and cached with the pyramid; None when
+        :func:`mrviewer.preprocess.pipeline.load_or_build_pyramid` and cached with the pyramid; None when
         the pyramid was built by :func:`build_pyramid` alone.
     """
 

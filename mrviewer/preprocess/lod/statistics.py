@@ -2,8 +2,8 @@
 
 Everything the level of detail needs to know about the data before a transfer function is
 chosen (DESIGN.md, "Beyond the thesis"); a TF then turns them into the distortion table
-(:func:`mrviewer.lod.distortion.distortion_table`) and the cells' extinction
-(:func:`mrviewer.lod.visibility.cell_extinction`) by small products, in milliseconds.
+(:func:`mrviewer.preprocess.lod.distortion.distortion_table`) and the cells' extinction
+(:func:`mrviewer.preprocess.lod.visibility.cell_extinction`) by small products, in milliseconds.
 
 * **Joint value histograms** per block and level (Ljung et al. 2004, section 3): ``H[b, l, i, j]``
   = the number of the block's level-0 voxels with ``bin(v_0) = i`` and ``bin(v_l) = j``, ``v_l``
@@ -54,7 +54,7 @@ MAX_BINS = 256
 #: Blocks per inner chunk while building the statistics (bounded temporaries, ~ 10 MB).
 _CHUNK_BLOCKS = 64
 #: Level of the cells whose value histograms the statistics keep (cells of 2^3 = 8 voxels on a side;
-#: the visibility's default level, :func:`mrviewer.lod.visibility.block_weights`).
+#: the visibility's default level, :func:`mrviewer.preprocess.lod.visibility.block_weights`).
 CELL_LEVEL = 3
 
 
@@ -141,7 +141,7 @@ class DistortionStats:
         The pyramid's block minimum / maximum (shared, not stored twice): the TF's visibility.
     cell_level : int
         The cells' level ``c``: cells of ``2^c`` voxels on a side, ``(block_size >> c)^3`` per
-        block, ordered as the level-c samples of :class:`~mrviewer.blocking.BlockPyramid`
+        block, ordered as the level-c samples of :class:`~mrviewer.preprocess.blocking.BlockPyramid`
         (block-major, then z, y, x within the block).
     cell_indptr : ndarray (n_blocks * cells_per_block + 1,) int64
     cell_bin : ndarray (cell_nnz,) uint8
@@ -292,7 +292,7 @@ def distortion_stats(voxels: np.ndarray, pyramid: BlockPyramid, n_bins: int = DE
                      reconstruction: str = "trilinear", *, value_range=None,
                      workers: int | None = None) -> DistortionStats:
     """The TF-independent statistics (module docstring): per block and level the folded joint
-    histogram (what :func:`mrviewer.lod.distortion.distortion_table`, eq. (2) there, multiplies),
+    histogram (what :func:`mrviewer.preprocess.lod.distortion.distortion_table`, eq. (2) there, multiplies),
     and per cell of level :func:`cell_level_for` the histogram of the level-0 bins.
 
     Parameters

@@ -26,7 +26,7 @@ class LodReport:
     bytes_per_voxel: int
     budget_mb: float
     warnings: list[str] = field(default_factory=list)
-    strategy: str = "thesis"     # which LOD strategy chose the levels (mrviewer.lod)
+    strategy: str = "thesis"     # which LOD strategy chose the levels (mrviewer.preprocess.lod)
 
     @property
     def reduction(self) -> float:

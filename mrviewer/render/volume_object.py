@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .blocking import block_grid, block_min_max
-from .camera import Camera, model_matrix
-from .errors import InputError
-from .packing import INDEX_INVISIBLE
-from .pipeline import update
-from .skipping import INDEX_SKIP_WHOLE, skippable_blocks
+from ..preprocess.blocking import block_grid, block_min_max
+from ..camera import Camera, model_matrix
+from ..errors import InputError
+from ..preprocess.packing import INDEX_INVISIBLE
+from ..preprocess.pipeline import update
+from ..preprocess.skipping import INDEX_SKIP_WHOLE, skippable_blocks
 
 LUT_SIZE = 4096
 
@@ -158,7 +158,7 @@ class VolumeRenderObject:
 
     def _set_index(self, index: np.ndarray, means: np.ndarray) -> None:
         """Upload the index; invisible entries carry their block's mean in .x (no atlas origin)
-        and bit 15 of .w where the block is skippable whole (:mod:`mrviewer.skipping`)."""
+        and bit 15 of .w where the block is skippable whole (:mod:`mrviewer.preprocess.skipping`)."""
         if self._occupancy is not None:
             self._occupancy.release()
         index = index.copy()
@@ -236,12 +236,12 @@ class MultiResolutionObject(VolumeRenderObject):
     use_cache : bool
         Use the fingerprint cache for the pyramid.
     lod : {"thesis", "tf", "view"}, optional
-        The LOD strategy (:mod:`mrviewer.lod.strategy`); default ``view`` when a ``camera`` is
+        The LOD strategy (:mod:`mrviewer.preprocess.lod.strategy`); default ``view`` when a ``camera`` is
         given (the levels are chosen for it; :meth:`set_view` chooses them again), else ``tf``.
     lod_size : (int, int)
         The viewport the ``view`` strategy assumes (its aspect ratio frames the camera).
     incremental : bool
-        Re-pack incrementally on TF / budget changes (:func:`mrviewer.packing.repack`): blocks
+        Re-pack incrementally on TF / budget changes (:func:`mrviewer.preprocess.packing.repack`): blocks
         whose level is unchanged stay where they are, only the blocks whose visibility or level
         changed are packed and uploaded (``texture.write`` of their cells); the atlas keeps its
         shape while it fits the budget, else (and when the free cells do not suffice) a full
@@ -254,7 +254,7 @@ class MultiResolutionObject(VolumeRenderObject):
                  block_size: int = 16, use_cache: bool = True, force_level: int | None = None,
                  levels=None, pack_invisible: bool = False, progress: bool = True, incremental: bool = False,
                  lod: str | None = None, lod_size=(512, 512)):
-        from .lod.strategy import check_strategy, default_strategy
+        from ..preprocess.lod.strategy import check_strategy, default_strategy
         # This class's own state first; the base's __init__ then sets the shared state and uploads
         # the textures, through the _upload_index below (which needs the pre-processing done).
         self.lod = check_strategy(lod or default_strategy(camera))
@@ -289,7 +289,7 @@ class MultiResolutionObject(VolumeRenderObject):
                     progress=self.progress)
 
     def _repack(self) -> None:
-        """The pre-processing again after a TF, budget or view change (:func:`mrviewer.pipeline.update`)."""
+        """The pre-processing again after a TF, budget or view change (:func:`mrviewer.preprocess.pipeline.update`)."""
         self.pre, self._written, self.last_repack = update(
             self.pre, self.volume, self.tf, self.budget_mb,
             **self._update_args(self.volume, self.block_size, self.max_texture))
@@ -298,7 +298,7 @@ class MultiResolutionObject(VolumeRenderObject):
         """The View the ``view`` strategy chooses for (None for the other strategies)."""
         if self.lod != "view":
             return None
-        from .lod.strategy import View
+        from ..preprocess.lod.strategy import View
         camera = self.lod_camera if self.lod_camera is not None else Camera()
         return View(camera, model_matrix(volume.shape_xyz, volume.affine), self.lod_size)
 

@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-from .camera import Camera
-from .errors import InputError
+from ..camera import Camera
+from ..errors import InputError
 from .shaders import MODES, raycast_sources
 
 II_CORNERS = {"sparse": (), "dense": ("II_DENSE",)}

@@ -1,9 +1,9 @@
-"""One entry of the fingerprint cache (:mod:`mrviewer.cache`): what it holds and how it is checked.
+"""One entry of the fingerprint cache (:mod:`mrviewer.preprocess.cache`): what it holds and how it is checked.
 
 An entry is an uncompressed ``.npz`` of the pyramid's arrays (:func:`entry_arrays`) and a JSON
 manifest (:func:`manifest_digest` seals it). :func:`read_entry` turns an opened entry back into a
-:class:`~mrviewer.blocking.BlockPyramid` only when the bytes *and* the manifest are right (the
-rules are listed in :mod:`mrviewer.cache`), and raises :class:`BadEntry` otherwise.
+:class:`~mrviewer.preprocess.blocking.BlockPyramid` only when the bytes *and* the manifest are right (the
+rules are listed in :mod:`mrviewer.preprocess.cache`), and raises :class:`BadEntry` otherwise.
 """
 from __future__ import annotations
 

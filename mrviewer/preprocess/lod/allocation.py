@@ -4,7 +4,7 @@ Given a cost table ``cost[b, l]`` (the image error of block ``b`` at level ``l``
 visibility-weighted TF-space distortion ``W[b] * D[b, l]``; Ljung et al. 2004) and the voxels
 of level ``l``, ``(block_size >> l)^3``, choose one level per visible block that minimises
 ``sum_b cost[b, l_b]`` subject to ``sum_b voxels(l_b) <= budget`` and to the packed atlas
-(:func:`mrviewer.atlas_format.atlas_dims`) fitting the budget and the GPU's 3-D texture limit.
+(:func:`mrviewer.preprocess.atlas_format.atlas_dims`) fitting the budget and the GPU's 3-D texture limit.
 
 This is a multiple-choice knapsack. The method is the Lagrangian one of Shoham & Gersho (1988)
 with the greedy completion of the LP relaxation (Sinha & Zoltners 1979):
@@ -25,7 +25,7 @@ with the greedy completion of the LP relaxation (Sinha & Zoltners 1979):
    most as many rounds as distinct step sizes (<= n_levels (n_levels - 1) / 2).
 4. The atlas rounds the packed voxels up to whole slots on a near-cubic grid; where the atlas
    overshoots the budget the voxel target is lowered and steps 2-3 rerun on the same sort (as
-   :func:`mrviewer.lod.thesis.select_lod` does).
+   :func:`mrviewer.preprocess.lod.thesis.select_lod` does).
 
 Quality bound: the LP relaxation (the prefix plus the fitting fraction of the first step that
 did not fit) is a lower bound on the true optimum, so the result is within the cost decrease
@@ -399,7 +399,7 @@ def allocate(cost, visible, block_size: int, budget_voxels: int, *, max_texture:
     info : AllocationInfo
         Multiplier, voxels, atlas, cost, the LP lower bound and warnings. If even every
         visible block at its coarsest allowed level does not fit, those levels are returned
-        with a warning (as :func:`mrviewer.lod.thesis.select_lod` does).
+        with a warning (as :func:`mrviewer.preprocess.lod.thesis.select_lod` does).
 
     Raises
     ------
@@ -481,7 +481,7 @@ def allocate(cost, visible, block_size: int, budget_voxels: int, *, max_texture:
 
 def allocation_report(levels, pyramid, *, budget_mb: float, bytes_per_voxel: int = 2,
                       max_texture: int = 2048, warnings=(), strategy: str = "tf") -> LodReport:
-    """The :class:`~mrviewer.lod.report.LodReport` of allocated ``levels`` for ``pyramid``.
+    """The :class:`~mrviewer.preprocess.lod.report.LodReport` of allocated ``levels`` for ``pyramid``.
 
     Parameters
     ----------
