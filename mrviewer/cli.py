@@ -263,8 +263,9 @@ def _backend_words(rc) -> str:
     return f"{rc.backend} ({glsl}) on {rc.ctx.info.get('GL_RENDERER')}"
 
 
-#: Pixels beyond which a software-GL render gets a note that it will be slow (llvmpipe, 2 cores:
-#: about 2 s per megapixel for II shaded, docs/benchmarks.md).
+#: Pixels beyond which a software-GL render gets a note that it will be slow (llvmpipe renders II
+#: shaded at about 1 fps at 128^2 on the 2-core VM, so this is minutes a frame: docs/benchmarks.md,
+#: "Rendering speed on llvmpipe").
 SLOW_SOFTWARE_PIXELS = 4096 * 4096
 
 
