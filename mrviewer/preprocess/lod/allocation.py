@@ -289,7 +289,7 @@ class _Greedy:
         flat = np.flatnonzero(steps.valid.ravel())                  # block-major, k ascending
         g = -gain.ravel()[flat]
         # A stable sort by gain (equal gains: block-major, k ascending, which keeps a block's
-        # steps in order) from two unstable sorts, ~3x faster than numpy's stable float sort:
+        # steps in order) from two unstable sorts, faster than numpy's stable float sort:
         # rank the gains, then sort the unique keys rank * m + position.
         o1 = np.argsort(g)
         gs = g[o1]

@@ -176,15 +176,14 @@ def block_weights(pyramid: BlockPyramid, tf, camera: Camera, model: np.ndarray, 
     size : (W, H)
         The viewport in pixels (its aspect shapes the frustum).
     rays : int or (gw, gh)
-        The coarse ray grid (:func:`coarse_rays`); 96 on the longer side by default. Measured
-        (benchmarks/lod_visibility_bench.py, 512^3, 32^3 blocks): 48 or 64 rays leave blocks
-        between rays (a third of the reference's image contribution in blocks with W < 0.1 at
-        48 on the phantom), 96 keeps >= 91 % of it in blocks with W >= 0.1 at 7-15 ms.
+        The coarse ray grid (:func:`coarse_rays`); 96 on the longer side by default: fewer rays
+        leave blocks between them unseen, and 96 keeps nearly all of the reference's image
+        contribution in blocks with W >= 0.1 within the 20 ms target on 512^3 (measured by
+        ``benchmarks.lod_visibility_bench``; figures in docs/benchmarks.md, "Level of detail").
     level : int
         Pyramid level whose samples give the opacity (default 3: cells of 8 voxels). Level 2
-        (4 voxels) measured about twice as slow (14-25 ms at 96 rays on 512^2 x 133..512 CTs,
-        over the 20 ms target on the 512^3 phantom) for a Spearman rho against the reference
-        higher by 0.03-0.09.
+        (4 voxels) agrees a little better with the reference but costs about twice as much, over
+        the 20 ms target on the 512^3 phantom (the same benchmark).
     step : float
         Ray step in cells of the smallest spacing (``dt = step * 2^level * min(spacing)`` mm);
         each sample's opacity is corrected to ``dt`` (eq. 3.1).
