@@ -4,7 +4,9 @@
 * ``preprocess_bench`` -- blocking, pyramid, LOD, packing, peak memory, cached reload (Table 5.1);
 * ``render_bench`` -- fps of nb, ii and full (Table 5.2);
 * ``quality_bench`` -- NB and II against full over budgets 100 % .. 1 %;
-* ``vtk_peer`` -- VTK's GPU ray cast mapper beside mrviewer;
+* ``vtk_peer`` -- VTK's GPU ray cast mapper beside mrviewer; its parts, no main: ``vtk_scene`` (the
+  volume, TF and camera as VTK's), ``peer_children`` (each renderer in its own process),
+  ``peer_compare`` (the pictures and fps compared);
 * ``compare`` -- render_bench of a base revision and of this tree in one run;
 * ``backend_choice`` -- the fragment pass against the compute shader on this GL;
 * ``identity_residual`` -- the eq. 4.6 identity's residual on this GL;
