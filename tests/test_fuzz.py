@@ -1,4 +1,5 @@
-"""Seeded mutation fuzzing of every reader through ``mrviewer info`` (tools/fuzz_readers.py).
+"""Seeded mutation fuzzing of every reader through ``mrviewer info`` (tools/fuzz_readers.py, the
+package tools/fuzz/).
 
 Contract for every input: exit 0, or exactly one ``mrviewer: error: `` line on stderr and
 exit 2; no traceback, abort, timeout or memory blow-up (workers run under RLIMIT_AS 4 GiB).
@@ -8,13 +9,15 @@ inputs) and its recorded result are in docs/robustness.md.
 from __future__ import annotations
 
 import importlib.util
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
 
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "fuzz_readers.py"
+#: The fuzzer's package (tools/fuzz_readers.py is its command line, and what the workers run).
+PACKAGE = Path(__file__).resolve().parents[1] / "tools" / "fuzz"
 
 #: Inputs of the CI run: the fixed ones (specials, every unmutated seed) and mutated ones.
 COUNT = 1000
@@ -22,12 +25,14 @@ SEED = 20240501
 
 
 def _load_fuzzer():
-    name = "mrviewer_fuzz_readers"
+    """The package from its path (tools/ is not on sys.path here), under a name of its own."""
+    name = "mrviewer_fuzz"
     if name in sys.modules:
         return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, TOOL)
+    spec = importlib.util.spec_from_file_location(name, PACKAGE / "__init__.py",
+                                                  submodule_search_locations=[str(PACKAGE)])
     mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod           # dataclasses need the module registered while it executes
+    sys.modules[name] = mod           # registered before it executes: its modules import it (relative imports)
     spec.loader.exec_module(mod)
     return mod
 
@@ -35,6 +40,13 @@ def _load_fuzzer():
 @pytest.fixture(scope="module")
 def fz():
     return _load_fuzzer()
+
+
+def test_command_line_entry(tmp_path):
+    """tools/fuzz_readers.py started as a script, from any folder, finds its package (tools/fuzz/)."""
+    r = subprocess.run([sys.executable, str(PACKAGE.parent / "fuzz_readers.py"), "--help"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "--count" in r.stdout, r.stderr
 
 
 def test_corpus_is_deterministic_and_covers_every_reader(fz):
