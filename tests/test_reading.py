@@ -1096,3 +1096,16 @@ def test_corrupt_length_fields_cost_no_memory(tmp_path, capfd):
     assert rss < 1024, rss
     rc, _, err = _run_info(capfd, p, "--spacing", "1,1,1")
     assert rc == 2 and "not a valid .npy file" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_npy_with_an_unparsable_header_gets_the_same_message_every_run(tmp_path):
+    """numpy's header parser names the offending object by its address (``<ast.Name object at
+    0x7f...>``); the message drops it, so it names the problem and is the same on every run."""
+    hdr = b"{'descr': foo, 'fortran_order': False, 'shape': (2, 2, 2), }"
+    hdr += b" " * (118 - len(hdr)) + b"\n"
+    p = tmp_path / "x.npy"
+    p.write_bytes(b"\x93NUMPY\x01\x00" + len(hdr).to_bytes(2, "little") + hdr + b"\0" * 16)
+    with pytest.raises(InputError) as e:
+        read_volume(p, spacing=(1.0, 1.0, 1.0))
+    msg = str(e.value)
+    assert "not a valid .npy file" in msg and "a ast.Name" in msg and "0x" not in msg

@@ -2,6 +2,8 @@
 and ``pyvista.ImageData`` (pyvista / VTK) as volumes; world space taken as LPS."""
 from __future__ import annotations
 
+import re
+
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +51,10 @@ def _read_npy(path: Path, spacing, notes: list[str]) -> Volume:
             else:
                 shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
         except Exception as e:
-            raise InputError(f"{src}: not a valid .npy file ({_one_line(e)})")
+            # numpy's header parser names the offending Python object by its address: drop it, so the
+            # message is the same on every run.
+            why = re.sub(r"<(\w+(?:\.\w+)*) object at 0x[0-9a-fA-F]+>", r"a \1", _one_line(e))
+            raise InputError(f"{src}: not a valid .npy file ({why})")
         data_start = fh.tell()
     if len(shape) != 3:
         raise InputError(f"{src}: {len(shape)}-D array of shape {tuple(shape)}; expected 3-D [z, y, x]")
