@@ -81,7 +81,7 @@ def _tf(args, volume):
     when a preset made for HU meets data that is not in HU."""
     from .transfer import load_preset
     name = args.preset or ("CT-Bone" if volume.unit == "HU" else "MR-Default")
-    tf = load_preset(name)
+    tf = load_preset(name).shifted(args.tf_shift, args.tf_scale)
     if tf.modality == "CT" and volume.unit != "HU":
         unit = f"in {volume.unit}" if volume.unit else "without a unit"
         print(f"mrviewer: warning: preset {tf.name} is made for CT values in HU, but {printable(volume.source)} is "
@@ -131,6 +131,10 @@ def _add_view_args(p: argparse.ArgumentParser) -> None:
 def _add_pre_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=None,
                    help="TF preset name or JSON file (default CT-Bone / MR-Default); see `mrviewer presets`")
+    p.add_argument("--tf-shift", type=_finite, default=0.0, metavar="VALUE",
+                   help="move the preset's ramps along the value axis by VALUE (units of the data, HU for CT)")
+    p.add_argument("--tf-scale", type=_positive, default=1.0, metavar="FACTOR",
+                   help="widen (> 1) or narrow (< 1) the preset's ramps about their centre (default 1)")
     p.add_argument("--budget", type=_budget, default=32.0, help="texture budget in MB of atlas data (default 32)")
     p.add_argument("--block", type=_block, default=16, help="block edge in voxels, a power of two 2..128 (default 16)")
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the pre-processing cache")
@@ -316,6 +320,16 @@ def _add_backend_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=("auto", "fragment", "compute"), default="auto",
                    help="auto (default): the GLSL 4.3 compute shader on a GPU, the GLSL 3.3 fragment pass on "
                         "software GL (llvmpipe) or GL < 4.3, where each is the faster")
+
+
+def _finite(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not (math.isfinite(v) and abs(v) < 1e9):
+        raise argparse.ArgumentTypeError(f"'{text}' must be a finite number")
+    return v
 
 
 def _positive(text: str) -> float:

@@ -65,6 +65,8 @@ def test_snapshot_full_mode_on_a_real_ct(tmp_path, shared_data):
     (["--background", "mauve-ish"], "#rrggbb"),
     (["--budget", "-3"], "budget"),
     (["--block", "12"], "power of two"),
+    (["--tf-shift", "nan"], "finite"),
+    (["--tf-scale", "0"], "positive"),
 ])
 def test_snapshot_bad_options_one_line_exit_2(tmp_path, args, words):
     out = tmp_path / "x.png"
@@ -298,3 +300,18 @@ def test_preprocess_says_when_the_cache_write_failed(tmp_path, capsys, monkeypat
     assert main(["preprocess", "--preset", "bone", "--budget", "2"]) == 0
     out = capsys.readouterr().out
     assert "cache    miss, not written: " in out and "written (" not in out, out
+
+
+def test_snapshot_tf_shift_and_scale(tmp_path, capsys):
+    """--tf-shift moves the preset's ramps (the report names it); far enough, nothing is visible."""
+    base, moved, gone = (tmp_path / f"{n}.png" for n in ("base", "moved", "gone"))
+    common = ["--size", "48x48", "--preset", "CT-Bone"]
+    assert main(["snapshot", "-o", str(base), *common]) == 0
+    assert main(["snapshot", "-o", str(moved), *common, "--tf-shift", "300", "--tf-scale", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "CT-Bone (shift +300, scale 0.5)" in out
+    a, b = read_image(base), read_image(moved)
+    assert np.abs(a[..., :3] - b[..., :3]).mean() > 0.01          # a different picture
+    assert main(["snapshot", "-o", str(gone), *common, "--tf-shift", "20000"]) == 0
+    g = read_image(gone)
+    assert g[..., :3].max() == 0.0                                 # every ramp beyond the data: black

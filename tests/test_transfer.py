@@ -366,3 +366,23 @@ def test_malformed_json_preset(tmp_path, content, problem):
 def test_missing_json_file(tmp_path):
     with pytest.raises(InputError, match="not found"):
         load_preset(str(tmp_path / "nope.json"))
+
+
+def test_shifted_moves_and_scales_the_ramps_about_their_centre():
+    tf = TransferFunction.from_points("ramp", [[-1000, 0, 0, 0, 0.0], [100, 1, 0.5, 0.2, 0.0],
+                                              [300, 1, 1, 1, 0.8], [3000, 1, 1, 1, 0.8]])
+    # positive from 100 to +inf: the finite hull is 100 .. 3000 (the last point), centre 1550
+    assert tf.ramp_centre() == pytest.approx(0.5 * (100 + 3000))
+    c = tf.ramp_centre()
+    v = np.linspace(-1500, 3500, 2001)
+    for shift, scale in ((250.0, 1.0), (0.0, 0.5), (-120.0, 2.5)):
+        moved = tf.shifted(shift, scale)
+        np.testing.assert_allclose(moved.evaluate(c + (v - c) * scale + shift), tf.evaluate(v), atol=1e-12)
+        assert moved.shading == tf.shading and moved.name.startswith("ramp (")
+    assert tf.shifted() is tf
+    assert tf.shifted(100).positive_intervals()[0][0] == pytest.approx(200.0)
+    for bad in ((math.nan, 1.0), (0.0, 0.0), (0.0, -1.0), (0.0, math.inf)):
+        with pytest.raises(ValueError):
+            tf.shifted(*bad)
+    clear = TransferFunction.from_points("clear", [[0, 1, 1, 1, 0.0], [10, 1, 1, 1, 0.0]])
+    assert clear.ramp_centre() == 5.0                              # transparent: the points' middle

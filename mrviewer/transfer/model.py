@@ -229,6 +229,48 @@ class TransferFunction:
         return (np.array_equal(self.color, other.color) and np.array_equal(self.opacity, other.opacity)
                 and self.shading == other.shading and self.unit_distance_mm == other.unit_distance_mm)
 
+    def ramp_centre(self) -> float:
+        """The centre that :meth:`shifted` scales about: the middle of the hull of the values where
+        opacity > 0 (:meth:`positive_intervals`), clipped to the control values' range (an opacity
+        held beyond the last point counts up to that point); the middle of all control values
+        when the TF is transparent everywhere."""
+        pts = np.concatenate([self.color[:, 0], self.opacity[:, 0]])
+        first, last = float(pts.min()), float(pts.max())
+        iv = self.positive_intervals()
+        if not iv:
+            return 0.5 * (first + last)
+        lo = min(max(iv[0][0], first), last)
+        hi = max(min(iv[-1][1], last), first)
+        return 0.5 * (lo + hi)
+
+    def shifted(self, shift: float = 0.0, scale: float = 1.0) -> "TransferFunction":
+        """The same TF moved along the value axis: 3D Slicer's "Shift", with a window-width scale.
+
+        Every control value ``v`` becomes ``c + (v - c) * scale + shift`` with ``c`` =
+        :meth:`ramp_centre`, so ``shifted(s, k).evaluate(c + (v - c) k + s) == evaluate(v)``:
+        ``shift`` moves the ramps by that many units of the data (HU for CT), ``scale`` > 1 widens
+        them about their centre and < 1 narrows them (window/level for the grey-scale views).
+        Colours, opacities and shading are unchanged; the name records the change.
+        """
+        shift, scale = float(shift), float(scale)
+        if not math.isfinite(shift):
+            raise ValueError(f"TF shift must be a finite number, got {shift}")
+        if not (math.isfinite(scale) and scale > 0):
+            raise ValueError(f"TF scale must be a finite number > 0, got {scale}")
+        if shift == 0.0 and scale == 1.0:
+            return self
+        c = self.ramp_centre()
+
+        def move(points):
+            p = np.array(points, dtype=np.float64)
+            p[:, 0] = c + (p[:, 0] - c) * scale + shift
+            return p
+
+        from dataclasses import replace
+        label = ", ".join(x for x in (f"shift {shift:+g}" if shift else "", f"scale {scale:g}" if scale != 1.0 else "")
+                          if x)
+        return replace(self, name=f"{self.name} ({label})", color=move(self.color), opacity=move(self.opacity))
+
     # -- evaluation -----------------------------------------------------------------------
     def evaluate(self, values) -> np.ndarray:
         """RGBA (float32, shape ``values.shape + (4,)``) by piecewise-linear interpolation.
