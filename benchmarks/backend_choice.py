@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.data import load_volume
+from benchmarks.data import load_volume, write_json
 from benchmarks.render_bench import machine
 from mrviewer.camera import Camera
 from mrviewer.render.context import create_context, gl_info
@@ -89,9 +88,7 @@ def main(argv=None) -> int:
           f"({int((ratios < 1).sum())} cases faster as fragment): {faster} is the faster here")
     result["faster"] = faster
     if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(result, indent=1))
-        print(f"wrote {a.out}")
+        write_json(a.out, result)
     ctx.release()
     return 0
 

@@ -8,9 +8,12 @@ Names (what ``--volumes`` / ``--volume`` take):
   :data:`SHARED_DATA` (``../shared/data`` beside the checkout);
 * ``phantomN``: :func:`benchmarks.phantom.phantom_volume` at N^3 (``phantom``: 512^3), generated;
 * ``sample``: the embedded sample CT (:func:`mrviewer.reading.sample_path`).
+
+Results go out the same way: :func:`write_json` (the ``--out`` of every benchmark).
 """
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -81,3 +84,11 @@ def load_with_info(name: str, data_dir: Path | str | None = None):
 def load_volume(name: str, data_dir: Path | str | None = None):
     """The :class:`mrviewer.volume.Volume` of ``name`` (see the module docstring)."""
     return load_with_info(name, data_dir)[0]
+
+
+def write_json(path, obj) -> None:
+    """Write a benchmark's result as indented JSON at ``path`` (folders made), and say so."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=1))
+    print(f"wrote {path}")

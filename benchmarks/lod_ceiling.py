@@ -22,23 +22,24 @@ Prints PSNR of II against full for thesis, view and the oracle per camera.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.data import load_volume
+from benchmarks.data import load_volume, write_json
 from mrviewer import reference
 from mrviewer.camera import Camera
 from mrviewer.render.context import create_context
-from mrviewer.preprocess.lod import strategy
+from mrviewer.preprocess.lod.allocation import allocate
 from mrviewer.preprocess.lod.distortion import premultiplied_rgba
+from mrviewer.preprocess.lod.report import budget_texels
+from mrviewer.preprocess.lod.thesis import block_visibility
 from mrviewer.preprocess.lod.statistics import reconstruct_level
 from mrviewer.metrics import psnr
-from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
-from mrviewer.preprocess.pipeline import load_or_build_pyramid
+from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject, max_texture_size
+from mrviewer.preprocess.pipeline import bytes_per_voxel, load_or_build_pyramid
 from mrviewer.render.raycast import RayCaster
 from mrviewer.transfer import load_preset
 
@@ -96,7 +97,8 @@ def run(volume: str, preset: str, ratios, azimuths, size: int, data_dir=None, el
     rc = RayCaster(ctx)
     sz = (size, size)
     rows = []
-    real_costs = strategy.block_costs
+    max_texture = max_texture_size(ctx)
+    visible = block_visibility(pyramid, tf)
     try:
         for az in azimuths:
             cam = Camera(azimuth=az, elevation=elevation, zoom=zoom)
@@ -108,18 +110,20 @@ def run(volume: str, preset: str, ratios, azimuths, size: int, data_dir=None, el
             for ratio in ratios:
                 mb = vol.voxels.nbytes / ratio / 2 ** 20
                 row = {"volume": volume, "preset": preset, "ratio": ratio, "azimuth": az, "oracle_s": oracle_s}
+                # The oracle's levels: its costs through the allocation the strategies use, at their budget.
+                budget, _ = budget_texels(mb, bytes_per_voxel(vol.voxels.dtype), pyramid.block_size, max_texture)
+                oracle, _ = allocate(E, visible, pyramid.block_size, budget, max_texture=max_texture)
                 for name in ("thesis", "view", "oracle"):
-                    strategy.block_costs = (lambda *a, **k: E) if name == "oracle" else real_costs
-                    with MultiResolutionObject(ctx, vol, tf, None if name == "thesis" else cam, budget_mb=mb,
-                                               lod="thesis" if name == "thesis" else "view", lod_size=sz,
-                                               progress=False) as obj:
+                    kw = {"thesis": dict(lod="thesis"), "view": dict(lod="view"),
+                          "oracle": dict(lod="tf", levels=np.maximum(oracle, 0))}[name]
+                    with MultiResolutionObject(ctx, vol, tf, cam if name == "view" else None, budget_mb=mb,
+                                               lod_size=sz, progress=False, **kw) as obj:
                         row[name] = psnr(rc.render(obj, cam, sz, mode="ii"), ref)
                 rows.append(row)
                 print(f"{volume} {preset} {ratio:g}:1 az {az:5.0f}: thesis {row['thesis']:5.2f}  "
                       f"view {row['view']:5.2f}"
                       f"  oracle {row['oracle']:5.2f} dB  (oracle costs {oracle_s:.1f} s)", flush=True)
     finally:
-        strategy.block_costs = real_costs
         rc.release()
         ctx.release()
     return {"size": list(sz), "elevation": elevation, "zoom": zoom, "date": time.strftime("%Y-%m-%d"), "rows": rows}
@@ -137,9 +141,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     res = run(a.volume, a.preset, a.ratios, a.azimuths, a.size, a.data_dir)
     if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=1))
-        print(f"wrote {a.out}")
+        write_json(a.out, res)
     return 0
 
 

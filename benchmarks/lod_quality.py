@@ -16,14 +16,13 @@ Prints one line per case and a markdown table; ``--plot`` draws PSNR against bud
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.data import load_volume
+from benchmarks.data import load_volume, write_json
 from mrviewer.camera import Camera
 from mrviewer.render.context import create_context, gl_info
 from mrviewer.metrics import compare
@@ -167,9 +166,7 @@ def main(argv=None) -> int:
     res["summary"] = summary(res)
     print(markdown(res))
     if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=1))
-        print(f"wrote {a.out}")
+        write_json(a.out, res)
     if a.plot:
         plot(res, a.plot)
         print(f"wrote {a.plot}")

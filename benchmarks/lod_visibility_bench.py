@@ -24,16 +24,14 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 
-from benchmarks.data import LABELS, SERIES, load_volume, series_path
+from benchmarks.data import LABELS, SERIES, load_volume, series_path, write_json
 from benchmarks.phantom import phantom_volume
 
 PRESETS = ("bone", "skin")
@@ -162,9 +160,7 @@ def main(argv=None):
     res["worst_weights_ms"] = worst
     print(f"\nworst block_weights time {worst:.1f} ms (target {TARGET_MS:g} ms for 512^3)")
     if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=1))
-        print(f"wrote {a.out}")
+        write_json(a.out, res)
     return res
 
 

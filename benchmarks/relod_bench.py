@@ -13,14 +13,13 @@ Prints medians and writes JSON with ``--out``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.data import load_volume
+from benchmarks.data import load_volume, write_json
 from mrviewer.camera import Camera
 from mrviewer.render.context import create_context, gl_info
 from mrviewer.render.volume_object import MultiResolutionObject
@@ -70,9 +69,7 @@ def main(argv=None) -> int:
               flush=True)
     ctx.release()
     if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=1))
-        print(f"wrote {a.out}")
+        write_json(a.out, res)
     return 0
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
 import os
 import platform
 import socket
@@ -24,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.data import load_volume
+from benchmarks.data import load_volume, write_json
 from mrviewer.camera import Camera
 from mrviewer.render.context import create_context, gl_info
 from mrviewer.render.volume_object import MultiResolutionObject
@@ -149,9 +148,7 @@ def run(quick: bool = False, volumes=("chest", "head"), sizes=(512, 1024), modes
     if own_ctx:
         ctx.release()
     if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=1))
-        print(f"wrote {out}")
+        write_json(out, result)
     return result
 
 
