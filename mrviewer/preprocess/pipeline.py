@@ -9,7 +9,7 @@ stored), ``"off"`` (``use_cache=False`` or a pyramid passed in) or ``"not writte
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import sys
 import time
 
@@ -19,7 +19,7 @@ from . import cache as _cache
 from .blocking import BlockPyramid, build_pyramid
 from .lod import LodReport
 from .lod.strategy import default_strategy, select_levels
-from .packing import Atlas, pack
+from .packing import Atlas, pack, repack
 
 
 @dataclass
@@ -162,8 +162,6 @@ def update(previous: Preprocessed | None, volume, tf, budget_mb: float, *, incre
     """
     t0 = time.perf_counter()
     if incremental and previous is not None and force_level is None and levels is None:
-        from dataclasses import replace
-        from .packing import repack
         levels_sel, report = select_levels(previous.pyramid, tf, budget_mb, strategy=lod or default_strategy(view),
                                            view=view, bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
                                            max_texture=max_texture, memo=memo)

@@ -27,7 +27,7 @@ The preset library (JSON presets, 3D Slicer's XML) is :mod:`mrviewer.transfer.pr
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -266,10 +266,9 @@ class TransferFunction:
             p[:, 0] = c + (p[:, 0] - c) * scale + shift
             return p
 
-        from dataclasses import replace
-        label = ", ".join(x for x in (f"shift {shift:+g}" if shift else "", f"scale {scale:g}" if scale != 1.0 else "")
-                          if x)
-        return replace(self, name=f"{self.name} ({label})", color=move(self.color), opacity=move(self.opacity))
+        label = [f"shift {shift:+g}"] * (shift != 0.0) + [f"scale {scale:g}"] * (scale != 1.0)
+        return replace(self, name=f"{self.name} ({', '.join(label)})", color=move(self.color),
+                       opacity=move(self.opacity))
 
     # -- evaluation -----------------------------------------------------------------------
     def evaluate(self, values) -> np.ndarray:

@@ -68,11 +68,9 @@ class Viewer:
 
         self.budget = float(budget_mb)
         self.tf = tf
-        t0 = time.perf_counter()
         self.obj = MultiResolutionObject(self.ctx, volume, tf, replace(self.camera), budget_mb=self.budget,
                                          block_size=block_size, use_cache=use_cache, incremental=True,
                                          lod=lod or "view", lod_size=self.area_px())
-        self.prep_seconds = time.perf_counter() - t0
         # re-packing and re-LOD; the levels were chosen for this view
         self.repacker = Repacker(self.obj, tf, self.budget, self._view_key())
         self.rc = RayCaster(self.ctx, backend=self.backend)
@@ -374,7 +372,7 @@ class Viewer:
         """The volume at refined quality (the cached image when current, else rendered now) as PNG
         (``path``: see :meth:`screenshot_path`)."""
         path = self.screenshot_path(path, "volume")
-        lo_key, hi_key = self._keys()
+        hi_key = self._keys()[1]
         aw, ah = self.area_px()
         if self.refiner.shown_key == hi_key:
             img = texture_image(self.refiner.shown.tex, (aw, ah))

@@ -84,7 +84,6 @@ class Refiner:
         self.shown_key = None
         self.refine = None
         self.swaps_since_shown = 0
-        self.lo_seconds = float("nan")
         self.lo_info = ""
         self.refined_info = ""
         self.refine_rate = None            # seconds per pixel of the last refine strips
@@ -103,7 +102,6 @@ class Refiner:
         self.lo = self._target(self.lo, (lw, lh))
         self.rc.draw(self.obj, camera, (lw, lh), self.lo.fbo, s)
         t = self.rc.last_seconds
-        self.lo_seconds = t
         self.lo_info = f"{s.mode} {lw}x{lh} step {s.step:g}: {t * 1000:.0f} ms"
         # keep interactive frames near 60 ms: adapt the resolution scale (0.15 .. 0.5)
         if t > 0.09:
