@@ -6,6 +6,8 @@ layout(local_size_x = 8, local_size_y = 8) in;
 #include "transfer.glsl"
 #include "shading.glsl"
 #include "ray_setup.glsl"
+#include "crop.glsl"
+#include "jitter.glsl"
 #include "composite.glsl"
 
 uniform vec4 u_background;
@@ -23,7 +25,7 @@ void main() {
     ivec2 px = lo + ivec2(gl_GlobalInvocationID.xy);
     if (px.x >= hi.x || px.y >= hi.y) return;
     vec2 ndc = (vec2(px) + 0.5) / vec2(u_size) * 2.0 - 1.0;
-    vec4 acc = composite(make_ray(ndc));
+    vec4 acc = cast_ray(make_ray(ndc), ray_jitter(px));
     imageStore(u_image, px, vec4(acc.rgb + (1.0 - acc.a) * u_background.rgb * u_background.a,
                                  acc.a + (1.0 - acc.a) * u_background.a));
 }

@@ -137,15 +137,21 @@ def _rays(volume, tf, camera: Camera, width: int, height: int, step: float):
     return model, o_tex, d_tex, d_world, dt, dt / float(tf.unit_distance_mm)
 
 
-def _march(o_tex, d_tex, dt: float, alpha: np.ndarray, max_alpha: float, k: np.ndarray | None = None):
-    """Front-to-back lattice samples ``t = t_near + k dt`` inside the unit box: yields (ray ids,
+def _march(o_tex, d_tex, dt: float, alpha: np.ndarray, max_alpha: float, k: np.ndarray | None = None,
+           jitter: np.ndarray | None = None, interval=None):
+    """Front-to-back lattice samples ``t = t_near + (k + j) dt`` inside the unit box: yields (ray ids,
     points (n, 3)) per step, for the rays still inside and below ``max_alpha`` (early ray
     termination). ``alpha`` is the caller's accumulated opacity, updated between steps.
+
+    ``jitter``: each ray's lattice offset ``j`` in [0, 1) (:func:`mrviewer.jitter.pixel_jitter`;
+    default 0). ``interval``: the rays' ``(t_near, t_far)`` instead of the unit box's (the crop).
 
     ``k``: the caller's per-ray lattice index (float array, one per ray, usually zeros) instead of
     one count for all rays: the yielded rays' entries are advanced by one after each step, and the
     caller may advance them further between steps (empty-space skipping, benchmarks/ii_paths.py)."""
-    t_near, t_far = intersect_unit_box(o_tex, d_tex)
+    t_near, t_far = intersect_unit_box(o_tex, d_tex) if interval is None else interval
+    if jitter is not None:
+        t_near = t_near + np.asarray(jitter, dtype=np.float64).ravel() * dt
     active = np.flatnonzero(t_near <= t_far)
     step = 0
     while active.size:
@@ -164,7 +170,7 @@ def _march(o_tex, d_tex, dt: float, alpha: np.ndarray, max_alpha: float, k: np.n
 def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), step: float = 0.5,
                      background=(0.0, 0.0, 0.0, 1.0), max_alpha: float = 0.99, *,
                      shading: bool = False, tf_source: str = "exact", lut_size: int = 4096,
-                     return_steps: bool = False):
+                     return_steps: bool = False, jitter: bool = True, projection=None, crop=None):
     """Ray cast ``volume`` with ``tf`` like the GL ``full`` mode; (H, W, 4) float32 RGBA, top row first.
 
     Parameters
@@ -185,6 +191,16 @@ def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), 
         ``tf.lut(vmin, vmax, lut_size)`` with linear interpolation between texel centres.
     return_steps : bool
         Also return the number of lattice samples each ray took, (H, W) int.
+    jitter : bool
+        Offset each ray's lattice by its pixel's :func:`mrviewer.jitter.pixel_jitter` (as the GL
+        does by default); False: every lattice starts at ``t_near``.
+    projection : mrviewer.projection.Projection, optional
+        The blend mode (default compositing). MIP / MinIP / average: the largest / smallest /
+        mean interpolated value of the ray's samples (normalized over the value range), shown
+        through the window (``clip((x - lo) / (hi - lo))``, grey) or as the TF's colour at ``x``
+        (``colors="tf"``), opaque where the ray meets the (cropped) box. The window must be set.
+    crop : mrviewer.crop.CropBox, optional
+        Only the part of each ray inside this patient-space box is sampled.
     """
     camera = camera or Camera()
     w, h = int(size[0]), int(size[1])
@@ -208,7 +224,15 @@ def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), 
     rgb = np.zeros((n, 3))
     alpha = np.zeros(n)
     steps = np.zeros(n, dtype=np.int64)
-    for active, p in _march(o_tex, d_tex, dt, alpha, max_alpha):
+    interval = ray_interval(o_tex, d_tex, model, crop)
+    offsets = None
+    if jitter:
+        from .jitter import pixel_jitter
+        offsets = pixel_jitter(w, h)
+    if projection is not None and projection.is_projection:
+        out = _project(vox, o_tex, d_tex, dt, interval, offsets, projection, tf, (vmin, span), steps)
+        return _finish(out, alpha, background, h, w, steps, return_steps, opaque=True)
+    for active, p in _march(o_tex, d_tex, dt, alpha, max_alpha, jitter=offsets, interval=interval):
         steps[active] += 1
         value = trilinear(vox, p)
         if table is None:
@@ -224,12 +248,57 @@ def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), 
         rgb[active] += (one_minus * a)[:, None] * col
         alpha[active] += one_minus * a
 
+    return _finish(rgb, alpha, background, h, w, steps, return_steps)
+
+
+def ray_interval(o_tex, d_tex, model, crop=None):
+    """Each ray's ``(t_near, t_far)`` inside the unit box and, given one, the crop box (as glsl/crop.glsl)."""
+    t_near, t_far = intersect_unit_box(o_tex, d_tex)
+    if crop is None:
+        return t_near, t_far
+    m = crop.crop_from_tex(model)
+    c_near, c_far = intersect_unit_box(o_tex @ m[:3, :3].T + m[:3, 3], d_tex @ m[:3, :3].T)
+    return np.maximum(t_near, c_near), np.minimum(t_far, c_far)
+
+
+def _project(vox, o_tex, d_tex, dt, interval, offsets, projection, tf, norm, steps):
+    """A projection's (n, 4) RGBA per ray (``render_reference``): extremum or mean of the samples' values."""
+    vmin, span = norm
+    blend = projection.blend
+    n = o_tex.shape[0]
+    hit = interval[0] <= interval[1]
+    ext = np.full(n, np.inf if blend == "minip" else -np.inf)
+    total = np.zeros(n)
+    never = np.zeros(n)                               # a projection has no opacity: no early termination
+    for active, p in _march(o_tex, d_tex, dt, never, 2.0, jitter=offsets, interval=interval):
+        steps[active] += 1
+        u = (trilinear(vox, p) - vmin) / span
+        if blend == "mip":
+            ext[active] = np.maximum(ext[active], u)
+        elif blend == "minip":
+            ext[active] = np.minimum(ext[active], u)
+        else:
+            total[active] += u
+    hit = hit & (steps > 0)                           # rays with lattice points inside the box
+    x = total / np.maximum(steps, 1) if blend == "average" else np.clip(ext, -1e30, 1e30)
+    win = projection.window
+    if projection.colors == "tf":
+        rgb = tf.evaluate(vmin + x * span)[:, :3].astype(np.float64)
+    else:
+        lo, hi = (win.lo - vmin) / span, (win.hi - vmin) / span
+        rgb = np.repeat(np.clip((x - lo) / max(hi - lo, 1e-30), 0.0, 1.0)[:, None], 3, axis=1)
+    return np.where(hit[:, None], np.concatenate([rgb, np.ones((n, 1))], axis=1), 0.0)
+
+
+def _finish(rgb, alpha, background, h, w, steps, return_steps, opaque=False):
+    """Composite over the background; the (H, W, 4) float32 image, top row first (and the steps)."""
     bg = np.asarray(background, dtype=np.float64)
-    out = np.empty((n, 4))
+    if opaque:                                        # rgb holds the projection's RGBA
+        rgb, alpha = rgb[:, :3], rgb[:, 3]
+    out = np.empty((rgb.shape[0], 4))
     out[:, :3] = rgb + (1.0 - alpha)[:, None] * bg[:3] * bg[3]
     out[:, 3] = alpha + (1.0 - alpha) * bg[3]
-    img = out.reshape(h, w, 4)[::-1].astype(np.float32)
-    img = np.ascontiguousarray(img)
+    img = np.ascontiguousarray(out.reshape(h, w, 4)[::-1].astype(np.float32))
     if return_steps:
         return img, np.ascontiguousarray(steps.reshape(h, w)[::-1])
     return img
@@ -257,7 +326,7 @@ def _shade(color, p, view_dir, value_u, texel, normal_matrix, material):
 
 
 def block_contributions(volume, tf, camera: Camera | None = None, size=(64, 64), step: float = 0.5,
-                        block_size: int = 16, max_alpha: float = 0.99):
+                        block_size: int = 16, max_alpha: float = 0.99, jitter: bool = True):
     """Per-block compositing weight of the reference ray caster: (contribution, t_max), each (n_blocks,).
 
     The same rays, sample lattice, trilinear values, exact TF, eq. 3.1 opacity correction and
@@ -287,6 +356,9 @@ def block_contributions(volume, tf, camera: Camera | None = None, size=(64, 64),
         Block edge in voxels (16).
     max_alpha : float
         Early ray termination threshold (the renderer's 0.99; 1.0 to follow every ray to the end).
+    jitter : bool
+        The renderer's per-pixel lattice offset (:func:`mrviewer.jitter.pixel_jitter`), as
+        :func:`render_reference`.
 
     Returns
     -------
@@ -305,7 +377,11 @@ def block_contributions(volume, tf, camera: Camera | None = None, size=(64, 64),
     contribution = np.zeros(n_blocks)
     t_max = np.zeros(n_blocks)
     alpha = np.zeros(o_tex.shape[0])
-    for active, p in _march(o_tex, d_tex, dt, alpha, max_alpha):
+    offsets = None
+    if jitter:
+        from .jitter import pixel_jitter
+        offsets = pixel_jitter(w, h)
+    for active, p in _march(o_tex, d_tex, dt, alpha, max_alpha, jitter=offsets):
         a = np.clip(tf.opacity_at(trilinear(vox, p)), 0.0, 1.0)
         a = 1.0 - np.power(1.0 - a, exponent)                    # eq. 3.1
         bxyz = np.clip(np.floor(p * dims_f / bs).astype(np.int64), 0, grid_xyz - 1)

@@ -104,7 +104,8 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
 def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use_cache: bool = True,
                max_texture: int = 2048, force_level: int | None = None, progress: bool = True,
                pyramid: BlockPyramid | None = None, levels=None, pack_invisible: bool = False,
-               lod: str | None = None, view=None, memo: dict | None = None) -> Preprocessed:
+               lod: str | None = None, view=None, memo: dict | None = None, projection=None,
+               region=None) -> Preprocessed:
     """Run blocking/pyramid (or the cache), LOD selection under ``budget_mb`` and packing.
 
     ``lod`` is the strategy (:mod:`mrviewer.preprocess.lod.strategy`: ``thesis``, ``tf``, ``view``; default
@@ -113,7 +114,8 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
     ``levels`` (n_blocks,) overrides the LOD selection for visible blocks (tests, experiments):
     invisible blocks stay invisible, visible ones take the given level; with ``pack_invisible``
     every block is packed at the given level (an int sets one level for all). ``memo``: see
-    :func:`mrviewer.preprocess.lod.strategy.block_costs`.
+    :func:`mrviewer.preprocess.lod.strategy.block_costs`. ``projection`` and ``region`` (the blend
+    mode and the crop box's blocks): see :func:`mrviewer.preprocess.lod.strategy.select_levels`.
     """
     t0 = time.perf_counter()
     status, path = "off", None
@@ -126,7 +128,8 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
     t1 = time.perf_counter()
     levels_sel, report = select_levels(pyramid, tf, budget_mb, strategy=strategy, view=view,
                                        bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
-                                       max_texture=max_texture, force_level=force_level, memo=memo)
+                                       max_texture=max_texture, force_level=force_level, memo=memo,
+                                       projection=projection, region=region)
     if levels is not None:
         from .lod import relevel
         if np.ndim(levels) == 0:
@@ -142,7 +145,7 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
 def update(previous: Preprocessed | None, volume, tf, budget_mb: float, *, incremental: bool = False,
            lod: str | None = None, view=None, memo: dict | None = None, block_size: int = 16,
            max_texture: int = 2048, force_level: int | None = None, levels=None, pack_invisible: bool = False,
-           use_cache: bool = True, progress: bool = True):
+           use_cache: bool = True, progress: bool = True, projection=None, region=None):
     """The pre-processing after a TF, budget or view change: the re-pack policy.
 
     Incremental (:func:`mrviewer.preprocess.packing.repack`: blocks whose level is unchanged stay in place,
@@ -164,7 +167,8 @@ def update(previous: Preprocessed | None, volume, tf, budget_mb: float, *, incre
     if incremental and previous is not None and force_level is None and levels is None:
         levels_sel, report = select_levels(previous.pyramid, tf, budget_mb, strategy=lod or default_strategy(view),
                                            view=view, bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
-                                           max_texture=max_texture, memo=memo)
+                                           max_texture=max_texture, memo=memo, projection=projection,
+                                           region=region)
         res = repack(previous.atlas, volume.voxels, previous.pyramid, levels_sel, report)
         if res is not None:
             atlas, written = res
@@ -173,6 +177,7 @@ def update(previous: Preprocessed | None, volume, tf, budget_mb: float, *, incre
             return pre, written, {"incremental": True, "written": int(len(written)), "pack_s": dt}
     pre = preprocess(volume, tf, budget_mb, block_size=block_size, use_cache=use_cache, max_texture=max_texture,
                      force_level=force_level, levels=levels, pack_invisible=pack_invisible, progress=progress,
-                     pyramid=previous.pyramid if previous is not None else None, lod=lod, view=view, memo=memo)
+                     pyramid=previous.pyramid if previous is not None else None, lod=lod, view=view, memo=memo,
+                     projection=projection, region=region)
     return pre, None, {"incremental": False, "written": int((pre.atlas.levels >= 0).sum()),
                        "pack_s": time.perf_counter() - t0}

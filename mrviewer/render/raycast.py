@@ -73,6 +73,7 @@ class RenderSettings:
     background: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
     max_alpha: float = 0.99      # early ray termination
     skip_empty: bool = True
+    jitter: bool = True          # per-pixel ray-start offset (mrviewer.jitter); off: every lattice starts at t_near
 
 
 def _settings(settings: RenderSettings | None, overrides: dict) -> RenderSettings:
@@ -181,6 +182,8 @@ class RayCaster:
             "u_shading": bool(settings.shading and tf.shade),
             "u_material": (float(tf.ambient), float(tf.diffuse), float(tf.specular), float(tf.specular_power)),
             "u_background": tuple(float(c) for c in settings.background),
+            "u_jitter": bool(settings.jitter),
+            "u_pixel_origin": (0, 0),
         }
         return vals
 
@@ -247,6 +250,7 @@ class RayCaster:
         vp = tuple(int(v) for v in viewport) if viewport is not None else (0, 0, w, h)
         sc = tuple(int(v) for v in scissor) if scissor is not None else None
         prog = self._prepare(obj, camera, (w, h), settings)
+        self._set(prog, "u_pixel_origin", vp[:2])          # the jitter counts pixels from the viewport's corner
         self.ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         t0 = time.perf_counter()
         if self.backend == "compute":

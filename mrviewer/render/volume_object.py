@@ -7,6 +7,11 @@
   cached pyramid is reused).
 
 Both own their GL textures and free them in :meth:`release` (also usable as context managers).
+Both carry the blend mode (:class:`mrviewer.projection.Projection`: compositing or a MIP, MinIP or
+average projection with its window) and the crop box (:class:`mrviewer.crop.CropBox`), which
+decide with the TF which blocks are visible: :attr:`VolumeRenderObject.classification` is the TF
+for compositing and the projection's stand-in TF otherwise, and blocks outside the crop box are
+invisible.
 Texel encoding: integer data is stored as ``v - vmin`` in 16-bit (8-bit for uint8) normalized
 texels when the range fits, otherwise rescaled; ``u_value_scale`` turns a fetched texel into
 the normalized value ``u = (v - vmin) / (vmax - vmin)`` that indexes the TF table.
@@ -21,6 +26,8 @@ from ..errors import InputError
 from ..preprocess.packing import INDEX_INVISIBLE
 from ..preprocess.pipeline import update
 from ..preprocess.skipping import INDEX_SKIP_WHOLE, skippable_blocks
+from ..crop import CropBox, block_mask
+from ..projection import Projection, classification
 
 LUT_SIZE = 4096
 
@@ -73,12 +80,18 @@ class VolumeRenderObject:
     value_range : (vmin, vmax), optional
         Range the texels and the TF table are normalized over (default: the volume's); must
         contain the volume's values.
+    projection : Projection, optional
+        The blend mode (default compositing); a projection without a window gets the volume's
+        :func:`mrviewer.windowing.default_window`.
+    crop : CropBox, optional
+        Render only inside this patient-space box.
     """
 
     mode_default = "full"
 
     def __init__(self, ctx, volume, tf, camera: Camera | None = None, *, block_size: int = 16,
-                 block_stats=None, value_range=None):
+                 block_stats=None, value_range=None, projection: Projection | None = None,
+                 crop: CropBox | None = None):
         self.ctx = ctx
         self.volume = volume
         self.tf = tf
@@ -94,6 +107,8 @@ class VolumeRenderObject:
         self.grid = block_grid(volume.voxels.shape, block_size)      # (nbz, nby, nbx)
         self.max_texture = max_texture_size(ctx)
         self._stats = block_stats
+        self._set_projection_state(projection)
+        self.crop = crop
         self._full = None
         self._lut = None
         self._occupancy = None
@@ -107,6 +122,52 @@ class VolumeRenderObject:
     @property
     def model(self) -> np.ndarray:
         return model_matrix(self.dims, self.volume.affine)
+
+    # -- blend mode and crop ------------------------------------------------------------------
+    def _set_projection_state(self, projection: Projection | None) -> None:
+        from ..windowing import default_window
+        projection = projection or Projection()
+        if projection.is_projection and projection.window is None:
+            from dataclasses import replace
+            projection = replace(projection, window=default_window(self.volume))
+        self.projection = projection
+        self._classification = None
+
+    @property
+    def classification(self):
+        """The TF that decides which blocks are visible: the TF itself for compositing, the
+        projection's stand-in (:func:`mrviewer.projection.classification_tf`) otherwise."""
+        if not self.projection.is_projection:
+            return self.tf
+        if self._classification is None:
+            self._classification = classification(self.projection, self.tf, self.volume.value_range)
+        return self._classification
+
+    def crop_mask(self) -> np.ndarray:
+        """Blocks that meet the crop box (:func:`mrviewer.crop.block_mask`), (nbz, nby, nbx) bool."""
+        return block_mask(self.crop, self.model, self.dims, self.block_size,
+                          block_grid(self.volume.voxels.shape, self.block_size))
+
+    def set_projection(self, projection: Projection | None) -> None:
+        """Change the blend mode (and window): block visibility and skipping follow."""
+        self._set_projection_state(projection)
+        self._upload_index()
+
+    def set_crop(self, crop: CropBox | None) -> None:
+        """Change the crop box (None: none); blocks outside it become invisible."""
+        self.crop = crop
+        self._upload_index()
+
+    def blend_uniforms(self) -> dict:
+        """The ray caster's uniforms of the blend mode and the crop."""
+        pr = self.projection
+        span = max(self.vmax - self.vmin, 1e-30)
+        win = pr.window
+        lo_hi = ((win.lo - self.vmin) / span, (win.hi - self.vmin) / span) if win is not None else (0.0, 1.0)
+        crop = self.crop.crop_from_tex(self.model) if self.crop is not None else np.eye(4)
+        return {"u_blend": pr.code, "u_window": tuple(float(v) for v in lo_hi),
+                "u_projection_tf": pr.colors == "tf", "u_crop": self.crop is not None,
+                "u_crop_from_tex": np.asarray(crop, np.float32).T.tobytes()}
 
     # -- textures ---------------------------------------------------------------------------
     def _texture3d(self, arr_zyx: np.ndarray, components: int, dtype: str, linear: bool):
@@ -151,7 +212,7 @@ class VolumeRenderObject:
         if self._stats is None:
             self._stats = block_min_max(self.volume.voxels, self.block_size)
         bmin, bmax, bmean = self._stats
-        vis = np.asarray(self.tf.visible(bmin, bmax), dtype=bool)
+        vis = np.asarray(self.classification.visible(bmin, bmax), dtype=bool) & self.crop_mask().ravel()
         index = np.zeros((vis.size, 4), np.uint16)
         index[:, 3] = np.where(vis, 0, INDEX_INVISIBLE)
         self._set_index(index.reshape(*self.grid, 4), bmean.reshape(self.grid))
@@ -166,7 +227,7 @@ class VolumeRenderObject:
         index[..., 0][invisible] = self._mean_texels(np.asarray(means).reshape(index.shape[:3])[invisible])
         if self._stats is not None and invisible.any():
             bmin, bmax, _ = self._stats
-            index[..., 3][skippable_blocks(invisible, bmin, bmax, self.tf)] |= INDEX_SKIP_WHOLE
+            index[..., 3][skippable_blocks(invisible, bmin, bmax, self.classification)] |= INDEX_SKIP_WHOLE
         self._occupancy = self._texture3d(index, 4, "u2", linear=False)
 
     def set_transfer_function(self, tf) -> None:
@@ -204,6 +265,7 @@ class VolumeRenderObject:
         values.update(u_dims=tuple(float(d) for d in self.dims), u_grid=(nbx, nby, nbz),
                       u_block_size=float(self.block_size), u_block_delta0=0.5 / float(self.block_size),
                       u_value_scale=float(self.value_scale))
+        values.update(self.blend_uniforms())
         return values
 
     def release(self) -> None:
@@ -253,7 +315,8 @@ class MultiResolutionObject(VolumeRenderObject):
     def __init__(self, ctx, volume, tf, camera: Camera | None = None, *, budget_mb: float = 32.0,
                  block_size: int = 16, use_cache: bool = True, force_level: int | None = None,
                  levels=None, pack_invisible: bool = False, progress: bool = True, incremental: bool = False,
-                 lod: str | None = None, lod_size=(512, 512)):
+                 lod: str | None = None, lod_size=(512, 512), projection: Projection | None = None,
+                 crop: CropBox | None = None):
         from ..preprocess.lod.strategy import check_strategy, default_strategy
         # This class's own state first; the base's __init__ then sets the shared state and uploads
         # the textures, through the _upload_index below (which needs the pre-processing done).
@@ -269,14 +332,18 @@ class MultiResolutionObject(VolumeRenderObject):
         self.use_cache = use_cache
         self.progress = progress
         self._atlas = None
+        # The LOD's classification and crop mask read these before the base's __init__ sets the rest.
+        self.volume, self.block_size, self.tf, self.crop = volume, block_size, tf, crop
+        self._set_projection_state(projection)
         #: The pre-processing result; ``_written``: the block ids the last incremental re-pack wrote
         #: (only those are uploaded); ``last_repack``: what it did (incremental, blocks written,
         #: LOD + pack and upload seconds).
-        self.pre, self._written, self.last_repack = update(None, volume, tf, budget_mb,
+        self.pre, self._written, self.last_repack = update(None, volume, self.classification, budget_mb,
                                                            **self._update_args(volume, block_size,
                                                                                max_texture_size(ctx)))
         p = self.pre.pyramid
-        super().__init__(ctx, volume, tf, camera, block_size=block_size, block_stats=(p.bmin, p.bmax, p.bmean))
+        super().__init__(ctx, volume, tf, camera, block_size=block_size, block_stats=(p.bmin, p.bmax, p.bmean),
+                         projection=self.projection, crop=crop)
 
     @property
     def report(self):
@@ -284,6 +351,7 @@ class MultiResolutionObject(VolumeRenderObject):
 
     def _update_args(self, volume, block_size: int, max_texture: int) -> dict:
         return dict(incremental=self.incremental, lod=self.lod, view=self._lod_view(volume), memo=self._lod_memo,
+                    projection=self.projection, region=self.crop_mask().ravel(),
                     block_size=block_size, max_texture=max_texture, force_level=self.force_level,
                     levels=self.levels_override, pack_invisible=self.pack_invisible, use_cache=self.use_cache,
                     progress=self.progress)
@@ -291,7 +359,7 @@ class MultiResolutionObject(VolumeRenderObject):
     def _repack(self) -> None:
         """The pre-processing again after a TF, budget or view change (:func:`mrviewer.preprocess.pipeline.update`)."""
         self.pre, self._written, self.last_repack = update(
-            self.pre, self.volume, self.tf, self.budget_mb,
+            self.pre, self.volume, self.classification, self.budget_mb,
             **self._update_args(self.volume, self.block_size, self.max_texture))
 
     def _lod_view(self, volume):
@@ -346,6 +414,18 @@ class MultiResolutionObject(VolumeRenderObject):
         self.tf = tf
         self._repack()
         self._upload_tf()
+
+    def set_projection(self, projection: Projection | None) -> None:
+        """Change the blend mode (and window) and choose the LOD again for it."""
+        self._set_projection_state(projection)
+        self._repack()
+        self._upload_index()
+
+    def set_crop(self, crop: CropBox | None) -> None:
+        """Change the crop box and choose the LOD again: blocks outside it take no budget."""
+        self.crop = crop
+        self._repack()
+        self._upload_index()
 
     def set_budget(self, budget_mb: float) -> None:
         self.budget_mb = budget_mb

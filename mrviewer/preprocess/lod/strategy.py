@@ -15,6 +15,13 @@
 
 The default is ``view`` where a camera is known (snapshot, viewer) and ``tf`` otherwise
 (:func:`default_strategy`); every LOD report names the strategy that ran.
+
+For the projections (:mod:`mrviewer.projection`) ``tf`` is the projection's stand-in TF (which
+blocks matter to it), and ``tf`` and ``view`` both allocate by view-independent costs: the loss of
+the block's extremum for MIP and MinIP (:mod:`.extremum`), the grey-level distortion of the
+stand-in TF for the average (the visibility march models absorption, which a projection has not).
+A ``region`` (the crop box's blocks, :func:`mrviewer.crop.block_mask`) makes every block outside it
+invisible, for every strategy.
 """
 from __future__ import annotations
 
@@ -94,28 +101,51 @@ def pyramid_stats(pyramid):
     return stats
 
 
+def projection_costs(pyramid, tf, projection, memo: dict | None = None) -> np.ndarray:
+    """The cost table of a projection (see the module's docstring), memoised per projection."""
+    memo = {} if memo is None else memo
+    key = ("projection", projection, tf.name)
+    if key not in memo:
+        if projection.blend in ("mip", "minip"):
+            from .extremum import extremum_costs
+            memo[key] = extremum_costs(pyramid, projection.blend, projection.window)
+        else:
+            from .distortion import distortion_table
+            memo[key] = distortion_table(pyramid_stats(pyramid), tf)
+    return memo[key]
+
+
 def select_levels(pyramid, tf, budget_mb: float, *, strategy: str = "thesis", view: View | None = None,
                   bytes_per_voxel: int = 2, max_texture: int = 2048, force_level: int | None = None,
-                  memo: dict | None = None) -> tuple[np.ndarray, LodReport]:
+                  memo: dict | None = None, projection=None, region=None) -> tuple[np.ndarray, LodReport]:
     """Levels per block (``INVISIBLE`` = -1) under ``budget_mb`` by ``strategy``, and the report.
 
     ``thesis`` is :func:`mrviewer.preprocess.lod.thesis.select_lod`; ``tf`` and ``view`` allocate by
-    :func:`mrviewer.preprocess.lod.allocation.allocate` on :func:`block_costs` (``memo``: see there).
-    ``force_level`` puts every visible block at one level, whatever the strategy (tests; eq. 4.6).
+    :func:`mrviewer.preprocess.lod.allocation.allocate` on :func:`block_costs` (``memo``: see there),
+    or, for a ``projection`` (:class:`mrviewer.projection.Projection` other than compositing, with
+    ``tf`` its stand-in TF), on :func:`projection_costs`. ``region`` (n_blocks,) bool: blocks
+    outside it are invisible. ``force_level`` puts every visible block at one level, whatever the
+    strategy (tests; eq. 4.6).
     """
     from .thesis import block_visibility, select_lod
     check_strategy(strategy)
     if strategy == "thesis" or force_level is not None:
         levels, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bytes_per_voxel,
-                                    max_texture=max_texture, force_level=force_level)
+                                    max_texture=max_texture, force_level=force_level, region=region)
         return levels, replace(report, strategy=strategy)
     from .allocation import allocate, allocation_report
     bs = pyramid.block_size
     budget_mb = float(budget_mb)
     budget_voxels, warnings = budget_texels(budget_mb, bytes_per_voxel, bs, max_texture)
     visible = block_visibility(pyramid, tf)
-    levels, info = allocate(block_costs(pyramid, tf, strategy, view, memo=memo), visible, bs, budget_voxels,
-                            max_texture=max_texture)
+    if region is not None:
+        visible = visible & np.asarray(region, dtype=bool).ravel()
+    if projection is not None and projection.is_projection:
+        cost = projection_costs(pyramid, tf, projection, memo)
+        strategy = f"{strategy}, {projection.blend} costs"
+    else:
+        cost = block_costs(pyramid, tf, strategy, view, memo=memo)
+    levels, info = allocate(cost, visible, bs, budget_voxels, max_texture=max_texture)
     report = allocation_report(levels, pyramid, budget_mb=budget_mb, bytes_per_voxel=bytes_per_voxel,
                                max_texture=max_texture, warnings=warnings + list(info.warnings), strategy=strategy)
     return levels, report

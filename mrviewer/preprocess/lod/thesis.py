@@ -57,7 +57,8 @@ def fit_levels(levels: np.ndarray, order: np.ndarray, budget_voxels: int, block_
 
 
 def select_lod(pyramid: BlockPyramid, tf, budget_mb: float = 32.0, *, bytes_per_voxel: int = 2,
-               max_texture: int = 2048, force_level: int | None = None) -> tuple[np.ndarray, LodReport]:
+               max_texture: int = 2048, force_level: int | None = None,
+               region=None) -> tuple[np.ndarray, LodReport]:
     """Choose a level per block (``INVISIBLE`` = -1) so the packed atlas fits ``budget_mb``.
 
     Parameters
@@ -72,10 +73,14 @@ def select_lod(pyramid: BlockPyramid, tf, budget_mb: float = 32.0, *, bytes_per_
         GL_MAX_3D_TEXTURE_SIZE; the atlas must fit it on every axis.
     force_level : int, optional
         Put every visible block at this level, ignoring the budget (tests, the eq. 4.6 check).
+    region : ndarray (n_blocks,) of bool, optional
+        Blocks outside it are invisible (the crop box's, :func:`mrviewer.crop.block_mask`).
     """
     bs = pyramid.block_size
     max_level = pyramid.n_levels - 1
     visible = block_visibility(pyramid, tf)
+    if region is not None:
+        visible = visible & np.asarray(region, dtype=bool).ravel()
     levels = np.where(visible, 0, INVISIBLE).astype(np.int8)
     warnings: list[str] = []
     budget_mb = float(budget_mb)
