@@ -37,7 +37,12 @@ __all__ = [
     "TransferFunction",
     "correct_opacity",
     "bin_index",
+    "VALUE_AXES",
 ]
+
+#: What a TF's control values are: ``"absolute"`` (the data's unit: HU for CT) or ``"foreground"``
+#: (the relative coordinate of :mod:`mrviewer.transfer.relative`, resolved per volume).
+VALUE_AXES = ("absolute", "foreground")
 
 _CHUNK = 1 << 20  # elements per chunk in bin_index (bounds the temporaries to a few MB)
 
@@ -163,6 +168,12 @@ class TransferFunction:
         Where it came from, e.g. "mrviewer" or "3D Slicer presets".
     description : str
         One line for humans.
+    values : str
+        What the control values are (:data:`VALUE_AXES`): ``"absolute"`` (default), values in the
+        data's unit; ``"foreground"``, the volume-relative coordinate ``x`` of
+        :mod:`mrviewer.transfer.relative` (``x = 0`` at the volume's Otsu threshold, ``x = 1`` at its
+        foreground's 99.5th percentile). A relative TF is resolved to an absolute one for a volume
+        (:func:`~mrviewer.transfer.relative.resolve_for`) before it is baked or rendered.
 
     Slicer's ``gradientOpacity`` is not represented (ignored on import).
 
@@ -182,8 +193,11 @@ class TransferFunction:
     modality: str = "CT"
     source: str = ""
     description: str = ""
+    values: str = "absolute"
 
     def __post_init__(self) -> None:
+        if self.values not in VALUE_AXES:
+            raise ValueError(f"TF '{self.name}' values '{self.values}' must be one of {', '.join(VALUE_AXES)}")
         self.color = _check_points(self.color, 4, f"TF '{self.name}' color")
         self.opacity = _check_points(self.opacity, 2, f"TF '{self.name}' opacity")
         self.color.setflags(write=False)
@@ -214,7 +228,8 @@ class TransferFunction:
                 and self.unit_distance_mm == other.unit_distance_mm
                 and self.modality == other.modality
                 and self.source == other.source
-                and self.description == other.description)
+                and self.description == other.description
+                and self.values == other.values)
 
     __hash__ = None
 
@@ -227,7 +242,8 @@ class TransferFunction:
     def same_function(self, other: "TransferFunction") -> bool:
         """True when colour, opacity, shading and unit distance are equal (names and sources may differ)."""
         return (np.array_equal(self.color, other.color) and np.array_equal(self.opacity, other.opacity)
-                and self.shading == other.shading and self.unit_distance_mm == other.unit_distance_mm)
+                and self.shading == other.shading and self.unit_distance_mm == other.unit_distance_mm
+                and self.values == other.values)
 
     def ramp_centre(self) -> float:
         """The centre that :meth:`shifted` scales about: the middle of the hull of the values where
@@ -250,7 +266,9 @@ class TransferFunction:
         :meth:`ramp_centre`, so ``shifted(s, k).evaluate(c + (v - c) k + s) == evaluate(v)``:
         ``shift`` moves the ramps by that many units of the data (HU for CT), ``scale`` > 1 widens
         them about their centre and < 1 narrows them (window/level for the grey-scale views).
-        Colours, opacities and shading are unchanged; the name records the change.
+        Colours, opacities and shading are unchanged; the name records the change. On a relative
+        TF (``values == "foreground"``) the shift is in its relative coordinate; resolve it first
+        (:func:`~mrviewer.transfer.relative.resolve_for`) to shift in units of the data, as the CLI does.
         """
         shift, scale = float(shift), float(scale)
         if not math.isfinite(shift):
@@ -307,8 +325,12 @@ class TransferFunction:
         one texel width ``(vmax - vmin) / size`` around each control point.
 
         Alpha is per ``unit_distance_mm``; with ``step_mm`` it is pre-corrected by eq. 3.1 for
-        that step (only valid for a fixed step length).
+        that step (only valid for a fixed step length). A relative TF (``values == "foreground"``)
+        has no table until it is resolved for a volume: ValueError.
         """
+        if self.values != "absolute":
+            raise ValueError(f"TF '{self.name}' is relative to a volume's intensities (values '{self.values}'): "
+                             f"resolve it for the volume first (mrviewer.transfer.resolve_for)")
         size = int(size)
         if size < 1:
             raise ValueError("size must be >= 1")
@@ -454,6 +476,8 @@ class TransferFunction:
         d: dict = {"name": self.name, "modality": self.modality, "description": self.description,
                    "source": self.source, "unit_distance_mm": self.unit_distance_mm,
                    "shading": self.shading}
+        if self.values != "absolute":
+            d["values"] = self.values
         if np.array_equal(self.color[:, 0], self.opacity[:, 0]):
             d["points"] = [[_num(v) for v in row] for row in
                            np.column_stack([self.color, self.opacity[:, 1]]).tolist()]
@@ -499,7 +523,7 @@ class TransferFunction:
             kw["shade"] = bool(shading["shade"])
         if "unit_distance_mm" in d:
             kw["unit_distance_mm"] = _as_float(d["unit_distance_mm"], "unit_distance_mm")
-        for k in ("modality", "source", "description"):
+        for k in ("modality", "source", "description", "values"):
             if k in d:
                 if not isinstance(d[k], str):
                     raise ValueError(f"'{k}' must be a string")

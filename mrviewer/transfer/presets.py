@@ -3,6 +3,12 @@
 ``presets/NAME.json`` (format in ``presets/README.md``) and 3D Slicer's
 ``presets/slicer_volume_rendering_presets.xml``; :func:`load_preset` finds either by name,
 :func:`list_presets` lists them. The TFs are :class:`~mrviewer.transfer.model.TransferFunction`.
+
+A JSON preset with ``"values": "foreground"`` is *relative* to the volume's intensities
+(:mod:`mrviewer.transfer.relative`: ``x = 0`` at the volume's Otsu threshold, ``x = 1`` at its
+foreground's 99.5th percentile); ``load_preset(name, volume=vol)`` resolves it for ``vol``.
+mrviewer's relative presets (``mr-auto``, ``mr-bright``) have names of their own, so none
+shadows a Slicer preset (Slicer's ``MR-Default`` stays its absolute ramp from 20).
 """
 from __future__ import annotations
 
@@ -15,6 +21,7 @@ import numpy as np
 
 from ..errors import InputError
 from .model import TransferFunction
+from .relative import FOREGROUND, resolve_for
 
 __all__ = [
     "load_preset",
@@ -23,12 +30,15 @@ __all__ = [
     "preset_from_json_file",
     "SLICER_XML",
     "SLICER_SOURCE",
+    "RELATIVE_NOTE",
 ]
 
 #: File name of 3D Slicer's presets inside the presets folder.
 SLICER_XML = "slicer_volume_rendering_presets.xml"
 #: ``source`` of TFs read from Slicer's XML.
 SLICER_SOURCE = "3D Slicer presets"
+#: What :func:`list_presets` adds to the source of a relative preset.
+RELATIVE_NOTE = "relative to the volume's intensities"
 
 
 # --------------------------------------------------------------------------------------------
@@ -137,25 +147,28 @@ def _json_files(folder: Path) -> list[Path]:
     return sorted(folder.glob("*.json"), key=lambda p: p.stem.lower())
 
 
-def _json_header(path: Path) -> tuple[str, str, str]:
-    """(name, source, modality) of a JSON preset without full validation."""
+def _json_header(path: Path) -> tuple[str, str, str, str]:
+    """(name, source, modality, values) of a JSON preset without full validation."""
     try:
         d = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InputError(f"{path}: not a readable JSON preset ({exc})") from None
     if not isinstance(d, dict):
         raise InputError(f"{path}: bad preset: top level must be a JSON object")
-    return (str(d.get("name", path.stem)), str(d.get("source", "")), str(d.get("modality", "CT")))
+    return (str(d.get("name", path.stem)), str(d.get("source", "")), str(d.get("modality", "CT")),
+            str(d.get("values", "absolute")))
 
 
 def list_presets() -> list[tuple[str, str, str]]:
     """``(name, source, modality)`` of every preset: mrviewer's JSON ones first, then Slicer's.
 
     A Slicer preset whose name (case-insensitively) is also a JSON preset is listed once, as the
-    JSON one, since :func:`load_preset` gives that.
+    JSON one, since :func:`load_preset` gives that. A relative preset (``"values": "foreground"``)
+    has ``(...; RELATIVE_NOTE)`` added to its source: ``mrviewer (relative to the volume's intensities)``.
     """
     folder = _presets_dir()
-    rows = [_json_header(p) for p in _json_files(folder)]
+    rows = [(name, f"{source} ({RELATIVE_NOTE})" if values == FOREGROUND else source, modality)
+            for name, source, modality, values in map(_json_header, _json_files(folder))]
     taken = {r[0].lower() for r in rows} | {p.stem.lower() for p in _json_files(folder)}
     xml = folder / SLICER_XML
     if xml.is_file():
@@ -169,13 +182,23 @@ def _looks_like_path(s: str) -> bool:
     return s.lower().endswith(".json") or "/" in s or "\\" in s
 
 
-def load_preset(name_or_path) -> TransferFunction:
+def load_preset(name_or_path, volume=None) -> TransferFunction:
     """A TF from a JSON file path, a mrviewer preset name, or a 3D Slicer preset name.
 
     Names match exactly first, then case-insensitively; a JSON preset (by file stem or its
     "name") takes precedence over a Slicer preset of the same name. An unknown name raises
     InputError: ``unknown preset 'X'; did you mean 'A' or 'B'? (mrviewer presets lists all)``.
+
+    With ``volume`` (a Volume or a voxel array) a relative preset is resolved for it
+    (:func:`~mrviewer.transfer.relative.resolve_for`); absolute ones come unchanged either way.
+    Without it a relative preset comes in its relative coordinate (``values == "foreground"``).
     """
+    tf = _find_preset(name_or_path)
+    return tf if volume is None else resolve_for(tf, volume)
+
+
+def _find_preset(name_or_path) -> TransferFunction:
+    """:func:`load_preset` without the resolution."""
     if isinstance(name_or_path, Path) or _looks_like_path(str(name_or_path)):
         return preset_from_json_file(name_or_path)
     name = str(name_or_path)
