@@ -2,16 +2,18 @@
 
 :mod:`mrviewer.transfer.model` holds the :class:`TransferFunction` model (evaluation, LUT baking,
 eq. 3.1's :func:`correct_opacity`, exact opacity > 0 intervals, block visibility, the TF's binary
-histogram and :func:`bin_index`); :mod:`mrviewer.transfer.presets` the preset library
+histogram); :mod:`mrviewer.transfer.bins` the value-to-bin mapping it shares with the block
+histograms (:func:`bin_index`); :mod:`mrviewer.transfer.presets` the preset library
 (``presets/*.json`` and 3D Slicer's XML presets, :func:`load_preset`, :func:`list_presets`);
 :mod:`mrviewer.transfer.relative` the presets relative to the volume's intensities (MR: ``x = 0`` at
 the Otsu threshold, ``x = 1`` at the foreground's 99.5th percentile; :func:`resolve_for`,
 ``load_preset(name, volume=vol)``).
-Every public name of the three is re-exported here: ``from mrviewer.transfer import X`` works.
+Every public name of these is re-exported here: ``from mrviewer.transfer import X`` works.
 """
 from __future__ import annotations
 
-from .model import VALUE_AXES, TransferFunction, bin_index, correct_opacity
+from .bins import bin_index
+from .model import VALUE_AXES, TransferFunction, correct_opacity
 from .presets import (RELATIVE_NOTE, SLICER_SOURCE, SLICER_XML, list_presets, load_preset, load_slicer_presets,
                       preset_from_json_file)
 from .relative import (DEFAULT_RELATIVE_PRESET, FOREGROUND, UPPER_PERCENTILE, ForegroundAnchors,
