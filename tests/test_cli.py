@@ -233,7 +233,7 @@ def test_snapshot_says_preset_mode_and_backend(tmp_path, capsys, gl_ctx):
     out = capsys.readouterr().out
     expect = choose_backend(gl_ctx)
     glsl = "GLSL 4.3" if expect == "compute" else "GLSL 3.3"
-    assert f"preset   skin; mode ii; backend {expect} ({glsl}) on " in out, out
+    assert f"preset   skin; mode ii; blend composite; backend {expect} ({glsl}) on " in out, out
 
 
 def test_hu_preset_on_non_hu_data_warns_once_and_default_is_not_hu(tmp_path, capsys):
@@ -248,7 +248,7 @@ def test_hu_preset_on_non_hu_data_warns_once_and_default_is_not_hu(tmp_path, cap
     assert "\x1b" not in err[0] and "mr\\x1b[31mlike.npy" in err[0], err
     assert main(base) == 0
     out, err = capsys.readouterr()
-    assert "preset   MR-Default" in out and "HU" not in err
+    assert "preset   mr-auto" in out and "HU" not in err
 
 
 def test_info_names_the_backend_auto_runs_and_works_without_gl(tmp_path):

@@ -1,0 +1,173 @@
+"""The command line's argument types and shared option groups (one-line argparse errors)."""
+from __future__ import annotations
+
+import argparse
+import math
+
+from ..errors import InputError
+from ..projection import BLENDS, COLORS
+
+
+#: Voxel spacings outside this range (mm) are refused: 1 nm .. 10 m covers electron microscopy to
+#: whole-body CT; beyond it the physical box overflows or the numbers are a typo.
+SPACING_RANGE_MM = (1e-6, 1e4)
+
+
+def _add_volume_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("path", nargs="?", default=None,
+                   help="volume: DICOM folder, .nii/.nii.gz, .nrrd, .mha/.mhd, .vti, .npy "
+                        "(default: the embedded sample)")
+    p.add_argument("--series", default=None, help="DICOM SeriesInstanceUID to read when a folder holds several")
+    p.add_argument("--spacing", default=None,
+                   help="voxel spacing 'sx,sy,sz' in mm (required for .npy, overrides nothing else)")
+
+
+def _budget(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number of megabytes")
+    if not v > 0:
+        raise argparse.ArgumentTypeError("the budget must be a positive number of megabytes")
+    return v
+
+
+def _block(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not an integer")
+    if v < 2 or v > 128 or v & (v - 1):
+        raise argparse.ArgumentTypeError("the block size must be a power of two from 2 to 128")
+    return v
+
+
+def _degrees(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number of degrees") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"'{text}' is not a finite angle; give degrees, e.g. 30 or -20")
+    return v
+
+
+def _add_view_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--azimuth", type=_degrees, default=0.0, help="degrees; 0 = anterior view (default)")
+    p.add_argument("--elevation", type=_degrees, default=0.0, help="degrees; positive looks from above")
+    p.add_argument("--zoom", type=_positive, default=1.0, help="1 fits the volume's bounding sphere")
+    p.add_argument("--step", type=_positive, default=0.5,
+                   help="ray step in voxels of the smallest spacing (default 0.5)")
+
+
+def _add_pre_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default=None,
+                   help="TF preset name or JSON file (default CT-Bone / MR-Default); see `mrviewer presets`")
+    p.add_argument("--tf-shift", type=_finite, default=0.0, metavar="VALUE",
+                   help="move the preset's ramps along the value axis by VALUE (units of the data, HU for CT)")
+    p.add_argument("--tf-scale", type=_positive, default=1.0, metavar="FACTOR",
+                   help="widen (> 1) or narrow (< 1) the preset's ramps about their centre (default 1)")
+    p.add_argument("--budget", type=_budget, default=32.0, help="texture budget in MB of atlas data (default 32)")
+    p.add_argument("--block", type=_block, default=16, help="block edge in voxels, a power of two 2..128 (default 16)")
+    p.add_argument("--no-cache", action="store_true", help="neither read nor write the pre-processing cache")
+    p.add_argument("--lod", choices=("thesis", "tf", "view"), default=None,
+                   help="LOD strategy: thesis (shared histogram bins, the thesis's), tf (TF-space distortion), "
+                        "view (distortion weighted by visibility from the camera); default view where a camera "
+                        "is known (snapshot, view), tf for preprocess")
+    p.add_argument("--blend", choices=BLENDS, default="composite",
+                   help="composite (default: the TF), mip / minip (maximum / minimum intensity projection) or "
+                        "average, grey through --window/--level; the LOD follows the blend mode")
+    p.add_argument("--projection-colors", choices=COLORS, default="grey",
+                   help="a projection in grey through the window (default) or in the TF's colours")
+    p.add_argument("--window", type=_positive, default=None, metavar="W",
+                   help="grey-scale window width in the data's unit, for slices and projections "
+                        "(default: the volume's own window)")
+    p.add_argument("--level", type=_finite, default=None, metavar="L",
+                   help="grey-scale window centre in the data's unit (default: the volume's own window)")
+    p.add_argument("--crop", default=None, metavar="X0:X1,Y0:Y1,Z0:Z1",
+                   help="render only inside a box: fractions 0..1 of the L-R, A-P, I-S extent (0 = right, "
+                        "anterior, inferior), or LPS mm with a trailing mm (write --crop=-100:100,...mm)")
+
+
+def _size(text: str):
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not WxH, e.g. 512x512")
+    if not (1 <= w <= 65536 and 1 <= h <= 65536):       # the GL's own limits are checked later
+        raise argparse.ArgumentTypeError("width and height must be 1..65536")
+    return w, h
+
+
+def _color(text: str):
+    named = {"black": (0, 0, 0, 1), "white": (1, 1, 1, 1), "transparent": (0, 0, 0, 0), "gray": (0.5, 0.5, 0.5, 1)}
+    t = text.strip().lower()
+    if t in named:
+        return tuple(float(v) for v in named[t])
+    try:
+        if t.startswith("#") and len(t) in (7, 9):
+            vals = [int(t[i:i + 2], 16) / 255 for i in range(1, len(t), 2)]
+        else:
+            vals = [float(v) for v in t.split(",")]
+        if len(vals) == 3:
+            vals.append(1.0)
+        if len(vals) != 4 or not all(0 <= v <= 1 for v in vals):
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}': use black, white, transparent, #rrggbb or r,g,b[,a] in 0..1")
+    return tuple(vals)
+
+
+def _slice_spec(text: str):
+    """``--slice PLANE:INDEX`` as (plane, INDEX text); INDEX's range is checked once the volume is read."""
+    from ..mpr import PLANES
+    plane, sep, index = text.strip().lower().partition(":")
+    ok_index = index.isdigit() or index in ("center", "centre", "middle") or \
+        (index.endswith("%") and index[:-1].replace(".", "", 1).isdigit())
+    if not sep or plane not in PLANES or not ok_index:
+        raise argparse.ArgumentTypeError(f"'{text}': use PLANE:INDEX with PLANE axial, coronal or sagittal and INDEX "
+                                         f"an integer >= 0, 'center' or a percentage, e.g. axial:40 or sagittal:center")
+    return plane, index
+
+
+def _frames(text: str) -> int:
+    """``--turntable N``: a whole number of frames in :data:`mrviewer.turntable.FRAMES_RANGE`."""
+    from ..turntable import FRAMES_RANGE, check_frames
+    try:
+        return check_frames(text)
+    except InputError:
+        lo, hi = FRAMES_RANGE
+        raise argparse.ArgumentTypeError(f"'{text}': give a whole number of frames from {lo} to {hi}") from None
+
+
+def _add_backend_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=("auto", "fragment", "compute"), default="auto",
+                   help="auto (default): the GLSL 4.3 compute shader on a GPU, the GLSL 3.3 fragment pass on "
+                        "software GL (llvmpipe) or GL < 4.3, where each is the faster")
+
+
+def _finite(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not (math.isfinite(v) and abs(v) < 1e9):
+        raise argparse.ArgumentTypeError(f"'{text}' must be a finite number")
+    return v
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number")
+    if not (v > 0 and v < 1e6):
+        raise argparse.ArgumentTypeError(f"'{text}' must be a positive number")
+    return v
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``mrviewer: error: ...``, exit status 2)."""
+
+    def error(self, message):  # noqa: D401
+        self.exit(2, f"mrviewer: error: {message} (see {self.prog} --help)\n")
