@@ -633,3 +633,38 @@ def test_viewer_chooses_the_view_lod_again_when_the_view_settles(tmp_path, xvfb)
     assert b["camera"][0] != a["camera"][0]
     assert b["last_repack"]["incremental"], b["last_repack"]
     assert b["blocks_per_level"] != a["blocks_per_level"], "the levels follow the view"
+
+
+def test_viewer_blend_crop_tf_shift_and_mpr(tmp_path, xvfb):
+    """The radiologist's tools in the window (issue 15): a blend-mode switch to MIP (grey, opaque where
+    the rays meet the volume), a crop that takes blocks out of the LOD, a ctrl-drag TF shift that
+    re-chooses the LOD on release, the MPR slices with a linked click, and the reset."""
+    script = [
+        {"settle": True}, {"pause": "composite"},
+        {"blend": "mip"}, {"settle": True}, {"pause": "mip"},
+        {"crop": [[0.0, 0.0, 0.5], [1.0, 1.0, 1.0]]}, {"settle": True}, {"pause": "crop"},
+        {"blend": "composite"}, {"tf_shift_drag": [-60, 0]}, {"settle": True}, {"pause": "shift"},
+        {"crop": None}, {"mpr": True}, {"mpr_click": ["axial", 0.25, 0.5]}, {"settle": True}, {"pause": "mpr"},
+        {"quit": True},
+    ]
+    shots, states, _ = _run_script(["--size", "640x480", "--mode", "nb", "--background",
+                                    ",".join(map(str, BACKGROUND))], script, xvfb, tmp_path)
+    c, m, k, s, p = (states[t] for t in ("composite", "mip", "crop", "shift", "mpr"))
+    area_w = c["area_px"][0]
+    # MIP: grey (r = g = b) over the volume's footprint, and a different image than compositing
+    mip = shots["mip"][:, :area_w].astype(int)
+    fg = np.abs(mip - BG8).max(axis=-1) > 12
+    assert m["scene"]["blend"] == "mip" and m["scene"]["window"] is not None
+    assert fg.mean() > 0.1 and np.abs(mip[fg][:, 0] - mip[fg][:, 2]).mean() < 3
+    assert _diff(shots["composite"][:, :area_w], shots["mip"][:, :area_w]) > 2.5
+    # crop: the upper half of the I-S axis only; blocks below it leave the LOD (more invisible blocks)
+    assert k["scene"]["crop"] == [[0.0, 0.0, 0.5], [1.0, 1.0, 1.0]] and k["scene"]["crop_box"] is not None
+    assert k["invisible"] > m["invisible"]
+    assert _diff(shots["mip"][:, :area_w], shots["crop"][:, :area_w]) > 1.0
+    # TF shift: the preset's points moved down by 60 px x 1/600 of the editor's range; re-packed on release
+    assert s["scene"]["blend"] == "composite" and s["preset"] != c["preset"], (s["preset"], c["preset"])
+    assert s["last_repack_s"] is not None
+    # MPR on, the click (a quarter across the axial slice) moved the sagittal slice; the crop was reset
+    assert p["mpr"]["shown"] and p["scene"]["crop_box"] is None
+    assert p["mpr"]["indices"]["sagittal"] != p["mpr"]["counts"]["sagittal"] // 2, p["mpr"]
+    assert p["area_px"][0] < area_w                 # the 3-D view narrowed for the slice column

@@ -1,5 +1,5 @@
 """The viewer's application: :class:`Viewer` (its state, the actions that keys, panel and script
-call, the window's input handlers, the frame loop, screenshots), composed of the
+call, the frame loop, screenshots; the window's input handlers are :mod:`.input`'s mixin), composed of the
 :class:`~mrviewer.viewer.panel.Panel` and the :class:`~mrviewer.viewer.refinement.Refiner` and
 :class:`~mrviewer.viewer.refinement.Repacker`; and :func:`run_viewer`, ``mrviewer view``."""
 from __future__ import annotations
@@ -13,20 +13,24 @@ from pathlib import Path
 from ..errors import InputError, printable
 from ..render.shaders import MODES
 from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, ZOOM_PER_CLICK
+from .input import InputHandlers
+from .mpr_panes import MprPanes
+from .orientation_overlay import OrientationOverlay
 from .panel import Panel, editor_range
 from .refinement import Refiner, Repacker, render_settings
+from .scene import SceneControls
 from .script import Script
 from .screenshots import screenshot_path, texture_image, window_image, write_screenshot
 from .window import Blit, check_display, gui_renderer, open_window, sync_display, window_gl_versions, window_id
 
 
-class Viewer:
+class Viewer(InputHandlers):
     """State, input handlers, actions and the frame loop of ``mrviewer view``."""
 
     def __init__(self, wnd, volume, tf, *, mode="ii", budget_mb=32.0, block_size=16, use_cache=True,
                  step=0.5, shading=True, background=(0.10, 0.10, 0.12, 1.0), camera=None,
                  interaction_lod=True, screenshot_dir=".", script: Script | None = None, backend="auto",
-                 lod: str | None = None):
+                 lod: str | None = None, projection=None, crop=None, jitter: bool = True):
         """``backend``: the ray caster's, ``"auto"`` (:func:`mrviewer.render.raycast.choose_backend`: compute
         on a GPU with GL 4.3, fragment on llvmpipe or GL < 4.3), ``"fragment"`` or ``"compute"``.
         ``lod``: the LOD strategy (:mod:`mrviewer.preprocess.lod.strategy`), default ``view``: the levels are
@@ -65,15 +69,19 @@ class Viewer:
         imgui.get_io().set_ini_filename("")
         self.gui = gui_renderer(wnd)
         self.io = imgui.get_io()
+        self.mpr = MprPanes(self.ctx, volume, self.gui)   # the MPR slices beside the 3-D view (key x)
 
         self.budget = float(budget_mb)
         self.tf = tf
         self.obj = MultiResolutionObject(self.ctx, volume, tf, replace(self.camera), budget_mb=self.budget,
                                          block_size=block_size, use_cache=use_cache, incremental=True,
-                                         lod=lod or "view", lod_size=self.area_px())
+                                         lod=lod or "view", lod_size=self.area_px(), projection=projection,
+                                         crop=crop)
         # re-packing and re-LOD; the levels were chosen for this view
         self.repacker = Repacker(self.obj, tf, self.budget, self._view_key())
         self.rc = RayCaster(self.ctx, backend=self.backend)
+        # blend mode, crop box, jitter, the TF's ctrl-drag (keys b, c, j)
+        self.scene = SceneControls(self, blend=self.obj.projection.blend, crop=crop, jitter=jitter)
         self._blitter = Blit(self.ctx)
 
         self.presets = [name for name, _, _ in list_presets()]
@@ -90,6 +98,7 @@ class Viewer:
         self._window_shot = None
         self.status_line = ("", 0.0)       # (text, when): the panel shows it for a few seconds
         self.panel = Panel(self)
+        self.orientation = OrientationOverlay()   # L/R, A/P, S/I at the view's edges (key o)
         # timing
         self.frames = 0
         self._t_last = time.perf_counter()
@@ -104,8 +113,12 @@ class Viewer:
             return 0
         return int(min(390, max(250, 0.36 * self.wnd.width)))
 
+    def mpr_width(self) -> int:
+        """The MPR column's width in window (logical) pixels, 0 when hidden."""
+        return self.mpr.width(self.wnd.width, self.wnd.height, self.panel_width())
+
     def area_logical(self):
-        return max(1, self.wnd.width - self.panel_width()), max(1, self.wnd.height)
+        return max(1, self.wnd.width - self.panel_width() - self.mpr_width()), max(1, self.wnd.height)
 
     def area_center_logical(self):
         w, h = self.area_logical()
@@ -114,7 +127,7 @@ class Viewer:
     def area_px(self):
         """The render area in framebuffer pixels (HiDPI: buffer size, not window size)."""
         bw, bh = self.wnd.buffer_size
-        pw = int(round(self.panel_width() * self.wnd.pixel_ratio))
+        pw = int(round((self.panel_width() + self.mpr_width()) * self.wnd.pixel_ratio))
         return max(1, bw - pw), max(1, bh)
 
     def window_id(self) -> int:
@@ -122,9 +135,11 @@ class Viewer:
 
     # -- transfer functions ------------------------------------------------------------------------
     def _load_tf(self, name: str):
+        """The preset ``name``; a relative one (``mr-auto``, ...) resolved for this viewer's volume
+        (so :meth:`set_preset` and :meth:`next_preset` show it in the data's values), cached."""
         from ..transfer import load_preset
         if name not in self._tf_cache:
-            self._tf_cache[name] = load_preset(name)
+            self._tf_cache[name] = load_preset(name, volume=self.volume)
         return self._tf_cache[name]
 
     def _display_range(self, tf):
@@ -230,90 +245,6 @@ class Viewer:
         if what is not None:
             self.status(f"re-packed ({what}) in {self.repacker.last_repack[1] * 1000:.0f} ms")
 
-    # -- input handlers (the window's callbacks; the script calls them too) ----------------------
-    def _over_gui(self, x, y) -> bool:
-        return x >= self.area_logical()[0] or self.io.want_capture_mouse
-
-    def on_mouse_position_event(self, x, y, dx, dy):
-        self.gui.mouse_position_event(x, y, dx, dy)
-
-    def on_mouse_press_event(self, x, y, button):
-        self.gui.mouse_press_event(x, y, button)
-        if self._over_gui(x, y):
-            return
-        pan = button in (self.wnd.mouse.right, self.wnd.mouse.middle) or bool(self.wnd.modifiers.shift)
-        self._drag = (button, pan)
-        self.touch()
-
-    def on_mouse_drag_event(self, x, y, dx, dy):
-        self.gui.mouse_drag_event(x, y, dx, dy)
-        if self._drag is None:
-            return
-        if self._drag[1]:
-            self.pan_px(dx, dy)
-        else:
-            self.orbit(dx, dy)
-
-    def on_mouse_release_event(self, x, y, button):
-        self.gui.mouse_release_event(x, y, button)
-        if self._drag is not None and self._drag[0] == button:
-            self._drag = None
-            self.touch()
-
-    def on_mouse_scroll_event(self, x_offset, y_offset):
-        self.gui.mouse_scroll_event(x_offset, y_offset)
-        if self.io.want_capture_mouse:
-            return
-        self.zoom_by(y_offset)
-
-    def on_key_event(self, key, action, modifiers):
-        self.gui.key_event(key, action, modifiers)
-        if action != self.wnd.keys.ACTION_PRESS or self.io.want_text_input:
-            return
-        k = self.wnd.keys
-        if key == k.ESCAPE:
-            self.quit()
-        elif key == k.PAGE_DOWN:
-            self.next_preset(1)
-        elif key == k.PAGE_UP:
-            self.next_preset(-1)
-        elif key in (k.LEFT, k.RIGHT, k.UP, k.DOWN):
-            d = 5.0 / DEG_PER_PX
-            self.orbit(*{k.LEFT: (d, 0), k.RIGHT: (-d, 0), k.UP: (0, d), k.DOWN: (0, -d)}[key])
-
-    def on_unicode_char_entered(self, char):
-        self.gui.unicode_char_entered(char)
-        if self.io.want_text_input:
-            return
-        actions = {
-            "1": lambda: self.set_mode("nb"), "2": lambda: self.set_mode("ii"), "3": lambda: self.set_mode("full"),
-            "m": self.cycle_mode, "p": lambda: self.next_preset(1), "P": lambda: self.next_preset(-1),
-            "+": lambda: self.change_budget(2.0), "=": lambda: self.change_budget(2.0),
-            "-": lambda: self.change_budget(0.5), "_": lambda: self.change_budget(0.5),
-            "l": lambda: self.set_shading(not self.shading), "r": self.reset_view,
-            "i": self._toggle_lod, "s": lambda: self.save_screenshot(),
-            "S": lambda: self.request_window_screenshot(), "h": self._toggle_panel, "q": self.quit,
-        }
-        fn = actions.get(char)
-        if fn is not None:
-            fn()
-
-    def _toggle_lod(self):
-        self.interaction_lod = not self.interaction_lod
-        self.status("interaction LOD " + ("on" if self.interaction_lod else "off"))
-
-    def show_key_help(self, on: bool = True) -> None:
-        """Open (or close) the panel's Keys section on the next frame."""
-        self.panel.keys_open = bool(on)
-
-    def _toggle_panel(self):
-        self.show_panel = not self.show_panel
-
-    def on_resize(self, width, height):
-        self.gui.resize(width, height)
-
-    def on_close(self):
-        self.quit_requested = True
 
     def attach(self) -> None:
         """Make this viewer the window's event handler."""
@@ -330,13 +261,13 @@ class Viewer:
 
     # -- rendering ---------------------------------------------------------------------------
     def _settings(self, lo: bool):
-        return render_settings(self.mode, self.step, self.shading, self.background, lo)
+        return render_settings(self.mode, self.step, self.shading, self.background, lo, self.scene.jitter)
 
     def _keys(self):
         aw, ah = self.area_px()
         c = self.camera
         common = (c.azimuth, c.elevation, c.zoom, tuple(c.pan), aw, ah, self.shading, self.background,
-                  self.repacker.tf_version, self.repacker.pack_version)
+                  self.repacker.tf_version, self.repacker.pack_version, self.scene.jitter)
         return common + ("lo",), common + (self.mode, self.step)
 
     def interacting(self) -> bool:
@@ -416,6 +347,9 @@ class Viewer:
             "tf_canvas": {"rect": None if self.canvas.rect is None else [float(v) for v in self.canvas.rect],
                           "range": [self.canvas.lo, self.canvas.hi]},
             "panel_fit": self.panel.fit, "panel_fit_worst": self.panel.fit_worst,
+            "orientation_labels": self.orientation.state(self),
+            "mpr": dict(self.mpr.state(), upload_ms=self.mpr.last_update_ms),
+            "scene": self.scene.state(),
         }
 
     def backend_label(self) -> str:
@@ -454,6 +388,8 @@ class Viewer:
         self._blit()
         imgui.new_frame()
         self.panel.draw()
+        self.orientation.draw(self)
+        self.mpr.draw(self)
         imgui.render()
         self.gui.render(imgui.get_draw_data())
         if self._window_shot is not None:
@@ -483,6 +419,7 @@ class Viewer:
         self._blitter.release()
         self.rc.release()
         self.obj.release()
+        self.mpr.release()
         try:
             self.gui.shutdown()
         finally:
@@ -505,8 +442,10 @@ def run_viewer(volume, tf, args) -> int:
                         background=args.background,
                         camera=Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom),
                         interaction_lod=not args.no_interaction_lod, screenshot_dir=args.screenshot_dir,
-                        script=script, backend=backend, lod=args.lod)
-        for note in volume.notes + viewer.obj.report.warnings:
+                        script=script, backend=backend, lod=args.lod, projection=getattr(args, "projection", None),
+                        crop=getattr(args, "crop_box", None), jitter=not getattr(args, "no_jitter", False))
+        viewer.mpr.set_window_from(getattr(args, "window", None), getattr(args, "level", None))
+        for note in volume.notes + viewer.obj.report.warnings + ([viewer.mpr.note] if viewer.mpr.note else []):
             print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
         viewer.run()
         if script is not None:

@@ -127,8 +127,12 @@ class Panel:
         self._fit_check("TF editor")
         self._sampling()
         self._fit_check("Sampling")
+        v.scene.panel_section()
+        self._fit_check("Blend, crop")
         self._texture_budget()
         self._fit_check("Texture budget")
+        v.mpr.panel_section(v)
+        self._fit_check("MPR slices")
         self._view()
         self._fit_check("View")
         fit = self._fit_frame
@@ -285,6 +289,9 @@ class Panel:
         c = v.camera
         imgui.text(f"azimuth {c.azimuth:.0f}  elevation {c.elevation:.0f}")
         imgui.text(f"zoom {c.zoom:.2f}")
+        changed, on = imgui.checkbox("labels (o)", v.orientation.on)
+        if changed:
+            v.orientation.set(v, on)
         for k, (label, fn) in enumerate((("reset (r)", v.reset_view), ("PNG (s)", v.save_screenshot),
                                          ("window (S)", v.request_window_screenshot), ("quit (q)", v.quit))):
             if k:

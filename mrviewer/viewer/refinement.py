@@ -32,14 +32,14 @@ from dataclasses import replace
 FAST_REPACK_S = 0.06      # re-pack on every TF drag move when the last re-pack was faster than this
 
 
-def render_settings(mode: str, step: float, shading: bool, background, lo: bool):
+def render_settings(mode: str, step: float, shading: bool, background, lo: bool, jitter: bool = True):
     """The ray caster's settings of a frame: ``mode`` at ``step``, or for a cheap interaction frame
     (``lo``) ``nb`` (``full`` stays ``full``) at twice the step."""
     from ..render.raycast import RenderSettings
     if lo:
         mode = "full" if mode == "full" else "nb"
-        return RenderSettings(mode=mode, step=step * 2.0, shading=shading, background=background)
-    return RenderSettings(mode=mode, step=step, shading=shading, background=background)
+        return RenderSettings(mode=mode, step=step * 2.0, shading=shading, background=background, jitter=jitter)
+    return RenderSettings(mode=mode, step=step, shading=shading, background=background, jitter=jitter)
 
 
 class Target:

@@ -26,6 +26,14 @@ class Script:
     release: moves a point or adds one), ``{"tf_add": [v, a]}``, ``{"tf_move": [i, v, a]}``,
     ``{"tf_remove": i}``, ``{"tf_target": "opacity" | "color"}``, ``{"resize": [w, h]}``,
     ``{"keys_help": bool}`` (open or close the panel's Keys section),
+    ``{"mpr": bool}`` (show or hide the MPR slices), ``{"mpr_click": [plane, u, v]}`` (a left click at
+    fractions (u, v) of that slice's image from its top left, through the mouse handlers: the
+    linked cursor), ``{"mpr_scroll": [plane, clicks]}`` (the wheel over that slice),
+    ``{"mpr_slice": [plane, index]}``, ``{"mpr_window": [width, level]}``,
+    ``{"blend": "mip"}`` (the blend mode), ``{"crop": [[x0, y0, z0], [x1, y1, z1]]}`` (fractions per LPS
+    axis, as the panel's sliders; ``{"crop": null}`` resets), ``{"jitter": bool}``,
+    ``{"tf_shift_drag": [dx, dy]}`` (a ctrl+left drag of that many pixels in the 3-D view: the TF's
+    shift and scale, the LOD chosen again on release),
     ``{"wait": seconds}``, ``{"frames": n}``, ``{"settle": true}`` (until the refined image is
     on screen), ``{"pause": "tag"}`` (settle, then print ``mrviewer: script: paused TAG ...``
     with the window id and the viewer's state as JSON on stdout and wait for a line on stdin,
@@ -35,7 +43,9 @@ class Script:
 
     KEYS = {"preset", "mode", "rotate", "pan", "zoom", "key", "budget", "shading", "step", "interaction_lod",
             "reset", "screenshot", "screenshot_window", "tf_drag", "tf_add", "tf_move", "tf_remove", "tf_target",
-            "resize", "keys_help", "wait", "frames", "settle", "pause", "print", "quit"}
+            "resize", "keys_help", "mpr", "mpr_click", "mpr_scroll", "mpr_slice", "mpr_window",
+            "blend", "crop", "jitter", "tf_shift_drag",
+            "wait", "frames", "settle", "pause", "print", "quit"}
 
     def __init__(self, actions, source: str = "script"):
         if not isinstance(actions, list):
@@ -100,6 +110,30 @@ class Script:
             v.on_mouse_drag_event(int(round(x)), int(round(y)), dx, dy)
             yield
         v.on_mouse_release_event(int(round(x)), int(round(y)), button)
+
+    def _do_blend(self, v, arg):
+        v.scene.set_blend(str(arg))
+        yield from ()
+
+    def _do_crop(self, v, arg):
+        if arg is None:
+            v.scene.reset_crop()
+        else:
+            lo, hi = arg
+            v.scene.set_crop([float(x) for x in lo], [float(x) for x in hi])
+        yield from ()
+
+    def _do_jitter(self, v, arg):
+        v.scene.set_jitter(bool(arg))
+        yield from ()
+
+    def _do_tf_shift_drag(self, v, arg, steps=6):
+        dx, dy = (float(a) for a in arg)
+        v.scene.begin_tf_drag()
+        for _ in range(steps):
+            v.scene.drag_tf(dx / steps, dy / steps)
+            yield
+        v.scene.end_tf_drag()
 
     def _do_rotate(self, v, arg):
         daz, delev = (float(a) for a in arg)
@@ -196,6 +230,43 @@ class Script:
         v.show_key_help(bool(arg))
         yield
         yield
+
+    def _do_mpr(self, v, arg):
+        v.set_mpr(bool(arg))
+        yield
+        yield
+
+    def _mpr_point(self, v, plane, u, w):
+        """Wait for the panes' layout, move the mouse to (u, w) of ``plane``'s image (one frame, so
+        that imgui sees the mouse off its windows) and give that window point."""
+        plane = str(plane)
+        if plane not in ("axial", "coronal", "sagittal"):
+            raise InputError(f"{self.source}: unknown MPR plane '{plane}'; use axial, coronal or sagittal")
+        while plane not in v.mpr.panes:
+            yield
+        x, y = v.mpr.image_point(plane, float(u), float(w))
+        v.on_mouse_position_event(x, y, 0, 0)
+        yield
+        return x, y
+
+    def _do_mpr_click(self, v, arg):
+        x, y = yield from self._mpr_point(v, arg[0], arg[1], arg[2])
+        v.on_mouse_press_event(x, y, v.wnd.mouse.left)
+        yield
+        v.on_mouse_release_event(x, y, v.wnd.mouse.left)
+
+    def _do_mpr_scroll(self, v, arg):
+        yield from self._mpr_point(v, arg[0], 0.5, 0.5)
+        v.on_mouse_scroll_event(0.0, float(arg[1]))
+
+    def _do_mpr_slice(self, v, arg):
+        v.mpr.set_index(str(arg[0]), int(arg[1]))
+        yield from ()
+
+    def _do_mpr_window(self, v, arg):
+        from ..windowing import Window
+        v.mpr.set_window(Window(float(arg[1]), float(arg[0])))
+        yield from ()
 
     def _do_wait(self, v, arg):
         t_end = time.perf_counter() + float(arg)
