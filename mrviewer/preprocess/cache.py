@@ -131,14 +131,6 @@ def fingerprint(voxels: np.ndarray, spacing, affine, block_size: int) -> str:
     return h.hexdigest()
 
 
-
-
-
-
-
-
-
-
 def entry_path(key: str) -> Path:
     return cache_dir() / f"{key[:32]}.npz"
 
@@ -270,24 +262,6 @@ def evict(keep: Path | None = None, limit: int | None = None) -> list[Path]:
         if gone:
             removed.append(p)
     return removed
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 
 
 def load(key: str, *, shape=None, dtype=None, block_size: int | None = None) -> BlockPyramid | None:
