@@ -262,13 +262,18 @@ def parse_index(geometry: SliceGeometry, text) -> int:
 
 
 def native_slice(volume, geometry: SliceGeometry, index: int) -> np.ndarray:
-    """The voxels of slice ``index`` as a (rows, cols) view in display orientation (no copy, no resampling)."""
+    """The voxels of slice ``index`` as a (rows, cols) array in display orientation (no resampling; a
+    view of an in-memory volume, one slice read of a lazy one)."""
     k = geometry.check_index(index)
     ax = geometry.axes
     spec = geometry.spec
     n, (rp, rd), (cp, cd) = spec["normal"], spec["rows"], spec["cols"]
     np_axis = [2 - ax.voxel_axis[p] for p in (n, rp, cp)]      # voxels are [z, y, x]
-    arr = np.moveaxis(volume.voxels, np_axis, (0, 1, 2))[int(ax.voxel_along(n, k))]
+    sel = [slice(None)] * 3
+    sel[np_axis[0]] = int(ax.voxel_along(n, k))
+    arr = np.asarray(volume.voxels[tuple(sel)])                 # one slice read (a lazy volume: only it)
+    if np_axis[1] > np_axis[2]:                                 # the remaining axes in (rows, cols) order
+        arr = arr.T
     if ax.sign[rp] * rd < 0:
         arr = arr[::-1]
     if ax.sign[cp] * cd < 0:

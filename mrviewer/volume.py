@@ -2,7 +2,10 @@
 
 Conventions (docs/architecture.md):
 
-* ``voxels`` is a numpy array indexed ``[z, y, x]`` (slice, row, column).
+* ``voxels`` is indexed ``[z, y, x]`` (slice, row, column): a numpy array in memory, or an
+  array that reads on indexing, a ``numpy.memmap`` (a large uncompressed file) or a ``zarr.Array``
+  (a chunked store such as OME-Zarr), never read whole (:attr:`Volume.in_memory`; code that needs
+  every voxel at once takes ``np.asarray(volume.voxels)``).
 * ``spacing`` is ``(sx, sy, sz)`` in millimetres, in x, y, z order (GL texture order).
 * ``affine`` is the 4x4 matrix mapping a voxel index ``(x, y, z, 1)`` to patient
   coordinates in millimetres, DICOM LPS convention (+x = patient left, +y = posterior,
@@ -27,8 +30,9 @@ class Volume:
 
     Parameters
     ----------
-    voxels : ndarray, shape (nz, ny, nx)
-        Scalar values in the modality's unit (int16 HU for CT is typical).
+    voxels : ndarray or array-like, shape (nz, ny, nx)
+        Scalar values in the modality's unit (int16 HU for CT is typical); a ``numpy.memmap`` or a
+        ``zarr.Array`` for volumes read lazily (``shape``, ``dtype`` and slicing to numpy suffice).
     spacing : tuple of 3 floats
         Voxel size (sx, sy, sz) in mm.
     affine : ndarray, shape (4, 4)
@@ -48,10 +52,21 @@ class Volume:
     unit: str = ""
     source: str = ""
     notes: list[str] = field(default_factory=list)
+    _lazy_range: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.spacing = tuple(float(s) for s in self.spacing)
         self.affine = np.asarray(self.affine, dtype=np.float64)
+
+    @property
+    def in_memory(self) -> bool:
+        """True when the voxels are a numpy array in memory (not a memory map or a chunked store)."""
+        return isinstance(self.voxels, np.ndarray) and not isinstance(self.voxels, np.memmap)
+
+    @property
+    def nbytes(self) -> int:
+        """The voxels' size in bytes (from shape and dtype; nothing is read)."""
+        return int(np.prod(self.voxels.shape, dtype=np.int64)) * np.dtype(self.voxels.dtype).itemsize
 
     @property
     def shape_xyz(self) -> tuple[int, int, int]:
@@ -64,9 +79,21 @@ class Volume:
         """Physical size of the rendered box (dims x spacing), (x, y, z) in mm."""
         return np.array(self.shape_xyz, dtype=np.float64) * np.array(self.spacing)
 
+    def set_value_range(self, lo: float, hi: float) -> None:
+        """Record a lazy volume's (min, max) known from its store's metadata, so that
+        :attr:`value_range` need not scan the voxels (ignored for an in-memory volume)."""
+        self._lazy_range = (self.voxels, (float(lo), float(hi)))
+
     @property
     def value_range(self) -> tuple[float, float]:
-        return float(self.voxels.min()), float(self.voxels.max())
+        """(min, max) of the voxels. A lazily read volume is scanned once, slab by slab
+        (:func:`slab_min_max`: bounded memory), and the result kept for these voxels."""
+        v = self.voxels
+        if self.in_memory:
+            return float(v.min()), float(v.max())
+        if self._lazy_range is None or self._lazy_range[0] is not v:
+            self._lazy_range = (v, slab_min_max(v))
+        return self._lazy_range[1]
 
     def orientation_code(self) -> str:
         """Three-letter code of the patient direction each voxel axis points to (LPS: e.g. 'LPS')."""
@@ -81,3 +108,23 @@ class Volume:
     def is_oblique(self, tol: float = 1e-3) -> bool:
         dirs = self.affine[:3, :3] / np.linalg.norm(self.affine[:3, :3], axis=0)
         return bool(np.any(np.abs(np.abs(dirs) - np.round(np.abs(dirs))) > tol))
+
+
+#: Bytes of voxels :func:`slab_min_max` reads at a time.
+SLAB_BYTES = 64 << 20
+
+
+def slab_min_max(voxels, slab_bytes: int = SLAB_BYTES) -> tuple[float, float]:
+    """(min, max) of an array-like ``[z, y, x]``, read in slabs of whole z-slices of about ``slab_bytes``
+    (a whole number of the store's z-chunks where it has chunks), so memory stays bounded."""
+    nz = int(voxels.shape[0])
+    slice_bytes = max(1, int(np.prod(voxels.shape[1:], dtype=np.int64)) * np.dtype(voxels.dtype).itemsize)
+    step = max(1, slab_bytes // slice_bytes)
+    chunks = getattr(voxels, "chunks", None)
+    if chunks and isinstance(chunks[0], (int, np.integer)) and chunks[0] > 0:
+        step = max(int(chunks[0]), step // int(chunks[0]) * int(chunks[0]))
+    lo, hi = np.inf, -np.inf
+    for z0 in range(0, nz, step):
+        slab = np.asarray(voxels[z0:z0 + step])
+        lo, hi = min(lo, float(slab.min())), max(hi, float(slab.max()))
+    return lo, hi

@@ -7,10 +7,19 @@ Supported sources (:func:`read_volume`):
 * NIfTI ``.nii`` / ``.nii.gz`` (nibabel), NRRD ``.nrrd`` / ``.nhdr`` (pynrrd),
   MetaImage ``.mha`` / ``.mhd`` (hand-written header parser), VTK XML ``.vti`` (pyvista),
   ``.npy`` (needs a spacing);
+* a Zarr store (a folder with ``.zgroup``/``.zarray``/``.zattrs`` or ``zarr.json``, or named ``.zarr``):
+  an OME-Zarr image (OME-NGFF 0.4/0.5) or a plain 3-D array, read lazily (:mod:`.zarr_store`);
 * from Python: a ``pyvista.ImageData`` or a numpy array ``[z, y, x]`` (needs a spacing).
 
 Conventions (see :mod:`mrviewer.volume`): voxels ``[z, y, x]`` C-contiguous, spacing
 ``(sx, sy, sz)`` mm, affine voxel ``(x, y, z, 1)`` -> patient LPS mm.
+
+* **Lazy volumes.** A Zarr store is never read at open: ``Volume.voxels`` is its ``zarr.Array``
+  (:class:`.zarr_store.StoreArray`, whose failed reads are one InputError). Uncompressed NIfTI and
+  ``.npy`` voxel data larger than :data:`.checks.MMAP_BYTES` (1 GiB; ``MRVIEWER_MMAP_BYTES`` overrides)
+  is memory-mapped (``numpy.memmap``) instead of read, when its stored values are the values (no NIfTI
+  scl_slope/scl_inter, an integer or float32 type); otherwise it is read as before. Lazy float voxels
+  are not checked for NaN/inf. :func:`describe` reads no voxel of a lazy volume.
 
 Rules worth knowing
 -------------------
@@ -66,7 +75,9 @@ Modules
 * :mod:`.nrrd` -- NRRD (pynrrd);
 * :mod:`.metaimage` -- MetaImage (hand-written header parser);
 * :mod:`.vti` -- VTK XML ImageData (its XML header checked here, then read by VTK/pyvista);
-* :mod:`.arrays` -- ``.npy`` files (numpy), numpy arrays and ``pyvista.ImageData``.
+* :mod:`.arrays` -- ``.npy`` files (numpy), numpy arrays and ``pyvista.ImageData``;
+* :mod:`.zarr_store` -- Zarr v2/v3 stores and OME-Zarr images (zarr), lazily;
+* :mod:`.zarr_metadata` -- their JSON metadata (OME-NGFF multiscales, mrviewer's attributes), checked.
 """
 from __future__ import annotations
 
@@ -89,6 +100,7 @@ from .metaimage import _read_metaimage
 from .nifti import _read_nifti
 from .nrrd import _read_nrrd
 from .vti import _read_vti
+from .zarr_metadata import is_zarr_store  # no zarr import: telling a store from a DICOM folder stays cheap
 
 __all__ = ["read_volume", "describe", "sample_path", "sample_dicom_path", "guess_modality", "SAMPLE_NAME"]
 
@@ -97,7 +109,8 @@ SAMPLE_NAME = "head_ct_small.nii.gz"
 #: Folder name of the embedded sample DICOM series in ``sample_data/``.
 SAMPLE_DICOM_NAME = "dicom_ct_small"
 
-SUPPORTED = "a DICOM folder, .nii, .nii.gz, .nrrd, .nhdr, .mha, .mhd, .vti or .npy (with --spacing)"
+SUPPORTED = ("a DICOM folder, a Zarr / OME-Zarr store, .nii, .nii.gz, .nrrd, .nhdr, .mha, .mhd, .vti or .npy "
+             "(with --spacing)")
 
 
 # --------------------------------------------------------------------------------------
@@ -168,13 +181,17 @@ def read_volume(source, *, series: str | None = None,
     src = str(path)
     if not path.exists():
         raise InputError(f"{src}: no such file or directory")
-    if not path.is_dir():
+    zarr_path = _is_zarr_path(path)
+    if not path.is_dir() and not zarr_path:
         limits.check_regular_file(path)
     notes: list[str] = []
-    if series is not None and not path.is_dir():
+    if series is not None and (zarr_path or not path.is_dir()):
         notes.append("--series ignored: not a DICOM folder")
 
-    if path.is_dir():
+    if zarr_path:
+        from .zarr_store import read_zarr
+        kind, reader = "Zarr store", lambda: read_zarr(path, spacing=spacing, notes=notes)
+    elif path.is_dir():
         kind, reader = "DICOM folder", lambda: _read_dicom_dir(path, series, notes)
     else:
         kind, fn = _kind_of_file(path)
@@ -209,36 +226,76 @@ def _guarded(src: str, kind: str, reader) -> Volume:
 
 
 def describe(volume: Volume) -> str:
-    """Multi-line human description of a volume, for ``mrviewer info``."""
+    """Multi-line human description of a volume, for ``mrviewer info``.
+
+    A lazy volume (memory map, Zarr store) is described from its metadata alone: no voxel is read; its
+    value range is the store's recorded one (mrviewer's attribute) or "not read (lazy)", and lines for
+    its storage, chunks and size on disk follow.
+    """
     nx, ny, nz = volume.shape_xyz
     sx, sy, sz = volume.spacing
     ex, ey, ez = volume.extent_mm
-    lo, hi = volume.value_range
     unit = f" {volume.unit}" if volume.unit else ""
     origin = volume.affine[:3, 3]
+    info = getattr(volume.voxels, "store_info", None)
+    if volume.in_memory:
+        lo, hi = volume.value_range
+        value_range = f"{_fmt_num(lo)} .. {_fmt_num(hi)}{unit}"
+    elif info is not None and info.value_range is not None:
+        lo, hi = info.value_range
+        value_range = f"{_fmt_num(lo)} .. {_fmt_num(hi)}{unit} (recorded in the store, not read)"
+    else:
+        value_range = "not read (lazy)"
     lines = [
         f"source:       {printable(volume.source)}",
-        f"dims:         {nx} x {ny} x {nz} (x, y, z), {volume.voxels.size:,} voxels, "
-        f"{volume.voxels.nbytes / 2**20:.1f} MiB",
+        f"dims:         {nx} x {ny} x {nz} (x, y, z), {nx * ny * nz:,} voxels, "
+        f"{volume.nbytes / 2**20:.1f} MiB",
         f"spacing:      {sx:.4g} x {sy:.4g} x {sz:.4g} mm",
         f"extent:       {ex:.1f} x {ey:.1f} x {ez:.1f} mm",
         f"dtype:        {volume.voxels.dtype}",
-        f"value range:  {_fmt_num(lo)} .. {_fmt_num(hi)}{unit}",
+        f"value range:  {value_range}",
         f"modality:     {volume.modality}",
         f"unit:         {volume.unit or '(none)'}",
         f"orientation:  {volume.orientation_code()} (patient directions of voxel axes x, y, z)",
         f"oblique:      {'yes' if volume.is_oblique() else 'no'}",
         f"origin:       ({origin[0]:.2f}, {origin[1]:.2f}, {origin[2]:.2f}) mm LPS",
     ]
+    if not volume.in_memory:
+        lines += _storage_lines(volume, info)
     if volume.notes:
         lines.append("notes:")
         lines.extend(f"  - {printable(n)}" for n in volume.notes)  # notes may quote file bytes
     return "\n".join(lines)
 
 
+def _storage_lines(volume: Volume, info) -> list[str]:
+    """``storage``, ``chunks`` and ``on disk`` lines of a lazy volume, from metadata and file sizes only."""
+    if info is None:   # a memory-mapped file
+        name = getattr(volume.voxels, "filename", None) or volume.source
+        try:
+            size = f"{limits.fmt_bytes(os.stat(name).st_size)} (1 file)"
+        except (OSError, TypeError):
+            size = "unknown"
+        return [f"storage:      memory-mapped file, read on demand ({printable(name)})", f"on disk:      {size}"]
+    from .zarr_store import store_disk_usage
+    kind = f"OME-Zarr (OME-NGFF {info.ngff}), Zarr format {info.zarr_format}, level 0 ('{printable(info.array)}') " \
+           f"of {info.levels}" if info.ngff else f"Zarr array, Zarr format {info.zarr_format}"
+    cz, cy, cx = info.chunks
+    total, files, complete = store_disk_usage(info.path)
+    size = f"{limits.fmt_bytes(total)} in {files:,} files" + ("" if complete else " (and more; not all counted)")
+    return [f"storage:      {kind}, read on demand",
+            f"chunks:       {cx} x {cy} x {cz} (x, y, z), {info.nchunks:,} chunks, {printable(info.codecs)}",
+            f"on disk:      {size}"]
+
+
 # --------------------------------------------------------------------------------------
 # dispatch by file kind
 # --------------------------------------------------------------------------------------
+
+def _is_zarr_path(path: Path) -> bool:
+    """A folder holding Zarr metadata, or a path named ``.zarr`` (``.ome.zarr``) -- a file so named is
+    given to the Zarr reader too, which refuses it in one line."""
+    return path.name.lower().endswith(".zarr") or is_zarr_store(path)
 
 def _kind_of_file(path: Path):
     name = path.name.lower()

@@ -1,5 +1,10 @@
 """``.npy`` files (numpy's own header reader, checked before ``np.load``), numpy arrays ``[z, y, x]``
-and ``pyvista.ImageData`` (pyvista / VTK) as volumes; world space taken as LPS."""
+and ``pyvista.ImageData`` (pyvista / VTK) as volumes; world space taken as LPS.
+
+A ``.npy`` file of more than :func:`.checks.mmap_threshold` bytes of an integer, bool (seen as uint8)
+or float32 type is memory-mapped (``np.load(mmap_mode="r")``), not read (but for the few z-slices of the
+modality guess, :func:`.checks.sampled_min`); other types are read as before.
+"""
 from __future__ import annotations
 
 import re
@@ -11,7 +16,8 @@ import numpy as np
 from .. import limits
 from ..errors import InputError
 from ..volume import Volume
-from .checks import _check_dims, _finish, _one_line, _refuse_2d
+from .checks import (_check_dims, _check_mappable, _finish, _finish_lazy, _mapped_note, _one_line, _refuse_2d,
+                     mmap_threshold, sampled_min)
 
 
 # --------------------------------------------------------------------------------------
@@ -26,7 +32,8 @@ def _is_imagedata(obj) -> bool:
     return isinstance(obj, vtkImageData)
 
 
-def _from_array(arr: np.ndarray, spacing, src: str, notes: list[str], name_hint: str = "") -> Volume:
+def _from_array(arr: np.ndarray, spacing, src: str, notes: list[str], name_hint: str = "",
+                lazy: bool = False) -> Volume:
     if spacing is None:
         raise InputError(f"{src}: has no geometry; give --spacing sx,sy,sz (mm)")
     if arr.ndim != 3:
@@ -36,6 +43,8 @@ def _from_array(arr: np.ndarray, spacing, src: str, notes: list[str], name_hint:
     affine = np.diag([spacing[0], spacing[1], spacing[2], 1.0])
     notes = notes + [f"array axes taken as [z, y, x] with spacing {spacing[0]:g} x {spacing[1]:g} x "
                      f"{spacing[2]:g} mm, origin 0, axes along LPS"]
+    if lazy:
+        return _finish_lazy(arr, affine, src, notes, name_hint=name_hint, vmin=sampled_min(arr))
     return _finish(arr, affine, src, notes, name_hint=name_hint)
 
 
@@ -65,7 +74,16 @@ def _read_npy(path: Path, spacing, notes: list[str]) -> Volume:
     have = path.stat().st_size
     if have < need:
         raise InputError(f"{src}: truncated: the header declares {need} bytes, the file has {have}")
-    limits.check_memory(src, need - data_start, f"shape {tuple(shape)} of {dtype}")
+    nbytes = need - data_start
+    if nbytes > mmap_threshold():
+        if dtype.kind in "biu" or dtype == np.float32:
+            _check_mappable(src, nbytes)
+            mm = np.load(path, mmap_mode="r", allow_pickle=False)
+            notes.append(_mapped_note(nbytes) + ("; Fortran order: z-slabs are strided reads" if fortran else ""))
+            return _from_array(mm.view(np.uint8) if dtype.kind == "b" else mm, spacing, src, notes, name_hint=src,
+                               lazy=True)
+        notes.append(f"not memory-mapped although {limits.fmt_bytes(nbytes)} ({dtype}): read into memory")
+    limits.check_memory(src, nbytes, f"shape {tuple(shape)} of {dtype}")
     arr = np.load(path, allow_pickle=False)
     return _from_array(arr, spacing, src, notes, name_hint=src)
 

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import re
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from .. import limits
 from ..errors import InputError
 from ..volume import MAX_EDGE, MAX_VOXELS, Volume
 
@@ -52,7 +54,8 @@ def _warnings_to_notes(caught, notes: list[str], limit: int = 3) -> None:
 
 #: Loggers of the reader libraries: during a read their records are kept, never printed.
 #: ("nibabel.global" gets its own stderr handler when nibabel is imported.)
-_LIBRARY_LOGGERS = ("nibabel", "nibabel.global", "pydicom", "nrrd", "pyvista", "vtkmodules", "PIL")
+_LIBRARY_LOGGERS = ("nibabel", "nibabel.global", "pydicom", "nrrd", "pyvista", "vtkmodules", "PIL",
+                    "zarr", "numcodecs", "ome_zarr")
 
 
 class _KeepRecords(logging.Handler):
@@ -216,13 +219,7 @@ def _finish(arr: np.ndarray, affine: np.ndarray, src: str, notes: list[str], *,
                              f"(replace them in the file)")
         del finite
     arr = np.ascontiguousarray(arr)
-    affine = np.array(affine, dtype=np.float64)
-    if affine.shape != (4, 4) or not np.isfinite(affine).all():
-        raise InputError(f"{src}: the voxel-to-patient transform is not finite; the header is corrupt")
-    _check_spacing_physical(src, affine)
-    if abs(np.linalg.det(affine[:3, :3])) < 1e-12:
-        raise InputError(f"{src}: degenerate geometry (zero spacing or parallel axes); the header is corrupt")
-    affine[3] = (0.0, 0.0, 0.0, 1.0)
+    affine = _checked_affine(src, affine)
     if modality is None:
         modality, guessed_unit, more = guess_modality(name_hint or src, float(arr.min()))
         notes = notes + more
@@ -232,6 +229,112 @@ def _finish(arr: np.ndarray, affine: np.ndarray, src: str, notes: list[str], *,
         unit = "HU" if modality == "CT" else ""
     return Volume(voxels=arr, spacing=_spacing_of(affine), affine=affine, modality=modality,
                   unit=unit, source=src, notes=list(notes))
+
+
+def _checked_affine(src: str, affine) -> np.ndarray:
+    """The voxel-to-patient 4x4 as float64, refused when not finite, not physical or degenerate."""
+    affine = np.array(affine, dtype=np.float64)
+    if affine.shape != (4, 4) or not np.isfinite(affine).all():
+        raise InputError(f"{src}: the voxel-to-patient transform is not finite; the header is corrupt")
+    _check_spacing_physical(src, affine)
+    if abs(np.linalg.det(affine[:3, :3])) < 1e-12:
+        raise InputError(f"{src}: degenerate geometry (zero spacing or parallel axes); the header is corrupt")
+    affine[3] = (0.0, 0.0, 0.0, 1.0)
+    return affine
+
+
+# --------------------------------------------------------------------------------------
+# lazy volumes: memory-mapped files and chunked stores
+# --------------------------------------------------------------------------------------
+
+#: Uncompressed voxel data larger than this (bytes) is memory-mapped instead of read (.nii, .npy);
+#: the environment variable ``MRVIEWER_MMAP_BYTES`` overrides it.
+MMAP_BYTES = 1 << 30
+
+
+def mmap_threshold() -> int:
+    """Bytes of voxel data above which a raw file is memory-mapped: ``MRVIEWER_MMAP_BYTES`` or :data:`MMAP_BYTES`."""
+    text = os.environ.get("MRVIEWER_MMAP_BYTES", "").strip()
+    if not text:
+        return MMAP_BYTES
+    try:
+        value = float(text)
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError
+    except ValueError:
+        raise InputError(f"MRVIEWER_MMAP_BYTES='{text}': give a number of bytes >= 0 (unset: {MMAP_BYTES})") from None
+    return int(value)
+
+
+def _mapped_note(nbytes: int) -> str:
+    return (f"memory-mapped ({limits.fmt_bytes(nbytes)}, above the {limits.fmt_bytes(mmap_threshold())} threshold "
+            f"of MRVIEWER_MMAP_BYTES): voxels read on demand")
+
+
+def _check_mappable(src: str, nbytes: int) -> None:
+    """A memory map costs address space, not memory: refuse one beyond what RLIMIT_AS leaves."""
+    head = limits.available_memory().get("address-space limit")
+    if head is not None and nbytes > head:
+        raise InputError(f"{src}: mapping its {limits.fmt_bytes(nbytes)} of voxels needs more address space than "
+                         f"the {limits.fmt_bytes(head)} this process may still map (ulimit -v); raise the limit")
+
+
+def _modality_by_name(name: str, vmin: float | None) -> tuple[str, str, list[str]]:
+    """:func:`guess_modality` for voxels that were not read: by ``vmin`` when known, else by the name only."""
+    if vmin is not None:
+        return guess_modality(name, vmin)
+    modality, unit, _ = guess_modality(name, float("nan"))  # NaN: never HU-like, so the name decides
+    if modality != "CT":
+        return modality, unit, []
+    return modality, unit, ["file name says CT; the unit is not known without reading the voxels: left blank"]
+
+
+#: z-slices a memory-mapped volume's modality guess looks at (:func:`sampled_min`).
+SAMPLE_SLICES = 5
+
+
+def sampled_min(voxels, n: int = SAMPLE_SLICES) -> float:
+    """Minimum over ``n`` evenly spaced z-slices (the first and last included): an upper bound of the
+    volume's minimum, enough for :func:`guess_modality`'s HU-like air test (CT has air at its borders)."""
+    ks = np.unique(np.linspace(0, int(voxels.shape[0]) - 1, n).round().astype(int))
+    return float(min(np.asarray(voxels[int(k)]).min() for k in ks))
+
+
+def _finish_lazy(voxels, affine, src: str, notes: list[str], *, modality: str | None = None, unit: str | None = None,
+                 name_hint: str = "", value_range: tuple[float, float] | None = None,
+                 vmin: float | None = None) -> Volume:
+    """:func:`_finish` for voxels that are not read (a ``numpy.memmap``, a Zarr array): the same shape,
+    dtype and geometry rules, but no value is looked at. The dtype must already be final (an integer type
+    or float32); float voxels are not checked for NaN/inf (a note says so). ``value_range``, when the
+    source records one, is kept as the volume's range (no scan); the modality guess uses its minimum, else
+    ``vmin`` (e.g. :func:`sampled_min`), else the name alone."""
+    if len(voxels.shape) != 3:
+        raise InputError(f"{src}: {len(voxels.shape)}-D data of shape {tuple(voxels.shape)}; "
+                         f"mrviewer reads 3-D scalar volumes")
+    nz, ny, nx = (int(n) for n in voxels.shape)
+    _check_dims(src, (nx, ny, nz))
+    _refuse_2d(src, (nx, ny, nz))
+    dt = np.dtype(voxels.dtype)
+    if not (dt.kind in "iu" or dt == np.float32):
+        raise InputError(f"{src}: voxel type {dt} cannot be read lazily; mrviewer reads integer or float32 volumes")
+    affine = _checked_affine(src, affine)
+    notes = list(notes)
+    if dt.kind == "f":
+        notes.append("float voxels read lazily: not checked for NaN/inf")
+    if modality is None:
+        modality, guessed_unit, more = _modality_by_name(name_hint or src, vmin if value_range is None
+                                                         else value_range[0])
+        notes += more
+        if unit is None:
+            unit = guessed_unit
+    if unit is None:
+        unit = "HU" if modality == "CT" else ""
+    vol = Volume(voxels=voxels, spacing=_spacing_of(affine), affine=affine, modality=modality, unit=unit,
+                 source=src, notes=notes)
+    if value_range is not None:
+        # Volume.value_range's cache of a lazy volume's scan (mrviewer.volume), filled from the source's record
+        vol.set_value_range(*value_range)
+    return vol
 
 
 def _int_result_dtype(lo: float, hi: float, candidates) -> np.dtype | None:

@@ -1,5 +1,13 @@
 """NIfTI ``.nii`` / ``.nii.gz`` (nibabel for the header and affine; the voxels read here, sizes
-checked first), RAS turned into LPS."""
+checked first), RAS turned into LPS.
+
+An uncompressed ``.nii`` whose first volume holds more than :func:`.checks.mmap_threshold` bytes is
+memory-mapped (``numpy.memmap``, nothing read) when its stored values are the values: no scl_slope /
+scl_inter to apply (slope 1 and intercept 0, or unset) and an integer or float32 type; the modality is
+guessed from a few z-slices (:func:`.checks.sampled_min`). A scaled or
+float64 file is read and rescaled as before (the memory check then decides), with a note saying why
+it was not mapped.
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,7 +17,8 @@ import numpy as np
 from .. import limits
 from ..errors import InputError
 from ..volume import Volume
-from .checks import _check_dims, _finish, _one_line, _refuse_2d, _rescale
+from .checks import (_check_dims, _check_mappable, _finish, _finish_lazy, _mapped_note, _one_line, _refuse_2d,
+                     _rescale, mmap_threshold, sampled_min)
 
 
 _LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -53,18 +62,42 @@ def _read_nifti(path: Path, notes: list[str]) -> Volume:
         inter = 0.0
     out_item = 4 if (slope, inter) != (1.0, 0.0) else dtype.itemsize
     offset = int(img.dataobj.offset)  # img.header's vox_offset is reset to 0 by nibabel
+    affine = _LPS_FROM_RAS @ img.affine
+    nbytes = int(np.prod(shape[:3], dtype=np.int64)) * dtype.itemsize
+    if not src.lower().endswith(".gz") and nbytes > mmap_threshold():
+        if (slope, inter) == (1.0, 0.0) and (dtype.kind in "iu" or dtype == np.float32):
+            return _mapped_nifti(path, src, offset, shape, dtype, affine, hdr, notes)
+        why = f"scl_slope {slope:g} / scl_inter {inter:g} to apply" if (slope, inter) != (1.0, 0.0) else f"{dtype}"
+        notes.append(f"not memory-mapped although {limits.fmt_bytes(nbytes)} ({why}): read into memory")
     raw = _nifti_first_volume(path, src, offset, shape, dtype, copies=1 + 2 * max(out_item / dtype.itemsize, 1))
     data = _rescale(raw, slope, inter)
     del raw
     if slope != 1.0 or inter != 0.0:
         notes.append(f"applied scl_slope {slope:g}, scl_inter {inter:g} -> {data.dtype}")
-    sform, qform = int(hdr["sform_code"]), int(hdr["qform_code"])
-    if sform == 0 and qform == 0:
-        notes.append("no qform/sform in the header: orientation unknown, affine from pixdim only")
-    affine = _LPS_FROM_RAS @ img.affine
+    _orientation_note(hdr, notes)
     arr = np.ascontiguousarray(data.transpose(2, 1, 0))  # nibabel [x, y, z] -> [z, y, x]
     del data
     return _finish(arr, affine, src, notes, name_hint=src)
+
+
+def _orientation_note(hdr, notes: list[str]) -> None:
+    if int(hdr["sform_code"]) == 0 and int(hdr["qform_code"]) == 0:
+        notes.append("no qform/sform in the header: orientation unknown, affine from pixdim only")
+
+
+def _mapped_nifti(path: Path, src: str, offset: int, shape, dtype, affine, hdr, notes: list[str]) -> Volume:
+    """The first 3-D volume as a read-only ``numpy.memmap`` ``[z, y, x]``: the file's Fortran-order
+    ``[x, y, z]`` transposed, which is C-contiguous; the size is checked against the file first."""
+    total = offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    what = f"dim {' x '.join(str(d) for d in shape)} of {dtype.name} at vox_offset {offset}"
+    limits.check_fits_file(src, total, path.stat().st_size, f"the header ({what})")
+    n3 = int(np.prod(shape[:3], dtype=np.int64))
+    _check_mappable(src, n3 * dtype.itemsize)
+    mm = np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=tuple(shape[:3]), order="F")
+    notes.append(_mapped_note(n3 * dtype.itemsize))
+    _orientation_note(hdr, notes)
+    arr = mm.transpose(2, 1, 0)
+    return _finish_lazy(arr, affine, src, notes, name_hint=src, vmin=sampled_min(arr))
 
 
 def _nifti_first_volume(path: Path, src: str, offset: int, shape, dtype, copies: float) -> np.ndarray:
