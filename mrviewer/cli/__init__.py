@@ -17,6 +17,7 @@ from ..render.shaders import MODES
 from .arguments import (_add_backend_arg, _add_pre_args, _add_view_args, _add_volume_args, _color, _frames, _Parser,
                         _size, _slice_spec)
 from .commands import cmd_cache, cmd_info, cmd_preprocess, cmd_presets, cmd_view
+from .convert import add_convert_args, cmd_convert
 from .scene import _tf
 from .snapshot import _note_slow_size, cmd_snapshot
 
@@ -44,6 +45,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("cache", help="the pre-processing cache: info (entries, size, limit) or clear")
     p.add_argument("action", choices=("info", "clear"))
     p.set_defaults(func=cmd_cache)
+
+    p = sub.add_parser("convert", help="write the volume as an OME-Zarr multiscale image (NGFF 0.4, Zarr v2, LPS)")
+    _add_volume_args(p)
+    add_convert_args(p)
+    p.set_defaults(func=cmd_convert)
 
     p = sub.add_parser("snapshot", help="render one image headless (EGL) to PNG/EXR")
     _add_volume_args(p)
