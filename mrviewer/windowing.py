@@ -75,11 +75,38 @@ class Window:
         return f"W {self.width:g} L {self.level:g}"
 
 
-def _sample(voxels: np.ndarray) -> np.ndarray:
-    """A strided sample of at most about :data:`SAMPLE_VOXELS` values (every voxel when fewer)."""
-    flat = np.asarray(voxels).reshape(-1)
-    stride = max(1, flat.size // SAMPLE_VOXELS)
-    return flat[::stride]
+def _sample(voxels) -> np.ndarray:
+    """A sample of about :data:`SAMPLE_VOXELS` values (every voxel when fewer).
+
+    * in memory: every ``s``-th voxel of the flat array;
+    * a memory map: the regular sub-grid of every ``s``-th voxel per axis (only those pages are read);
+    * a chunked store (a ``chunks`` attribute): whole chunks on a regular sub-lattice of the chunk grid,
+      each chunk read once and then strided, so a store larger than memory is read only in part.
+    """
+    if isinstance(voxels, np.ndarray) and not isinstance(voxels, np.memmap):
+        flat = voxels.reshape(-1)
+        return flat[::max(1, flat.size // SAMPLE_VOXELS)]
+    shape = tuple(int(n) for n in voxels.shape)
+    n = int(np.prod(shape, dtype=np.int64))
+    chunks = getattr(voxels, "chunks", None)
+    if not chunks or isinstance(voxels, np.memmap) or n <= 4 * SAMPLE_VOXELS:
+        s = max(1, int(np.ceil((n / SAMPLE_VOXELS) ** (1.0 / 3.0))))
+        return np.asarray(voxels[::s, ::s, ::s]).reshape(-1)
+    chunks = tuple(int(c) for c in chunks)
+    grid = [-(-a // c) for a, c in zip(shape, chunks)]
+    per_chunk = int(np.prod(chunks, dtype=np.int64))
+    want = max(1, 4 * SAMPLE_VOXELS // per_chunk)                 # chunks to read (4x the sample)
+    k = max(1, int(np.floor((np.prod(grid) / want) ** (1.0 / 3.0))))
+    picks = [range(k // 2 % g, g, k) for g in grid]               # a centred sub-lattice of chunks
+    total = np.prod([len(r) for r in picks]) * per_chunk
+    s = max(1, int(np.ceil((total / SAMPLE_VOXELS) ** (1.0 / 3.0))))
+    out = []
+    for iz in picks[0]:
+        for iy in picks[1]:
+            for ix in picks[2]:
+                sel = tuple(slice(i * c, min((i + 1) * c, a)) for i, c, a in zip((iz, iy, ix), chunks, shape))
+                out.append(np.asarray(voxels[sel])[::s, ::s, ::s].reshape(-1))
+    return np.concatenate(out)
 
 
 def foreground_threshold(voxels: np.ndarray) -> float:
