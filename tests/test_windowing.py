@@ -51,8 +51,10 @@ def test_lazy_sample_reads_part_of_a_large_store_and_agrees():
     s = _sample(store)
     assert SAMPLE_VOXELS // 4 <= s.size <= 2 * SAMPLE_VOXELS
     assert store.read < 0.6 * data.size, store.read / data.size
+    # Otsu's threshold lies anywhere in the empty gap between the classes (a flat optimum), so the
+    # two thresholds are compared by the foreground they cut: the same voxels above both.
     t_mem, t_lazy = foreground_threshold(data), foreground_threshold(store)
-    assert abs(t_mem - t_lazy) < 3.0, (t_mem, t_lazy)
+    assert (data > t_mem).mean() == pytest.approx((data > t_lazy).mean(), abs=1e-4), (t_mem, t_lazy)
     p_mem, p_lazy = foreground_percentiles(data), foreground_percentiles(store)
     assert np.allclose(p_mem, p_lazy, atol=4.0), (p_mem, p_lazy)
 
