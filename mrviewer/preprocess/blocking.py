@@ -117,20 +117,33 @@ def _accum_dtype(dtype: np.dtype) -> np.dtype:
         if np.issubdtype(dtype, np.integer) else np.dtype(np.float64)
 
 
+def pad_value_for(dtype, vmin: float):
+    """The padding value of edge blocks: the volume's minimum ``vmin``, in the volume's dtype for integers."""
+    dtype = np.dtype(dtype)
+    return dtype.type(vmin) if np.issubdtype(dtype, np.integer) else vmin
+
+
+def region_blocks(region: np.ndarray, bs: int, pad_value) -> np.ndarray:
+    """A region starting at a block corner -> its blocks as one contiguous array (n, bs, bs, bs), padded.
+
+    ``region`` [z, y, x] covers ``block_grid(region.shape, bs)`` blocks; edges that are not a multiple
+    of ``bs`` (the volume's far edges) are padded with ``pad_value``. Blocks come in block order
+    (z, then y, then x) of the region's own grid.
+    """
+    gz, gy, gx = block_grid(region.shape, bs)
+    full = (gz * bs, gy * bs, gx * bs)
+    if region.shape != full:
+        padded = np.full(full, pad_value, dtype=region.dtype)
+        padded[:region.shape[0], :region.shape[1], :region.shape[2]] = region
+        region = padded
+    # (gz, bs, gy, bs, gx, bs) -> (gz, gy, gx, bs, bs, bs)
+    return np.ascontiguousarray(region.reshape(gz, bs, gy, bs, gx, bs).transpose(0, 2, 4, 1, 3, 5)) \
+        .reshape(gz * gy * gx, bs, bs, bs)
+
+
 def _slab_blocks(voxels: np.ndarray, bz: int, bs: int, grid, pad_value) -> np.ndarray:
     """Blocks of block-row ``bz`` as a contiguous array (nby*nbx, bs, bs, bs), padded."""
-    nbz, nby, nbx = grid
-    nz, ny, nx = voxels.shape
-    z0 = bz * bs
-    src = voxels[z0:z0 + bs]
-    if src.shape == (bs, nby * bs, nbx * bs):
-        slab = src
-    else:
-        slab = np.full((bs, nby * bs, nbx * bs), pad_value, dtype=voxels.dtype)
-        slab[:src.shape[0], :ny, :nx] = src
-    # (bs, nby, bs, nbx, bs) -> (nby, nbx, bs, bs, bs)
-    return np.ascontiguousarray(slab.reshape(bs, nby, bs, nbx, bs).transpose(1, 3, 0, 2, 4)) \
-        .reshape(nby * nbx, bs, bs, bs)
+    return region_blocks(voxels[bz * bs:(bz + 1) * bs], bs, pad_value)
 
 
 #: Samples per inner chunk of a block row (128 blocks of 16^3): keeps the int32 temporaries of the
@@ -156,12 +169,27 @@ def _block_bins(flat: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
     return bin_index(flat, vmin, vmax, N_BINS).astype(np.int32, copy=False)
 
 
-def _process_slab(voxels, bz, bs, grid, pad_value, vmin, vmax, n_levels, out):
-    """Pyramid levels, min/max/mean and binary histogram for one block row (in place into ``out``)."""
-    nbz, nby, nbx = grid
-    nrow = nby * nbx
-    b0 = bz * nrow
-    blocks = _slab_blocks(voxels, bz, bs, grid, pad_value)
+def block_outputs(n_blocks: int, dtype, block_size: int) -> dict:
+    """Uninitialised per-block outputs of :func:`process_blocks` for ``n_blocks`` blocks of a volume of ``dtype``."""
+    n_levels = int(np.log2(block_size)) + 1
+    ldt = _level_dtype(dtype)
+    return {
+        "bmin": np.empty(n_blocks, dtype),
+        "bmax": np.empty(n_blocks, dtype),
+        "bmean": np.empty(n_blocks, np.float32),
+        "hist": np.empty((n_blocks, N_BINS // 8), np.uint8),
+        "levels": {l: np.empty((n_blocks,) + (block_size >> l,) * 3, ldt) for l in range(1, n_levels)},
+    }
+
+
+def process_blocks(blocks: np.ndarray, vmin: float, vmax: float, n_levels: int, out: dict, start: int = 0):
+    """Pyramid levels, min/max/mean and binary histogram of ``blocks`` (n, bs, bs, bs), into ``out``.
+
+    ``out`` (:func:`block_outputs`) receives them at rows ``start .. start + n``; ``vmin``/``vmax``
+    are the volume's range (the histogram bins). Each block's result depends on that block only.
+    """
+    nrow, bs = blocks.shape[0], blocks.shape[1]
+    b0 = start
     flat = blocks.reshape(nrow, -1)
     out["bmin"][b0:b0 + nrow] = flat.min(axis=1)
     out["bmax"][b0:b0 + nrow] = flat.max(axis=1)
@@ -188,6 +216,12 @@ def _process_slab(voxels, bz, bs, grid, pad_value, vmin, vmax, n_levels, out):
             mean = acc / float(8 ** level)
             out["levels"][level][b0 + c0:b0 + c1] = np.rint(mean) if integer else mean
         out["bmean"][b0 + c0:b0 + c1] = (acc.reshape(k) / float(8 ** (n_levels - 1))).astype(np.float32)
+
+
+def _process_slab(voxels, bz, bs, grid, pad_value, vmin, vmax, n_levels, out):
+    """Pyramid levels, min/max/mean and binary histogram for one block row (in place into ``out``)."""
+    nrow = grid[1] * grid[2]
+    process_blocks(_slab_blocks(voxels, bz, bs, grid, pad_value), vmin, vmax, n_levels, out, bz * nrow)
 
 
 def build_pyramid(voxels: np.ndarray, block_size: int = 16, *, workers: int | None = None,
@@ -217,15 +251,9 @@ def build_pyramid(voxels: np.ndarray, block_size: int = 16, *, workers: int | No
     nb = int(np.prod(grid))
     n_levels = int(np.log2(bs)) + 1
     vmin, vmax = float(voxels.min()), float(voxels.max())
-    pad_value = voxels.dtype.type(vmin) if np.issubdtype(voxels.dtype, np.integer) else vmin
+    pad_value = pad_value_for(voxels.dtype, vmin)
     ldt = _level_dtype(voxels.dtype)
-    out = {
-        "bmin": np.empty(nb, voxels.dtype),
-        "bmax": np.empty(nb, voxels.dtype),
-        "bmean": np.empty(nb, np.float32),
-        "hist": np.empty((nb, N_BINS // 8), np.uint8),
-        "levels": {l: np.empty((nb,) + (bs >> l,) * 3, ldt) for l in range(1, n_levels)},
-    }
+    out = block_outputs(nb, voxels.dtype, bs)
     workers = workers or min(os.cpu_count() or 1, 8)
 
     def run(bz):

@@ -43,7 +43,7 @@ from ..blocking import BlockPyramid, block_coords, block_grid, gather_level0
 
 __all__ = ["DistortionStats", "RECONSTRUCTIONS", "DEFAULT_BINS", "MAX_BINS", "CELL_LEVEL", "CT_WINDOW",
            "distortion_stats", "default_value_range", "count_dtype", "cell_level_for", "upsample_matrix",
-           "bin_average", "cell_mean", "reconstruct_level"]
+           "bin_average", "cell_mean", "reconstruct_level", "block_stats_rows", "stats_bins", "window_range"]
 
 #: The value reconstructions v_l the statistics can be built for.
 RECONSTRUCTIONS = ("nearest", "trilinear")
@@ -221,13 +221,49 @@ def _bins(values: np.ndarray, vmin: float, vmax: float, k: int) -> np.ndarray:
 
 
 def _stats_rows(voxels, pyramid, ids, vmin, vmax, k, reconstruction):
-    """Sparse folded joint histograms of blocks ``ids`` (consecutive): (row, pair, count) arrays."""
-    bs, nl = pyramid.block_size, pyramid.n_levels
+    """Sparse folded joint histograms of blocks ``ids`` (consecutive): see :func:`block_stats_rows`."""
+    bs = pyramid.block_size
+    v0 = gather_level0(voxels, ids, bs, pyramid.pad_value).reshape(ids.size, bs ** 3)
+    levels = {level: pyramid.levels[level][ids] for level in range(1, pyramid.n_levels)}
+    return block_stats_rows(v0, levels, ids, voxels.shape, bs, vmin, vmax, k, reconstruction)
+
+
+def block_stats_rows(v0: np.ndarray, levels: dict, ids: np.ndarray, shape, block_size: int,
+                     vmin: float, vmax: float, k: int, reconstruction: str):
+    """The statistics' rows of some blocks, from their samples: the per-block-range piece of :func:`distortion_stats`.
+
+    Parameters
+    ----------
+    v0 : ndarray (n, block_size^3)
+        The blocks' level-0 samples (padded with the pyramid's pad value beyond the volume's edge).
+    levels : dict[int, ndarray]
+        Level l >= 1 -> the blocks' level-l samples (n, s, s, s), as in the pyramid.
+    ids : ndarray (n,) int
+        The blocks' ids (ascending): the rows come out sorted by block, level, then pair code.
+    shape : (nz, ny, nx)
+        The volume's shape (voxels outside it are left out of the joint histograms).
+    block_size : int
+    vmin, vmax : float
+        The range the ``k`` bins divide.
+    k : int
+    reconstruction : str
+
+    Returns
+    -------
+    row, pair, count : ndarray
+        Joint histogram entries: row ``b * n_levels + l``, folded pair code ``i * k + j``, voxel count.
+    cell_row, cell_bin, cell_count : ndarray
+        Cell histogram entries (:func:`_cell_rows`).
+
+    Each block's entries depend on that block's samples only, so any grouping of blocks gives the
+    same rows.
+    """
+    bs = block_size
+    nl = int(np.log2(bs)) + 1
     n = ids.size
     nvox = bs ** 3
-    v0 = gather_level0(voxels, ids, bs, pyramid.pad_value).reshape(n, nvox)
     b0 = _bins(v0, vmin, vmax, k)
-    inside = _inside_mask(ids, voxels.shape, bs)
+    inside = _inside_mask(ids, shape, bs)
     drop = None if inside is None else ~inside.reshape(n, nvox)
     # Joint bins of all levels >= 1; cells laid out block-major, then level, then (i, j) within
     # the block's own bin range [lo, hi] (R^2 cells): one bincount, rows come out sorted.
@@ -236,7 +272,7 @@ def _stats_rows(voxels, pyramid, ids, vmin, vmax, k, reconstruction):
     hi = np.empty((n, nlv), np.int64)
     lv_bins = np.empty((nlv, n, nvox), np.int32)
     for level in range(1, nl):
-        vl = reconstruct_level(pyramid.levels[level][ids], bs, level, reconstruction).reshape(n, nvox)
+        vl = reconstruct_level(levels[level], bs, level, reconstruction).reshape(n, nvox)
         bl = _bins(vl, vmin, vmax, k)
         lv_bins[level - 1] = bl
         lo[:, level - 1] = np.minimum(b0.min(axis=1), bl.min(axis=1))
@@ -288,6 +324,19 @@ def _cell_rows(b0: np.ndarray, ids: np.ndarray, block_size: int, k: int):
     return ids[blk].astype(np.int64) * e ** 3 + loc, b.astype(np.uint8), cnt
 
 
+def stats_bins(n_bins: int, reconstruction: str, data_range, value_range=None):
+    """Checked parameters of :func:`distortion_stats`: (k, (vmin, vmax) of the bins, data_range as floats)."""
+    _check_reconstruction(reconstruction)
+    k = int(n_bins)
+    if not 2 <= k <= MAX_BINS:
+        raise ValueError(f"n_bins must be in 2..{MAX_BINS}, got {n_bins}")
+    data_range = tuple(float(v) for v in data_range)
+    vmin, vmax = data_range if value_range is None else (float(value_range[0]), float(value_range[1]))
+    if not (data_range[0] <= vmin <= vmax <= data_range[1]):
+        raise ValueError(f"value_range {value_range} must lie within the volume's range {data_range}")
+    return k, (vmin, vmax), data_range
+
+
 def distortion_stats(voxels: np.ndarray, pyramid: BlockPyramid, n_bins: int = DEFAULT_BINS,
                      reconstruction: str = "trilinear", *, value_range=None,
                      workers: int | None = None) -> DistortionStats:
@@ -316,16 +365,9 @@ def distortion_stats(voxels: np.ndarray, pyramid: BlockPyramid, n_bins: int = DE
     Vectorized per chunk of blocks: one reconstruction per level (matrix products), one
     ``bincount`` over the blocks' own bin ranges, one ``flatnonzero``. No loop over blocks or voxels.
     """
-    _check_reconstruction(reconstruction)
-    k = int(n_bins)
-    if not 2 <= k <= MAX_BINS:
-        raise ValueError(f"n_bins must be in 2..{MAX_BINS}, got {n_bins}")
     if tuple(voxels.shape) != tuple(pyramid.shape):
         raise ValueError(f"voxels {voxels.shape} are not the pyramid's volume {pyramid.shape}")
-    data_range = tuple(float(v) for v in pyramid.value_range)
-    vmin, vmax = data_range if value_range is None else (float(value_range[0]), float(value_range[1]))
-    if not (data_range[0] <= vmin <= vmax <= data_range[1]):
-        raise ValueError(f"value_range {value_range} must lie within the volume's range {data_range}")
+    k, (vmin, vmax), data_range = stats_bins(n_bins, reconstruction, pyramid.value_range, value_range)
     nb, nl, bs = pyramid.n_blocks, pyramid.n_levels, pyramid.block_size
     chunks = [np.arange(c0, min(c0 + _CHUNK_BLOCKS, nb)) for c0 in range(0, nb, _CHUNK_BLOCKS)]
     workers = workers or min(os.cpu_count() or 1, 8)
@@ -428,7 +470,12 @@ def default_value_range(pyramid: BlockPyramid, modality: str = "OT") -> tuple[fl
     A head CT's -3024 HU outside-FOV fill and 15720 HU metal would otherwise stretch 256 bins to
     73 HU each; within the window they are 16 HU (measured: Spearman of fast vs exact D 0.98 -> 0.998).
     """
-    vmin, vmax = (float(v) for v in pyramid.value_range)
+    return window_range(pyramid.value_range, modality)
+
+
+def window_range(data_range, modality: str = "OT") -> tuple[float, float]:
+    """:func:`default_value_range` of a volume with value range ``data_range`` (before its pyramid exists)."""
+    vmin, vmax = (float(v) for v in data_range)
     if str(modality).upper() == "CT":
         lo, hi = max(vmin, CT_WINDOW[0]), min(vmax, CT_WINDOW[1])
         if lo < hi:

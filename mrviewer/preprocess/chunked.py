@@ -1,0 +1,332 @@
+"""The TF-independent pre-processing of a volume per chunk on a Dask array (out of core).
+
+:func:`build_pyramid_chunked` gives the same :class:`~mrviewer.preprocess.blocking.BlockPyramid`
+as :func:`~mrviewer.preprocess.blocking.build_pyramid` followed by
+:func:`~mrviewer.preprocess.pipeline.add_distortion_stats`, bit for bit, for a volume that does not
+fit in memory: a ``numpy.memmap``, a ``zarr.Array`` or any [z, y, x] array-like.
+
+1. The source becomes a ``dask.array`` with block-aligned chunks of ``chunk_blocks`` blocks per axis
+   (:func:`mrviewer.preprocess.dask_runner.as_dask`; the source's own chunks may be small and unaligned).
+2. One pass over the chunks gives the volume's range: its minimum is the pad value of edge blocks
+   (:func:`~mrviewer.preprocess.blocking.pad_value_for`), min and max bound the histograms' bins.
+3. One task per chunk (:func:`process_chunk`) cuts the chunk into its blocks
+   (:func:`~mrviewer.preprocess.blocking.region_blocks`, padded as ``build_pyramid`` pads) and runs the
+   in-memory per-block pieces on them: :func:`~mrviewer.preprocess.blocking.process_blocks` (levels
+   1..L, bmin, bmax, bmean, bit-packed binary histograms) and
+   :func:`~mrviewer.preprocess.lod.statistics.block_stats_rows` (joint and cell histograms). A block's
+   results depend on its own samples only, so no chunking can change them.
+4. A :class:`ChunkResult` holds its blocks' ids (ascending; a box of the block grid) and their results
+   in that order. :class:`ChunkCollector` copies the dense arrays into preallocated outputs by block
+   box and appends the sparse statistics in block order, one band of chunks (those sharing a z index:
+   a contiguous range of block ids) as soon as the band is complete; a chunk's statistics wait until
+   then and are dropped once appended, so every entry is held once (plus the band being appended).
+
+Schedulers and progress: :mod:`mrviewer.preprocess.dask_runner` (threaded by default, dask.distributed
+on request; the same graph on both).
+
+Memory: a few chunks per worker (a 64^3 int16 chunk is 512 KiB, its statistics' temporaries a few
+tens of MB: :data:`STATS_BLOCKS`), plus the outputs, plus one band's statistics while it is appended
+and up to a quarter of the statistics as the appended arrays' spare capacity.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+import itertools
+import threading
+
+import numpy as np
+
+from .blocking import (BlockPyramid, _level_dtype, block_grid, block_outputs, check_block_size, pad_value_for,
+                       process_blocks, region_blocks)
+from .lod.statistics import (DEFAULT_BINS, DistortionStats, block_stats_rows, cell_level_for, count_dtype,
+                             stats_bins, window_range)
+from .dask_runner import SCHEDULER_ENV, as_dask, chunk_tasks, dask_scheduler, run_chunks
+
+__all__ = ["build_pyramid_chunked", "process_chunk", "ChunkSpec", "ChunkResult", "ChunkCollector", "SCHEDULER_ENV"]
+
+#: Blocks per statistics call inside a chunk (any grouping gives the same rows). Its dense bincount over the
+#: blocks' bin ranges dominates a worker's memory: on the 256^3 CT phantom (sync scheduler, traced peak incl.
+#: 23 MiB of outputs) 64 blocks: 95 MiB, 32: 58 MiB, 16: 42 MiB, 8: 35 MiB, at equal time (2.9-3.9 s, noisy VM).
+STATS_BLOCKS = 16
+
+
+@dataclass(frozen=True)
+class ChunkSpec:
+    """What every chunk task needs: the volume's geometry, its range and the statistics' parameters."""
+
+    block_size: int
+    grid: tuple[int, int, int]
+    shape: tuple[int, int, int]
+    chunk_blocks: int
+    vmin: float
+    vmax: float
+    pad_value: float
+    #: (k, bins' vmin, bins' vmax, reconstruction), or None without statistics.
+    stats: tuple | None = None
+
+    @property
+    def n_levels(self) -> int:
+        return int(np.log2(self.block_size)) + 1
+
+    @property
+    def cells_per_block(self) -> int:
+        return (self.block_size >> cell_level_for(self.block_size)) ** 3
+
+
+@dataclass
+class ChunkResult:
+    """The results of one chunk's blocks, in the order of ``ids`` (ascending global block ids).
+
+    The blocks are the box ``origin`` (bz, by, bx) + ``blocks_shape`` of the block grid, so ``ids`` are
+    ``blocks_shape[0] * blocks_shape[1]`` runs of ``blocks_shape[2]`` consecutive ids.
+    ``levels``, ``bmin``, ``bmax``, ``bmean``, ``hist``: as :class:`BlockPyramid`'s rows ``ids``.
+    Statistics (None without): ``row_nnz`` (n * n_levels,) the joint-histogram entries of each
+    (block, level) row ``ids[i] * n_levels + l``, followed in ``pair``/``count`` row by row;
+    ``cell_nnz`` (n * cells_per_block,) and ``cell_bin``/``cell_count`` likewise for the cells.
+    """
+
+    index: tuple[int, int, int]
+    origin: tuple[int, int, int]
+    blocks_shape: tuple[int, int, int]
+    ids: np.ndarray
+    levels: dict
+    bmin: np.ndarray
+    bmax: np.ndarray
+    bmean: np.ndarray
+    hist: np.ndarray
+    row_nnz: np.ndarray | None = None
+    pair: np.ndarray | None = None
+    count: np.ndarray | None = None
+    cell_nnz: np.ndarray | None = None
+    cell_bin: np.ndarray | None = None
+    cell_count: np.ndarray | None = None
+
+
+def chunk_block_ids(index, region_shape, spec: ChunkSpec) -> np.ndarray:
+    """Global ids (ascending) of the blocks of chunk ``index`` (chunk grid z, y, x) of shape ``region_shape``."""
+    cg = block_grid(region_shape, spec.block_size)
+    o = [int(i) * spec.chunk_blocks for i in index]
+    nbz, nby, nbx = spec.grid
+    b = (((o[0] + np.arange(cg[0]))[:, None, None] * nby + (o[1] + np.arange(cg[1]))[None, :, None]) * nbx
+         + (o[2] + np.arange(cg[2]))[None, None, :])
+    return b.ravel().astype(np.int64)
+
+
+def _rows(ids: np.ndarray, per_block: int) -> np.ndarray:
+    """The rows ``id * per_block + r`` (r < per_block) of blocks ``ids``, ascending with ``ids``."""
+    return (ids[:, None] * per_block + np.arange(per_block)).ravel()
+
+
+def _row_counts(entry_rows: np.ndarray, ids: np.ndarray, per_block: int) -> np.ndarray:
+    """Entries per row of blocks ``ids``, from the sorted rows of the entries."""
+    rows = _rows(ids, per_block)
+    return np.bincount(np.searchsorted(rows, entry_rows), minlength=rows.size).astype(np.int32)
+
+
+def process_chunk(region, index, spec: ChunkSpec) -> ChunkResult:
+    """The pyramid, block meta-data and (with ``spec.stats``) LOD statistics of one block-aligned chunk."""
+    region = np.asarray(region)
+    bs, nl = spec.block_size, spec.n_levels
+    ids = chunk_block_ids(index, region.shape, spec)
+    blocks = region_blocks(region, bs, spec.pad_value)
+    out = block_outputs(ids.size, region.dtype, bs)
+    process_blocks(blocks, spec.vmin, spec.vmax, nl, out)
+    res = ChunkResult(index=tuple(int(i) for i in index), origin=tuple(int(i) * spec.chunk_blocks for i in index),
+                      blocks_shape=block_grid(region.shape, bs), ids=ids, levels=out["levels"], bmin=out["bmin"],
+                      bmax=out["bmax"], bmean=out["bmean"], hist=out["hist"])
+    if spec.stats is None:
+        return res
+    k, lo, hi, reconstruction = spec.stats
+    parts = []
+    for c0 in range(0, ids.size, STATS_BLOCKS):
+        c1 = min(c0 + STATS_BLOCKS, ids.size)
+        levels = {level: a[c0:c1] for level, a in out["levels"].items()}
+        parts.append(block_stats_rows(blocks[c0:c1].reshape(c1 - c0, -1), levels, ids[c0:c1], spec.shape, bs,
+                                      lo, hi, k, reconstruction))
+    cat = [np.concatenate([p[i] for p in parts]) for i in range(6)]
+    res.row_nnz = _row_counts(cat[0], ids, nl)
+    res.pair, res.count = cat[1], cat[2].astype(count_dtype(bs))
+    res.cell_nnz = _row_counts(cat[3], ids, spec.cells_per_block)
+    res.cell_bin, res.cell_count = cat[4], cat[5].astype(np.uint16)
+    return res
+
+
+def chunk_range(region) -> tuple[float, float]:
+    """(min, max) of one chunk, as the volume's dtype gives them."""
+    region = np.asarray(region)
+    return region.min(), region.max()
+
+
+class _Growable:
+    """A 1-D array appended to in place (``ndarray.resize``: realloc, no second copy held)."""
+
+    def __init__(self, dtype):
+        self.buf = np.zeros(0, dtype)
+        self.n = 0
+
+    def reserve(self, m: int) -> np.ndarray:
+        """The next ``m`` elements (a view; valid until the next call); they count as filled."""
+        need = self.n + m
+        if need > self.buf.size:
+            self.buf.resize(max(need, self.buf.size + self.buf.size // 4), refcheck=False)
+        view = self.buf[self.n:need]
+        self.n = need
+        return view
+
+    def take(self) -> np.ndarray:
+        self.buf.resize(self.n, refcheck=False)
+        return self.buf
+
+
+def _append_band(target: list, nnz: np.ndarray, r0: int, parts: list) -> None:
+    """Append the entries of the band's rows ``r0 .. r0 + nnz.size`` (per-row counts ``nnz``) in row order.
+
+    ``parts``: (rows of the part's blocks, their counts, [arrays, one per ``target`` _Growable]).
+    """
+    start = np.zeros(nnz.size, np.int64)
+    np.cumsum(nnz[:-1], out=start[1:])
+    views = [g.reserve(int(nnz.sum())) for g in target]
+    for rows, counts, arrays in parts:
+        own = np.zeros(counts.size, np.int64)
+        np.cumsum(counts[:-1], out=own[1:])
+        dest = np.repeat(start[rows - r0] - own, counts) + np.arange(int(counts.sum()))
+        for v, a in zip(views, arrays):
+            v[dest] = a
+
+
+class ChunkCollector:
+    """Stores each :class:`ChunkResult` into the whole volume's outputs (thread-safe ``add``)."""
+
+    def __init__(self, spec: ChunkSpec, dtype, chunk_grid: tuple[int, int, int]):
+        self.spec, self.chunk_grid = spec, chunk_grid
+        nb = int(np.prod(spec.grid))
+        self.out = block_outputs(nb, dtype, spec.block_size)
+        self.lock = threading.Lock()
+        self.done = 0
+        if spec.stats is not None:
+            nl, nc = spec.n_levels, spec.cells_per_block
+            self.row_nnz = np.zeros(nb * nl + 1, np.int64)      # shifted by one: cumsum -> indptr
+            self.cell_nnz = np.zeros(nb * nc + 1, np.int64)
+            self.pairs = [_Growable(np.uint16), _Growable(count_dtype(spec.block_size))]
+            self.cells = [_Growable(np.uint8), _Growable(np.uint16)]
+            self.pending: dict[int, list] = {}
+            self.next_band = 0
+
+    def add(self, res: ChunkResult) -> None:
+        with self.lock:
+            ids = res.ids
+            box = tuple(slice(o, o + n) for o, n in zip(res.origin, res.blocks_shape))
+            dense = [(self.out[n], getattr(res, n)) for n in ("bmin", "bmax", "bmean", "hist")]
+            for target, a in dense + [(self.out["levels"][lv], a) for lv, a in res.levels.items()]:
+                self._grid(target)[box] = a.reshape(res.blocks_shape + a.shape[1:])   # a strided box copy
+            self.done += 1
+            if self.spec.stats is None:
+                return
+            self.row_nnz[1 + _rows(ids, self.spec.n_levels)] = res.row_nnz
+            self.cell_nnz[1 + _rows(ids, self.spec.cells_per_block)] = res.cell_nnz
+            self.pending.setdefault(res.index[0], []).append(
+                (ids, (res.row_nnz, (res.pair, res.count)), (res.cell_nnz, (res.cell_bin, res.cell_count))))
+            band = self.chunk_grid[1] * self.chunk_grid[2]
+            while len(self.pending.get(self.next_band, ())) == band:
+                self._flush(self.pending.pop(self.next_band))
+                self.next_band += 1
+
+    def _grid(self, a: np.ndarray) -> np.ndarray:
+        """A per-block output (n_blocks, ...) as a view (nbz, nby, nbx, ...)."""
+        return a.reshape(tuple(self.spec.grid) + a.shape[1:])
+
+    def _flush(self, parts: list) -> None:
+        """Append one complete band of chunks (a contiguous range of block ids) to the sparse outputs."""
+        nbz, nby, nbx = self.spec.grid
+        b0 = self.next_band * self.spec.chunk_blocks * nby * nbx
+        b1 = min((self.next_band + 1) * self.spec.chunk_blocks, nbz) * nby * nbx
+        for target, per, nnz, i in ((self.pairs, self.spec.n_levels, self.row_nnz, 1),
+                                    (self.cells, self.spec.cells_per_block, self.cell_nnz, 2)):
+            _append_band(target, nnz[1 + b0 * per:1 + b1 * per], b0 * per,
+                         [(_rows(p[0], per),) + p[i] for p in parts])
+
+    def stats(self, integer: bool) -> DistortionStats:
+        """The assembled :class:`DistortionStats` (every band appended)."""
+        spec = self.spec
+        if self.next_band != self.chunk_grid[0] or self.pending:
+            raise RuntimeError(f"statistics of {self.chunk_grid[0] - self.next_band} chunk bands missing")
+        k, lo, hi, reconstruction = spec.stats
+        indptr, cell_indptr = np.cumsum(self.row_nnz), np.cumsum(self.cell_nnz)
+        pair, count = (g.take() for g in self.pairs)
+        cell_bin, cell_count = (g.take() for g in self.cells)
+        return DistortionStats(n_bins=k, value_range=(lo, hi), data_range=(spec.vmin, spec.vmax), integer=integer,
+                               reconstruction=reconstruction, block_size=spec.block_size,
+                               n_blocks=int(np.prod(spec.grid)), n_levels=spec.n_levels, indptr=indptr, pair=pair,
+                               count=count, bmin=self.out["bmin"], bmax=self.out["bmax"],
+                               cell_level=cell_level_for(spec.block_size), cell_indptr=cell_indptr,
+                               cell_bin=cell_bin, cell_count=cell_count)
+
+
+def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, scheduler=None, progress: bool = True,
+                          modality: str = "OT", n_bins: int = DEFAULT_BINS, reconstruction: str = "trilinear",
+                          value_range=None, chunk_blocks: int = 4) -> BlockPyramid:
+    """:func:`~mrviewer.preprocess.blocking.build_pyramid` (+ the LOD statistics) per chunk on a Dask array.
+
+    Parameters
+    ----------
+    voxels : array-like [z, y, x]
+        numpy array, ``numpy.memmap``, ``zarr.Array``, dask array, or anything ``dask.array.from_array`` reads.
+    block_size : int
+        Block edge in voxels (power of two, default 16).
+    stats : bool
+        Also build ``distortion_stats`` as :func:`~mrviewer.preprocess.pipeline.add_distortion_stats`
+        does (``n_bins`` bins over :func:`~mrviewer.preprocess.lod.statistics.window_range` of
+        ``modality``, ``reconstruction``).
+    scheduler : None, str or dask.distributed.Client
+        See :func:`mrviewer.preprocess.dask_runner.dask_scheduler` (default ``$MRVIEWER_DASK_SCHEDULER``,
+        else the threaded scheduler).
+    progress : bool
+        tqdm bars on stderr (off when stderr is not a terminal).
+    value_range : (min, max), optional
+        The volume's exact minimum and maximum when known (e.g. ``Volume.value_range``): saves the
+        range pass. A wrong range gives a wrong pyramid.
+    chunk_blocks : int
+        Chunk edge in blocks (default 4: 64^3 voxels for 16^3 blocks).
+
+    Returns
+    -------
+    BlockPyramid
+        Equal array by array (values and dtypes) to ``build_pyramid(np.asarray(voxels), block_size)``
+        with ``add_distortion_stats``, whatever the source's chunking.
+    """
+    bs = check_block_size(block_size)
+    if len(getattr(voxels, "shape", ())) != 3:
+        raise ValueError("voxels must be a 3-D array [z, y, x]")
+    cb = int(chunk_blocks)
+    if cb < 1:
+        raise ValueError(f"chunk_blocks must be >= 1, got {chunk_blocks}")
+    shape = tuple(int(n) for n in voxels.shape)
+    dtype = np.dtype(voxels.dtype)
+    grid = block_grid(shape, bs)
+    x = as_dask(voxels, cb * bs)
+    chunk_grid = tuple(len(c) for c in x.chunks)
+    with dask_scheduler(scheduler) as (client, local):
+        regions = x.to_delayed().ravel().tolist()
+        index = list(itertools.product(*(range(n) for n in chunk_grid)))
+        if value_range is None:
+            ranges = []
+            run_chunks(chunk_tasks(chunk_range, regions), ranges.append, client, local, "value range", progress)
+            vmin, vmax = float(min(r[0] for r in ranges)), float(max(r[1] for r in ranges))
+        else:
+            vmin, vmax = float(value_range[0]), float(value_range[1])
+        st = None
+        if stats:
+            k, (lo, hi), _ = stats_bins(n_bins, reconstruction, (vmin, vmax), window_range((vmin, vmax), modality))
+            st = (k, lo, hi, reconstruction)
+        spec = ChunkSpec(block_size=bs, grid=grid, shape=shape, chunk_blocks=cb, vmin=vmin, vmax=vmax,
+                         pad_value=pad_value_for(dtype, vmin), stats=st)
+        sink = ChunkCollector(spec, dtype, chunk_grid)
+        tasks = chunk_tasks(process_chunk, regions, index, spec)
+        run_chunks(tasks, sink.add, client, local, "blocks + statistics" if stats else "blocks", progress)
+    out = sink.out
+    pyr = BlockPyramid(block_size=bs, grid=grid, shape=shape, dtype=_level_dtype(dtype),
+                       pad_value=float(spec.pad_value), value_range=(vmin, vmax), levels=out["levels"],
+                       bmin=out["bmin"], bmax=out["bmax"], bmean=out["bmean"], hist=out["hist"])
+    if stats:
+        pyr.distortion_stats = sink.stats(bool(np.issubdtype(dtype, np.integer)))
+    return pyr
