@@ -75,7 +75,7 @@ class Window:
         return f"W {self.width:g} L {self.level:g}"
 
 
-def _sample(voxels) -> np.ndarray:
+def sample_voxels(voxels) -> np.ndarray:
     """A sample of about :data:`SAMPLE_VOXELS` values (every voxel when fewer).
 
     * in memory: every ``s``-th voxel of the flat array;
@@ -115,7 +115,7 @@ def foreground_threshold(voxels: np.ndarray) -> float:
     A constant volume has no foreground split: its value is returned.
     """
     from skimage.filters import threshold_otsu
-    s = _sample(voxels)
+    s = sample_voxels(voxels)
     lo, hi = float(s.min()), float(s.max())
     if hi <= lo:
         return lo
@@ -128,7 +128,7 @@ def foreground_percentiles(voxels: np.ndarray, q=DEFAULT_PERCENTILES, threshold:
     ``threshold`` defaults to :func:`foreground_threshold`; when no voxel lies above it (a
     constant volume) the percentiles of all voxels are returned.
     """
-    s = _sample(voxels)
+    s = sample_voxels(voxels)
     t = foreground_threshold(voxels) if threshold is None else float(threshold)
     fg = s[s > t]
     return np.percentile((fg if fg.size else s).astype(np.float64), q)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mrviewer.windowing import SAMPLE_VOXELS, Window, _sample, default_window, foreground_percentiles, \
+from mrviewer.windowing import SAMPLE_VOXELS, Window, sample_voxels, default_window, foreground_percentiles, \
     foreground_threshold
 from mrviewer.volume import Volume
 
@@ -48,7 +48,7 @@ def test_lazy_sample_reads_part_of_a_large_store_and_agrees():
     and its threshold and percentiles agree with the in-memory ones to a bin or two."""
     data = _two_class((192, 200, 208))
     store = CountingStore(data, (32, 32, 32))
-    s = _sample(store)
+    s = sample_voxels(store)
     assert SAMPLE_VOXELS // 4 <= s.size <= 2 * SAMPLE_VOXELS
     assert store.read < 0.6 * data.size, store.read / data.size
     # Otsu's threshold lies anywhere in the empty gap between the classes (a flat optimum), so the

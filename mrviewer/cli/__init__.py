@@ -103,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if getattr(args, "scheduler", None):
+        from ..preprocess.dask_runner import SCHEDULER_ENV
+        os.environ[SCHEDULER_ENV] = args.scheduler     # read by preprocess.dask_runner.dask_scheduler
     try:
         return int(args.func(args) or 0)
     except InputError as exc:

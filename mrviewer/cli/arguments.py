@@ -84,6 +84,10 @@ def _add_pre_args(p: argparse.ArgumentParser) -> None:
                         "(default: the volume's own window)")
     p.add_argument("--level", type=_finite, default=None, metavar="L",
                    help="grey-scale window centre in the data's unit (default: the volume's own window)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="the Dask scheduler of the out-of-core pre-processing of memory-mapped or Zarr volumes: "
+                        "tcp://HOST:PORT (dask.distributed), threads (default) or sync; also "
+                        "$MRVIEWER_DASK_SCHEDULER")
     p.add_argument("--crop", default=None, metavar="X0:X1,Y0:Y1,Z0:Z1",
                    help="render only inside a box: fractions 0..1 of the L-R, A-P, I-S extent (0 = right, "
                         "anterior, inferior), or LPS mm with a trailing mm (write --crop=-100:100,...mm)")

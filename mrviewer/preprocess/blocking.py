@@ -279,8 +279,18 @@ def block_coords(block_ids: np.ndarray, grid) -> np.ndarray:
     return np.stack([b % nbx, (b // nbx) % nby, b // (nbx * nby)], axis=1)
 
 
-def gather_level0(voxels: np.ndarray, block_ids: np.ndarray, block_size: int, pad_value) -> np.ndarray:
-    """Level-0 samples of the given blocks, (k, bs, bs, bs), padded beyond the volume's edge."""
+#: Chunk edge, in blocks, of the reads of :func:`gather_level0` from a chunked store.
+GATHER_CHUNK_BLOCKS = 4
+
+
+def gather_level0(voxels, block_ids: np.ndarray, block_size: int, pad_value) -> np.ndarray:
+    """Level-0 samples of the given blocks, (k, bs, bs, bs), padded beyond the volume's edge.
+
+    ``voxels`` is a numpy array or memory map (one fancy-indexed gather), or a chunked store such as a
+    ``zarr.Array`` (:func:`_gather_from_store`: only the regions holding the blocks are read).
+    """
+    if not isinstance(voxels, np.ndarray):
+        return _gather_from_store(voxels, np.asarray(block_ids), block_size, pad_value)
     bs = block_size
     grid = block_grid(voxels.shape, bs)
     c = block_coords(block_ids, grid)
@@ -295,6 +305,35 @@ def gather_level0(voxels: np.ndarray, block_ids: np.ndarray, block_size: int, pa
     outside = (zi >= nz)[:, :, None, None] | (yi >= ny)[:, None, :, None] | (xi >= nx)[:, None, None, :]
     if outside.any():
         out[np.broadcast_to(outside, out.shape)] = pad_value
+    return out
+
+
+def _gather_from_store(voxels, block_ids: np.ndarray, block_size: int, pad_value) -> np.ndarray:
+    """:func:`gather_level0` from a store read by slicing: the blocks grouped by the box of
+    ``GATHER_CHUNK_BLOCKS``^3 blocks they lie in, each box's bounding region of wanted blocks read once
+    (one slicing read), the blocks cut from it by one fancy index."""
+    bs = block_size
+    grid = block_grid(voxels.shape, bs)
+    out = np.empty((block_ids.size, bs, bs, bs), dtype=voxels.dtype)
+    if block_ids.size == 0:
+        return out
+    c = block_coords(block_ids, grid)[:, ::-1]                    # (bz, by, bx)
+    box = c // GATHER_CHUNK_BLOCKS
+    keys = (box[:, 0] * (grid[1] + 1) + box[:, 1]) * (grid[2] + 1) + box[:, 2]
+    order = np.argsort(keys, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(keys[order]) != 0])
+    shape = np.array(voxels.shape)
+    r = np.arange(bs)
+    for s0, s1 in zip(starts, np.r_[starts[1:], order.size]):
+        sel = order[s0:s1]
+        lo, hi = c[sel].min(axis=0), c[sel].max(axis=0) + 1       # the wanted blocks' bounding box
+        v0, v1 = lo * bs, np.minimum(hi * bs, shape)
+        region = np.full(tuple((hi - lo) * bs), pad_value, dtype=voxels.dtype)
+        part = np.asarray(voxels[v0[0]:v1[0], v0[1]:v1[1], v0[2]:v1[2]])
+        region[:part.shape[0], :part.shape[1], :part.shape[2]] = part
+        rel = (c[sel] - lo) * bs
+        out[sel] = region[(rel[:, 0, None] + r)[:, :, None, None], (rel[:, 1, None] + r)[:, None, :, None],
+                          (rel[:, 2, None] + r)[:, None, None, :]]
     return out
 
 

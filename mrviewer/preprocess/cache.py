@@ -119,14 +119,44 @@ def _hash_bytes(buf: memoryview, workers: int = 4) -> bytes:
     return hashlib.sha256(b"".join(digests)).digest()
 
 
-def fingerprint(voxels: np.ndarray, spacing, affine, block_size: int) -> str:
-    """Cache key of a volume's pre-processing (hex string)."""
-    arr = np.ascontiguousarray(voxels)
+#: Bytes of voxels hashed per slab of a chunked store (:func:`fingerprint`).
+STREAM_SLAB_BYTES = 64 << 20
+
+
+def _hash_slabs(voxels) -> bytes:
+    """SHA-256 over the per-slab SHA-256s of a chunked store's voxels, z-slabs of whole chunks of about
+    :data:`STREAM_SLAB_BYTES` (each chunk read once; memory: one slab)."""
+    nz = int(voxels.shape[0])
+    slice_bytes = max(1, int(np.prod(voxels.shape[1:], dtype=np.int64)) * np.dtype(voxels.dtype).itemsize)
+    step = max(1, STREAM_SLAB_BYTES // slice_bytes)
+    cz = (getattr(voxels, "chunks", None) or (1,))[0]
+    step = max(int(cz), step // int(cz) * int(cz))
     h = hashlib.sha256()
-    h.update(_hash_bytes(memoryview(arr).cast("B")))
-    meta = {"shape": list(arr.shape), "dtype": arr.dtype.str, "spacing": [round(float(s), 9) for s in spacing],
+    for z0 in range(0, nz, step):
+        h.update(_hash_bytes(memoryview(np.ascontiguousarray(voxels[z0:z0 + step])).cast("B")))
+    return h.digest()
+
+
+def fingerprint(voxels, spacing, affine, block_size: int) -> str:
+    """Cache key of a volume's pre-processing (hex string).
+
+    In-memory arrays and memory maps are hashed whole (a memory map page by page, not copied); a
+    chunked store (a ``zarr.Array``) slab by slab (:func:`_hash_slabs`), so the same voxels in a store
+    get another key than in memory.
+    """
+    h = hashlib.sha256()
+    if isinstance(voxels, np.ndarray):
+        h.update(_hash_bytes(memoryview(np.ascontiguousarray(voxels)).cast("B")))
+        stream = False
+    else:
+        h.update(_hash_slabs(voxels))
+        stream = True
+    meta = {"shape": list(voxels.shape), "dtype": np.dtype(voxels.dtype).str,
+            "spacing": [round(float(s), 9) for s in spacing],
             "affine": [round(float(v), 9) for v in np.asarray(affine).ravel()], "block": int(block_size),
             "bins": N_BINS, "version": FORMAT_VERSION}
+    if stream:
+        meta["stream"] = True
     h.update(json.dumps(meta, sort_keys=True).encode())
     return h.hexdigest()
 

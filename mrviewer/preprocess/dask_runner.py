@@ -94,7 +94,11 @@ def dask_scheduler(scheduler=None):
         elif s.lower() in ("sync", "synchronous", "single-threaded"):
             yield None, "sync"
         elif "://" in s:
-            from distributed import Client
+            try:
+                from distributed import Client
+            except ImportError:
+                raise InputError(f"Dask scheduler {s}: dask.distributed is not installed; "
+                                 "pip install 'mrviewer[cluster]' (or distributed)") from None
             try:
                 client = Client(s, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
             except (OSError, TimeoutError, ValueError) as exc:

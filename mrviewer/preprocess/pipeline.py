@@ -84,13 +84,21 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
         pyr = _cache.load(key, shape=volume.voxels.shape, dtype=volume.voxels.dtype, block_size=block_size)
         if pyr is not None and (pyr.distortion_stats is not None or not distortion):
             return pyr, "hit", str(_cache.entry_path(key))
-    if pyr is None:
+    if pyr is not None and distortion and pyr.distortion_stats is None and not volume.in_memory:
+        pyr = None      # a lazy volume's statistics come with its chunked build, not from reading it whole
+    if pyr is None and not volume.in_memory:
+        # A memory map or a chunked store: per chunk on Dask (preprocess/chunked.py), with the
+        # statistics in the same pass; the scheduler from $MRVIEWER_DASK_SCHEDULER (--scheduler).
+        from .chunked import build_pyramid_chunked
+        pyr = build_pyramid_chunked(volume.voxels, block_size, stats=distortion, modality=volume.modality,
+                                    value_range=volume.value_range, progress=progress)
+    elif pyr is None:
         from tqdm import tqdm
         nbz = -(-volume.voxels.shape[0] // block_size)
         with tqdm(total=nbz, desc="blocking + pyramid", unit="block row", file=sys.stderr,
                   disable=None if progress else True, leave=False) as bar:
             pyr = build_pyramid(volume.voxels, block_size, progress=bar.update)
-    if distortion:
+    if distortion and pyr.distortion_stats is None:
         add_distortion_stats(volume, pyr)
     if not use_cache:
         return pyr, "off", None

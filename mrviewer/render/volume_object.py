@@ -189,6 +189,9 @@ class VolumeRenderObject:
     def full_texture(self):
         """The whole volume as one 3-D texture (uploaded on first use)."""
         if self._full is None:
+            if not self.volume.in_memory and self.volume.nbytes > (1 << 30):
+                raise InputError(f"{self.volume.source}: mode full uploads the whole volume "
+                                 f"({self.volume.nbytes / 2**30:.1f} GiB, read lazily); use --mode nb or --mode ii")
             if max(self.dims) > self.max_texture:
                 raise InputError(f"{self.volume.source}: {self.dims} exceeds this GPU's 3-D texture limit "
                                  f"({self.max_texture}); use --mode nb or --mode ii")

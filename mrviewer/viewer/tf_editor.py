@@ -29,9 +29,14 @@ class Histogram:
     """Value histogram of a volume, fine bins over [vmin, vmax], re-binned for display."""
 
     def __init__(self, voxels: np.ndarray, vmin: float, vmax: float, bins: int = 4096, max_samples: int = 8_000_000):
-        flat = voxels.reshape(-1)
-        stride = max(1, -(-flat.size // max_samples))
-        sample = flat[::stride]
+        if isinstance(voxels, np.ndarray) and not isinstance(voxels, np.memmap):
+            flat = voxels.reshape(-1)
+            stride = max(1, -(-flat.size // max_samples))
+            sample = flat[::stride]
+        else:                          # a memory map or a chunked store: part of it (mrviewer.windowing)
+            from ..windowing import sample_voxels
+            sample = sample_voxels(voxels)
+            stride = int(np.prod(voxels.shape, dtype=np.int64)) / max(sample.size, 1)
         self.vmin, self.vmax = float(vmin), float(vmax)
         hi = self.vmax if self.vmax > self.vmin else self.vmin + 1.0
         self.counts, self.edges = np.histogram(sample, bins=bins, range=(self.vmin, hi))

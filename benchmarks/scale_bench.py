@@ -1,0 +1,139 @@
+"""Out-of-core scale figures: the phantom in memory against the same phantom from OME-Zarr.
+
+For an n^3 int16 phantom (:mod:`benchmarks.phantom`), written once as a ``.npy`` (memory-mapped
+while generated) and converted to OME-Zarr (``mrviewer.convert``, 64^3 chunks), each step runs in
+its own process so that its peak resident memory (``ru_maxrss``) is its own:
+
+* ``read``: one plain read pass over the store's level 0, slab by slab (the I/O and decompression
+  floor);
+* ``in-memory``: the ``.npy`` loaded into memory, ``build_pyramid`` and the LOD statistics;
+* ``zarr``: the store read lazily and pre-processed per chunk on Dask (threads;
+  :func:`mrviewer.preprocess.chunked.build_pyramid_chunked`, the value range from the store);
+* ``zarr-cluster``: the same on a ``dask.distributed.LocalCluster`` of 2 workers x 1 thread (with
+  ``--cluster``).
+
+    python -m benchmarks.scale_bench --n 1024 --work /tmp/scale --out results.json
+
+Prints one line per step (seconds, peak RSS) and the ratio of each to the read pass.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from benchmarks.data import write_json
+
+STEP_CODE = {
+    "read": """
+import numpy as np, time
+from mrviewer.reading import read_volume
+v = read_volume(STORE).voxels
+t = time.perf_counter()
+step = v.chunks[0]
+for z in range(0, v.shape[0], step):
+    np.asarray(v[z:z + step]).sum(dtype=np.int64)
+RESULT = {"seconds": time.perf_counter() - t}
+""",
+    "in-memory": """
+import numpy as np, time
+from mrviewer.volume import Volume
+from mrviewer.preprocess.pipeline import load_or_build_pyramid_status
+t = time.perf_counter()
+vox = np.load(NPY)
+vol = Volume(vox, (1.0, 1.0, 1.0), np.eye(4), "CT", "HU", "phantom")
+pyr, _, _ = load_or_build_pyramid_status(vol, 16, use_cache=False, progress=False)
+RESULT = {"seconds": time.perf_counter() - t, "blocks": int(pyr.n_blocks)}
+""",
+    "zarr": """
+import time
+from mrviewer.reading import read_volume
+from mrviewer.preprocess.pipeline import load_or_build_pyramid_status
+t = time.perf_counter()
+vol = read_volume(STORE)
+pyr, _, _ = load_or_build_pyramid_status(vol, 16, use_cache=False, progress=False)
+RESULT = {"seconds": time.perf_counter() - t, "blocks": int(pyr.n_blocks)}
+""",
+    "zarr-cluster": """
+import time
+from distributed import Client, LocalCluster
+from mrviewer.reading import read_volume
+from mrviewer.preprocess.chunked import build_pyramid_chunked
+with LocalCluster(n_workers=2, threads_per_worker=1, processes=True) as cluster, Client(cluster) as client:
+    t = time.perf_counter()
+    vol = read_volume(STORE)
+    pyr = build_pyramid_chunked(vol.voxels, 16, stats=True, modality=vol.modality, value_range=vol.value_range,
+                                scheduler=client, progress=False)
+    RESULT = {"seconds": time.perf_counter() - t, "blocks": int(pyr.n_blocks)}
+""",
+}
+
+WRAP = """
+import json, resource, sys
+STORE, NPY = sys.argv[1], sys.argv[2]
+{code}
+RESULT["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print("RESULT " + json.dumps(RESULT))
+"""
+
+
+def run_step(name: str, store: Path, npy: Path) -> dict:
+    proc = subprocess.run([sys.executable, "-c", WRAP.format(code=STEP_CODE[name]), str(store), str(npy)],
+                          capture_output=True, text=True)
+    line = next((l for l in proc.stdout.splitlines() if l.startswith("RESULT ")), None)
+    if proc.returncode != 0 or line is None:
+        raise SystemExit(f"step {name} failed:\n{proc.stderr[-2000:]}")
+    return json.loads(line[7:])
+
+
+def prepare(n: int, work: Path) -> tuple[Path, Path, dict]:
+    """The phantom as .npy and as OME-Zarr in ``work`` (kept between runs)."""
+    import numpy as np
+    from benchmarks.phantom import phantom_ct
+    from mrviewer.convert import convert
+    from mrviewer.volume import Volume
+    work.mkdir(parents=True, exist_ok=True)
+    npy, store = work / f"phantom{n}.npy", work / f"phantom{n}.zarr"
+    times = {}
+    if not npy.exists():
+        t = time.perf_counter()
+        mm = np.lib.format.open_memmap(npy, mode="w+", dtype=np.int16, shape=(n,) * 3)
+        phantom_ct(n, out=mm)
+        mm.flush()
+        del mm
+        times["generate_s"] = time.perf_counter() - t
+    if not store.exists():
+        t = time.perf_counter()
+        vox = np.load(npy, mmap_mode="r")
+        convert(Volume(vox, (1.0, 1.0, 1.0), np.eye(4), "CT", "HU", "phantom"), store, chunk=64, progress=False)
+        times["convert_s"] = time.perf_counter() - t
+    return npy, store, times
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=512)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/mrviewer-scale"))
+    ap.add_argument("--steps", nargs="+", default=["read", "in-memory", "zarr"], choices=list(STEP_CODE))
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args(argv)
+    npy, store, prep = prepare(a.n, a.work)
+    result = {"n": a.n, "prepare": prep, "steps": {}}
+    for name in a.steps:
+        r = run_step(name, store, npy)
+        result["steps"][name] = r
+        print(f"{a.n}^3 {name:13s} {r['seconds']:8.2f} s  peak RSS {r['peak_rss_mb']:8.0f} MB", flush=True)
+    base = result["steps"].get("read", {}).get("seconds")
+    if base:
+        for name, r in result["steps"].items():
+            print(f"    {name:13s} {r['seconds'] / base:6.1f} x the read pass")
+    if a.out is not None:
+        write_json(a.out, result)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
