@@ -25,6 +25,7 @@ import numpy as np
 from .atlas_format import INDEX_INVISIBLE, atlas_dims, index_levels, index_reach  # noqa: F401 (re-exported)
 from .blocking import BlockPyramid, gather_level0
 from .lod.report import LodReport
+from .row_reads import take_rows
 from .skipping import neighbourhood_reduce
 
 
@@ -96,9 +97,26 @@ def block_placement(levels: np.ndarray, block_size: int, atlas_shape: tuple[int,
     return origin
 
 
+#: Blocks gathered per write into the atlas (bounded temporaries: 2048 level-0 16^3 blocks = 16 MiB of int16).
+CHUNK_BLOCKS = 2048
+
+
+def block_samples(voxels, pyramid: BlockPyramid, level: int, ids: np.ndarray) -> np.ndarray:
+    """The samples (k, s, s, s) of blocks ``ids`` (ascending) at ``level``: level 0 gathered from the
+    volume (:func:`~mrviewer.preprocess.blocking.gather_level0`), the others from the pyramid's level
+    arrays, numpy or on disk (:func:`~mrviewer.preprocess.row_reads.take_rows`: bounded reads)."""
+    if level == 0:
+        return gather_level0(voxels, ids, pyramid.block_size, pyramid.pad_value)
+    return take_rows(pyramid.levels[int(level)], ids)
+
+
 def pack(voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray, report: LodReport,
-         *, chunk_blocks: int = 2048) -> Atlas:
-    """Build the atlas and index for the chosen ``levels`` (see :func:`mrviewer.preprocess.lod.select_lod`)."""
+         *, chunk_blocks: int = CHUNK_BLOCKS) -> Atlas:
+    """Build the atlas and index for the chosen ``levels`` (see :func:`mrviewer.preprocess.lod.select_lod`).
+
+    The blocks are gathered ``chunk_blocks`` at a time (:func:`block_samples`), so besides the atlas
+    the memory is one chunk's samples, whether the pyramid's levels are numpy or on disk.
+    """
     bs = pyramid.block_size
     shape_xyz = report.atlas_shape
     data = np.full(shape_xyz[::-1], pyramid.pad_value, dtype=pyramid.dtype)
@@ -113,12 +131,8 @@ def pack(voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray, report: 
         a6 = data.reshape(Z // s, s, Y // s, s, X // s, s)
         for c0 in range(0, ids.size, chunk_blocks):
             chunk = ids[c0:c0 + chunk_blocks]
-            if level == 0:
-                src = gather_level0(voxels, chunk, bs, pyramid.pad_value)
-            else:
-                src = pyramid.levels[level][chunk]
             o = origin[chunk] // s
-            a6[o[:, 2], :, o[:, 1], :, o[:, 0], :] = src
+            a6[o[:, 2], :, o[:, 1], :, o[:, 0], :] = block_samples(voxels, pyramid, level, chunk)
     nbz, nby, nbx = pyramid.grid
     return Atlas(data=data, index=build_index(lv, origin, pyramid.grid),
                  means=pyramid.bmean.reshape(nbz, nby, nbx).copy(), levels=lv.astype(np.int8),
@@ -165,7 +179,7 @@ def first_free(occupied: np.ndarray, n: int) -> np.ndarray | None:
 
 
 def repack(previous: Atlas, voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray,
-           report: LodReport) -> tuple[Atlas, np.ndarray] | None:
+           report: LodReport, *, chunk_blocks: int = CHUNK_BLOCKS) -> tuple[Atlas, np.ndarray] | None:
     """Incremental packing after a TF or budget change (the thesis's future work, section 6).
 
     Blocks whose level is unchanged keep their place and texels in ``previous``; only blocks
@@ -179,6 +193,7 @@ def repack(previous: Atlas, voxels: np.ndarray, pyramid: BlockPyramid, levels: n
     manager must upload). Returns None when the grid differs, the previous atlas exceeds the
     budget, or its free cells cannot hold the changed blocks: then :func:`pack` from scratch.
     Sampling reads only inside a block's own cell, so stale texels in free cells are harmless.
+    The written blocks are gathered ``chunk_blocks`` at a time, as in :func:`pack`.
     """
     bs = pyramid.block_size
     lv = np.asarray(levels).astype(np.int64)
@@ -243,9 +258,10 @@ def repack(previous: Atlas, voxels: np.ndarray, pyramid: BlockPyramid, levels: n
         ids = need[lv[need] == level]
         s = bs >> int(level)
         a6 = data.reshape(Z // s, s, Y // s, s, X // s, s)
-        src = gather_level0(voxels, ids, bs, pyramid.pad_value) if level == 0 else pyramid.levels[int(level)][ids]
-        o = origin[ids] // s
-        a6[o[:, 2], :, o[:, 1], :, o[:, 0], :] = src
+        for c0 in range(0, ids.size, chunk_blocks):       # bounded reads, as in pack
+            chunk = ids[c0:c0 + chunk_blocks]
+            o = origin[chunk] // s
+            a6[o[:, 2], :, o[:, 1], :, o[:, 0], :] = block_samples(voxels, pyramid, int(level), chunk)
     if (X, Y, Z) != tuple(report.atlas_shape):
         from dataclasses import replace
         report = replace(report, atlas_shape=(X, Y, Z))

@@ -50,6 +50,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..blocking import BlockPyramid, gather_level0
+from ..row_reads import csr_row_sums, take_rows
 from ...transfer import correct_opacity
 from .statistics import (DistortionStats, _bin_edges, _bins, _check_reconstruction, _inside_mask,
                          _integer_values, reconstruct_level, bin_average)
@@ -137,7 +138,7 @@ def exact_distortion(voxels: np.ndarray, pyramid: BlockPyramid, tf, reconstructi
         inside = _inside_mask(cid, voxels.shape, bs)
         q0 = q(v0)
         for level in range(1, nl):
-            vl = reconstruct_level(pyramid.levels[level][cid], bs, level, reconstruction)
+            vl = reconstruct_level(take_rows(pyramid.levels[level], cid), bs, level, reconstruction)
             d = ((q0 - q(vl)) ** 2).sum(axis=-1)
             if inside is not None:
                 d *= inside
@@ -175,24 +176,28 @@ def binning_error(stats: DistortionStats, tf, step_mm: float | None = None, samp
     return eps
 
 
-def distortion_table(stats: DistortionStats, tf, step_mm: float | None = None) -> np.ndarray:
+def distortion_table(stats: DistortionStats, tf, step_mm: float | None = None, *,
+                     max_entries: int | None = None) -> np.ndarray:
     """D~[b, l] of eq. (2) for ``tf`` from precomputed statistics, (n_blocks, n_levels) float64.
 
     ``M[i, j] = ||qbar_i - qbar_j||^2`` (:func:`bin_means`), gathered at the stored pairs, times
     their counts, summed per (block, level) row; blocks invisible under ``tf`` get 0 (exact).
     The error against :func:`exact_distortion` of the same reconstruction obeys bound (3).
+
+    The entries (``stats.pair``, ``stats.count``: numpy, or arrays on disk read by slicing) are
+    read in ranges of rows of at most ``max_entries`` entries (default
+    :data:`mrviewer.preprocess.row_reads.MAX_READ_ENTRIES`; :func:`~mrviewer.preprocess.row_reads.csr_row_sums`):
+    the same table bit for bit, with temporaries of ~20 bytes per entry of one range.
     """
     qbar = bin_means(stats, tf, step_mm)
     M = ((qbar[:, None, :] - qbar[None, :, :]) ** 2).sum(axis=-1).ravel()
-    rows = stats.n_blocks * stats.n_levels
-    out = np.zeros(rows, dtype=np.float64)
-    if stats.nnz:
-        w = M[stats.pair]
-        w *= stats.count
-        ip = stats.indptr
-        nonempty = np.flatnonzero(ip[1:] > ip[:-1])
-        out[nonempty] = np.add.reduceat(w, ip[nonempty])
-    D = out.reshape(stats.n_blocks, stats.n_levels)
+
+    def weights(e0, e1):
+        w = M[np.asarray(stats.pair[e0:e1])]
+        w *= np.asarray(stats.count[e0:e1])
+        return w
+
+    D = csr_row_sums(stats.indptr, weights, max_entries).reshape(stats.n_blocks, stats.n_levels)
     D[~np.asarray(tf.visible(stats.bmin, stats.bmax), dtype=bool)] = 0.0
     return D
 

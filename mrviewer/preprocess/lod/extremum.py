@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..row_reads import read_rows, row_entries, row_ranges
+
 __all__ = ["level_extrema", "extremum_costs"]
 
 
@@ -37,8 +39,9 @@ def level_extrema(pyramid, kind: str) -> np.ndarray:
     out = np.empty((pyramid.n_blocks, pyramid.n_levels), dtype=np.float64)
     out[:, 0] = pyramid.bmax if kind == "max" else pyramid.bmin
     for level in range(1, pyramid.n_levels):
-        data = pyramid.levels[level]
-        out[:, level] = reduce(data.reshape(data.shape[0], -1), axis=1)
+        data = pyramid.levels[level]                   # numpy or on disk: read in bounded ranges of blocks
+        for r0, r1 in row_ranges(data.shape[0], row_entries(data)):
+            out[r0:r1, level] = reduce(read_rows(data, r0, r1).reshape(r1 - r0, -1), axis=1)
     return out
 
 

@@ -40,6 +40,7 @@ import os
 import numpy as np
 
 from ..blocking import BlockPyramid, block_coords, block_grid, gather_level0
+from ..row_reads import csr_row_sums
 
 __all__ = ["DistortionStats", "RECONSTRUCTIONS", "DEFAULT_BINS", "MAX_BINS", "CELL_LEVEL", "CT_WINDOW",
            "distortion_stats", "default_value_range", "count_dtype", "cell_level_for", "upsample_matrix",
@@ -441,21 +442,22 @@ def bin_average(stats: DistortionStats, fn, samples: int = 32) -> np.ndarray:
     return fn(x.ravel()).reshape(k, samples, -1).mean(axis=1)
 
 
-def cell_mean(stats: DistortionStats, bin_values: np.ndarray) -> np.ndarray:
+def cell_mean(stats: DistortionStats, bin_values: np.ndarray, *, max_entries: int | None = None) -> np.ndarray:
     """The mean over each cell's level-0 voxels of a per-bin value, (n_blocks, e, e, e) float64.
 
     ``bin_values`` (n_bins,): e.g. the bins' mean extinction (:func:`bin_average`). ``e`` is
     :attr:`DistortionStats.cell_edge`; the cells are the level-``cell_level`` samples' footprints.
-    One gather and one segmented sum over the stored (cell, bin) pairs.
+    One gather and one segmented sum over the stored (cell, bin) pairs, read in ranges of cells of
+    at most ``max_entries`` pairs (:func:`mrviewer.preprocess.row_reads.csr_row_sums`: the same
+    sums bit for bit whether ``cell_bin`` / ``cell_count`` are numpy or arrays on disk).
     """
     e = stats.cell_edge
-    n_cells = stats.n_blocks * e ** 3
-    out = np.zeros(n_cells, dtype=np.float64)
-    if stats.cell_nnz:
-        w = np.asarray(bin_values, dtype=np.float64)[stats.cell_bin] * stats.cell_count
-        ip = stats.cell_indptr
-        rows = np.flatnonzero(ip[1:] > ip[:-1])
-        out[rows] = np.add.reduceat(w, ip[rows])
+    bv = np.asarray(bin_values, dtype=np.float64)
+
+    def weights(e0, e1):
+        return bv[np.asarray(stats.cell_bin[e0:e1])] * np.asarray(stats.cell_count[e0:e1])
+
+    out = csr_row_sums(stats.cell_indptr, weights, max_entries)
     out /= float(1 << (3 * stats.cell_level))
     return out.reshape(stats.n_blocks, e, e, e)
 

@@ -17,16 +17,24 @@ import numpy as np
 
 from ..atlas_format import atlas_dims
 from ..blocking import N_BINS, BlockPyramid
+from ..row_reads import read_rows, row_entries, row_ranges
 from .report import INVISIBLE, LodReport, budget_texels, level_voxels
 
 
 def block_significance(pyramid: BlockPyramid, tf) -> np.ndarray:
-    """Shared bins between each block's binary histogram and the TF's opaque bins, (n_blocks,) int."""
+    """Shared bins between each block's binary histogram and the TF's opaque bins, (n_blocks,) int.
+
+    The histograms (numpy, or an array on disk read by slicing) are read in ranges of blocks of at
+    most :data:`mrviewer.preprocess.row_reads.MAX_READ_ENTRIES` bytes.
+    """
     vmin, vmax = pyramid.value_range
     tf_bits = np.packbits(tf.opaque_bins(vmin, vmax, N_BINS))
-    shared = np.bitwise_and(pyramid.hist, tf_bits[None, :])
     popcount = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1)
-    return popcount[shared].sum(axis=1)
+    hist = pyramid.hist
+    out = np.empty(hist.shape[0], dtype=popcount.dtype)
+    for r0, r1 in row_ranges(hist.shape[0], row_entries(hist)):
+        out[r0:r1] = popcount[np.bitwise_and(read_rows(hist, r0, r1), tf_bits[None, :])].sum(axis=1)
+    return out
 
 
 def block_visibility(pyramid: BlockPyramid, tf) -> np.ndarray:

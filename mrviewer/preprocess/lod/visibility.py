@@ -57,6 +57,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..blocking import BlockPyramid
+from ..row_reads import read_rows, row_entries, row_ranges
 from ...camera import Camera
 
 __all__ = ["block_extinction", "cell_extinction", "coarse_rays", "block_weights", "floor_weights", "spacing_of"]
@@ -85,16 +86,25 @@ def block_extinction(pyramid: BlockPyramid, tf, level: int = 3) -> np.ndarray:
     tf : TransferFunction
     level : int
         1 .. ``pyramid.n_levels - 1`` (level 0 is not stored in the pyramid).
+
+    The level's samples (numpy, or an array on disk read by slicing) are read in ranges of blocks
+    of at most :data:`mrviewer.preprocess.row_reads.MAX_READ_ENTRIES` samples.
     """
     if level not in pyramid.levels:
         raise ValueError(f"level must be one of {sorted(pyramid.levels)} (stored pyramid levels)")
     vals = pyramid.levels[level]
-    if np.issubdtype(vals.dtype, np.integer):
-        lo, hi = int(vals.min()), int(vals.max())
+    ranges = row_ranges(vals.shape[0], row_entries(vals))          # bounded reads (row_reads)
+    table, lo = None, 0
+    if np.issubdtype(vals.dtype, np.integer) and ranges:
+        ext = [(int(v.min()), int(v.max())) for v in (read_rows(vals, r0, r1) for r0, r1 in ranges)]
+        lo, hi = min(e[0] for e in ext), max(e[1] for e in ext)
         if hi - lo <= 1 << 20:
             table = extinction_of(tf, np.arange(lo, hi + 1)).astype(np.float32)
-            return table[np.subtract(vals, lo, dtype=np.int32)]
-    return extinction_of(tf, vals).astype(np.float32)
+    out = np.empty(vals.shape, dtype=np.float32)
+    for r0, r1 in ranges:
+        v = read_rows(vals, r0, r1)
+        out[r0:r1] = table[np.subtract(v, lo, dtype=np.int32)] if table is not None else extinction_of(tf, v)
+    return out
 
 
 def extinction_of(tf, values) -> np.ndarray:
