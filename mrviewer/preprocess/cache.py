@@ -37,6 +37,9 @@ loaded on later runs; LOD selection and packing depend on the TF and are recompu
 * Location: ``$MRVIEWER_CACHE`` or the platform's user cache folder.
 * For ``mrviewer cache info|clear``: :func:`info` (a :class:`CacheInfo` with ``summary()``)
   and :func:`clear`.
+* Volumes larger than memory have a Zarr brick store instead (:mod:`mrviewer.preprocess.brick_store`),
+  ``bricks/<key[:32]>.zarr`` (:func:`brick_path`): same key; eviction, info and clear count them by
+  their files' bytes and remove them whole (``bricks/.tmp-*.zarr``: their temporary folders).
 """
 from __future__ import annotations
 
@@ -165,6 +168,15 @@ def entry_path(key: str) -> Path:
     return cache_dir() / f"{key[:32]}.npz"
 
 
+#: Sub-folder of the cache holding the brick stores.
+BRICKS = "bricks"
+
+
+def brick_path(key: str) -> Path:
+    """The brick store of ``key`` (:mod:`mrviewer.preprocess.brick_store`)."""
+    return cache_dir() / BRICKS / f"{key[:32]}.zarr"
+
+
 def _fmt_bytes(n: float) -> str:
     for unit, size in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
         if n >= size:
@@ -250,10 +262,15 @@ def _scan(folder: Path):
             continue
         if stat.S_ISREG(st.st_mode):
             kind.append((p, st))
-    return entries, temps
+    from .brick_store import scan_stores
+    stores, store_temps = scan_stores(folder / BRICKS)
+    return entries + stores, temps + store_temps
 
 
 def _remove(path: Path) -> bool:
+    if path.suffix == ".zarr" and path.is_dir():
+        from .brick_store import remove_store
+        return remove_store(path)
     try:
         path.unlink()
         return True
@@ -336,6 +353,7 @@ class EntryInfo:
     path: Path
     size: int
     last_used: float  # seconds since the epoch (the file's modification time)
+    kind: str = "npz"  # or "bricks" (a brick store: a folder)
 
 
 @dataclass
@@ -366,7 +384,8 @@ class CacheInfo:
             lines.append(f"  {'key':32}  {'size':>10}  last used")
             for e in self.entries:
                 used = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(e.last_used))
-                lines.append(f"  {e.key:32}  {_fmt_bytes(e.size):>10}  {used}")
+                store = "  (brick store)" if e.kind == "bricks" else ""
+                lines.append(f"  {e.key:32}  {_fmt_bytes(e.size):>10}  {used}{store}")
         return "\n".join(lines)
 
 
@@ -375,7 +394,8 @@ def info() -> CacheInfo:
     limit = max_bytes()
     folder = cache_dir()
     entries, temps = _scan(folder)
-    items = sorted((EntryInfo(p.stem, p, st.st_size, st.st_mtime) for p, st in entries),
+    items = sorted((EntryInfo(p.stem, p, st.st_size, st.st_mtime, "bricks" if p.suffix == ".zarr" else "npz")
+                    for p, st in entries),
                    key=lambda e: (-e.last_used, e.key))
     return CacheInfo(folder=folder, entries=items, total_bytes=sum(e.size for e in items), limit_bytes=limit,
                      temp_files=len(temps), temp_bytes=sum(st.st_size for _, st in temps))

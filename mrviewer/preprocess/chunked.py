@@ -20,6 +20,8 @@ fit in memory: a ``numpy.memmap``, a ``zarr.Array`` or any [z, y, x] array-like.
    box and appends the sparse statistics in block order, one band of chunks (those sharing a z index:
    a contiguous range of block ids) as soon as the band is complete; a chunk's statistics wait until
    then and are dropped once appended, so every entry is held once (plus the band being appended).
+   :class:`mrviewer.preprocess.brick_store.BrickCollector` (``collector=``) writes them into a Zarr brick
+   store on disk instead, band by band, for results larger than memory.
 
 Schedulers and progress: :mod:`mrviewer.preprocess.dask_runner` (threaded by default, dask.distributed
 on request; the same graph on both).
@@ -195,76 +197,130 @@ def _append_band(target: list, nnz: np.ndarray, r0: int, parts: list) -> None:
 
 
 class ChunkCollector:
-    """Stores each :class:`ChunkResult` into the whole volume's outputs (thread-safe ``add``)."""
+    """Stores each :class:`ChunkResult` into the whole volume's outputs in memory (thread-safe ``add``).
+
+    The dense outputs are copied by block box as each chunk comes (:meth:`_store_dense`), the sparse
+    statistics appended one band of chunks at a time in band order (:meth:`_flush`); :meth:`result`
+    gives the :class:`BlockPyramid`. :class:`mrviewer.preprocess.brick_store.BrickCollector` overrides
+    :meth:`_allocate`, :meth:`_store_dense`, :meth:`_flush` and :meth:`result` to stream into a Zarr
+    brick store instead; the band bookkeeping here is shared.
+    """
 
     def __init__(self, spec: ChunkSpec, dtype, chunk_grid: tuple[int, int, int]):
-        self.spec, self.chunk_grid = spec, chunk_grid
-        nb = int(np.prod(spec.grid))
-        self.out = block_outputs(nb, dtype, spec.block_size)
+        self.spec, self.dtype, self.chunk_grid = spec, np.dtype(dtype), chunk_grid
+        self.n_blocks = nb = int(np.prod(spec.grid))
         self.lock = threading.Lock()
         self.done = 0
+        self.pending: dict[int, list] = {}
+        self.next_band = 0
         if spec.stats is not None:
             nl, nc = spec.n_levels, spec.cells_per_block
             self.row_nnz = np.zeros(nb * nl + 1, np.int64)      # shifted by one: cumsum -> indptr
             self.cell_nnz = np.zeros(nb * nc + 1, np.int64)
-            self.pairs = [_Growable(np.uint16), _Growable(count_dtype(spec.block_size))]
+        self._allocate()
+
+    def _allocate(self) -> None:
+        """The outputs: every block's dense arrays, growable sparse statistics."""
+        self.out = block_outputs(self.n_blocks, self.dtype, self.spec.block_size)
+        if self.spec.stats is not None:
+            self.pairs = [_Growable(np.uint16), _Growable(count_dtype(self.spec.block_size))]
             self.cells = [_Growable(np.uint8), _Growable(np.uint16)]
-            self.pending: dict[int, list] = {}
-            self.next_band = 0
 
     def add(self, res: ChunkResult) -> None:
         with self.lock:
-            ids = res.ids
-            box = tuple(slice(o, o + n) for o, n in zip(res.origin, res.blocks_shape))
-            dense = [(self.out[n], getattr(res, n)) for n in ("bmin", "bmax", "bmean", "hist")]
-            for target, a in dense + [(self.out["levels"][lv], a) for lv, a in res.levels.items()]:
-                self._grid(target)[box] = a.reshape(res.blocks_shape + a.shape[1:])   # a strided box copy
+            self._store_dense(res)
             self.done += 1
+            ids = res.ids
             if self.spec.stats is None:
-                return
-            self.row_nnz[1 + _rows(ids, self.spec.n_levels)] = res.row_nnz
-            self.cell_nnz[1 + _rows(ids, self.spec.cells_per_block)] = res.cell_nnz
-            self.pending.setdefault(res.index[0], []).append(
-                (ids, (res.row_nnz, (res.pair, res.count)), (res.cell_nnz, (res.cell_bin, res.cell_count))))
+                part = (ids,)
+            else:
+                self.row_nnz[1 + _rows(ids, self.spec.n_levels)] = res.row_nnz
+                self.cell_nnz[1 + _rows(ids, self.spec.cells_per_block)] = res.cell_nnz
+                part = (ids, (res.row_nnz, (res.pair, res.count)), (res.cell_nnz, (res.cell_bin, res.cell_count)))
+            self.pending.setdefault(res.index[0], []).append(part)
             band = self.chunk_grid[1] * self.chunk_grid[2]
             while len(self.pending.get(self.next_band, ())) == band:
                 self._flush(self.pending.pop(self.next_band))
                 self.next_band += 1
 
+    @staticmethod
+    def dense_parts(res: ChunkResult) -> list:
+        """(output name, level or None, the chunk's array) of every dense per-block output."""
+        return [(n, None, getattr(res, n)) for n in ("bmin", "bmax", "bmean", "hist")] + \
+            [("levels", lv, a) for lv, a in res.levels.items()]
+
+    def _store_dense(self, res: ChunkResult) -> None:
+        box = tuple(slice(o, o + n) for o, n in zip(res.origin, res.blocks_shape))
+        for name, lv, a in self.dense_parts(res):
+            target = self.out[name] if lv is None else self.out[name][lv]
+            self._grid(target)[box] = a.reshape(res.blocks_shape + a.shape[1:])   # a strided box copy
+
     def _grid(self, a: np.ndarray) -> np.ndarray:
         """A per-block output (n_blocks, ...) as a view (nbz, nby, nbx, ...)."""
         return a.reshape(tuple(self.spec.grid) + a.shape[1:])
 
+    def band_range(self, band: int) -> tuple[int, int]:
+        """The block ids [b0, b1) of chunk band ``band`` (the chunks of z index ``band``)."""
+        nbz, nby, nbx = self.spec.grid
+        cb = self.spec.chunk_blocks
+        return band * cb * nby * nbx, min((band + 1) * cb, nbz) * nby * nbx
+
     def _flush(self, parts: list) -> None:
         """Append one complete band of chunks (a contiguous range of block ids) to the sparse outputs."""
-        nbz, nby, nbx = self.spec.grid
-        b0 = self.next_band * self.spec.chunk_blocks * nby * nbx
-        b1 = min((self.next_band + 1) * self.spec.chunk_blocks, nbz) * nby * nbx
+        if self.spec.stats is None:
+            return
+        b0, b1 = self.band_range(self.next_band)
         for target, per, nnz, i in ((self.pairs, self.spec.n_levels, self.row_nnz, 1),
                                     (self.cells, self.spec.cells_per_block, self.cell_nnz, 2)):
             _append_band(target, nnz[1 + b0 * per:1 + b1 * per], b0 * per,
                          [(_rows(p[0], per),) + p[i] for p in parts])
 
-    def stats(self, integer: bool) -> DistortionStats:
-        """The assembled :class:`DistortionStats` (every band appended)."""
-        spec = self.spec
+    def _check_complete(self) -> None:
         if self.next_band != self.chunk_grid[0] or self.pending:
-            raise RuntimeError(f"statistics of {self.chunk_grid[0] - self.next_band} chunk bands missing")
+            raise RuntimeError(f"{self.chunk_grid[0] - self.next_band} chunk bands missing")
+
+    def _stats_fields(self) -> dict:
+        """The :class:`DistortionStats` fields other than the sparse arrays and bmin/bmax."""
+        spec = self.spec
         k, lo, hi, reconstruction = spec.stats
+        return dict(n_bins=k, value_range=(lo, hi), data_range=(spec.vmin, spec.vmax),
+                    integer=bool(np.issubdtype(self.dtype, np.integer)), reconstruction=reconstruction,
+                    block_size=spec.block_size, n_blocks=self.n_blocks, n_levels=spec.n_levels,
+                    cell_level=cell_level_for(spec.block_size))
+
+    def stats(self, integer: bool | None = None) -> DistortionStats:
+        """The assembled :class:`DistortionStats` (every band appended)."""
+        self._check_complete()
+        fields = self._stats_fields()
+        if integer is not None:
+            fields["integer"] = bool(integer)
         indptr, cell_indptr = np.cumsum(self.row_nnz), np.cumsum(self.cell_nnz)
         pair, count = (g.take() for g in self.pairs)
         cell_bin, cell_count = (g.take() for g in self.cells)
-        return DistortionStats(n_bins=k, value_range=(lo, hi), data_range=(spec.vmin, spec.vmax), integer=integer,
-                               reconstruction=reconstruction, block_size=spec.block_size,
-                               n_blocks=int(np.prod(spec.grid)), n_levels=spec.n_levels, indptr=indptr, pair=pair,
-                               count=count, bmin=self.out["bmin"], bmax=self.out["bmax"],
-                               cell_level=cell_level_for(spec.block_size), cell_indptr=cell_indptr,
-                               cell_bin=cell_bin, cell_count=cell_count)
+        return DistortionStats(**fields, indptr=indptr, pair=pair, count=count, bmin=self.out["bmin"],
+                               bmax=self.out["bmax"], cell_indptr=cell_indptr, cell_bin=cell_bin,
+                               cell_count=cell_count)
+
+    def pyramid_fields(self) -> dict:
+        """The :class:`BlockPyramid` fields other than the per-block arrays."""
+        spec = self.spec
+        return dict(block_size=spec.block_size, grid=spec.grid, shape=spec.shape, dtype=_level_dtype(self.dtype),
+                    pad_value=float(spec.pad_value), value_range=(spec.vmin, spec.vmax))
+
+    def result(self) -> BlockPyramid:
+        """The whole volume's :class:`BlockPyramid` (with ``distortion_stats`` when built), in memory."""
+        self._check_complete()
+        out = self.out
+        pyr = BlockPyramid(**self.pyramid_fields(), levels=out["levels"], bmin=out["bmin"], bmax=out["bmax"],
+                           bmean=out["bmean"], hist=out["hist"])
+        if self.spec.stats is not None:
+            pyr.distortion_stats = self.stats()
+        return pyr
 
 
 def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, scheduler=None, progress: bool = True,
                           modality: str = "OT", n_bins: int = DEFAULT_BINS, reconstruction: str = "trilinear",
-                          value_range=None, chunk_blocks: int = 4) -> BlockPyramid:
+                          value_range=None, chunk_blocks: int = 4, collector=None):
     """:func:`~mrviewer.preprocess.blocking.build_pyramid` (+ the LOD statistics) per chunk on a Dask array.
 
     Parameters
@@ -287,12 +343,18 @@ def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, s
         range pass. A wrong range gives a wrong pyramid.
     chunk_blocks : int
         Chunk edge in blocks (default 4: 64^3 voxels for 16^3 blocks).
+    collector : callable, optional
+        ``collector(spec, dtype, chunk_grid)`` -> the object that stores the chunks' results (``add``) and
+        gives the return value (``result()``); default :class:`ChunkCollector` (in memory). E.g.
+        ``functools.partial(mrviewer.preprocess.brick_store.BrickCollector, folder, key)`` streams them
+        into a Zarr brick store.
 
     Returns
     -------
     BlockPyramid
         Equal array by array (values and dtypes) to ``build_pyramid(np.asarray(voxels), block_size)``
-        with ``add_distortion_stats``, whatever the source's chunking.
+        with ``add_distortion_stats``, whatever the source's chunking (or what ``collector``'s ``result``
+        gives).
     """
     bs = check_block_size(block_size)
     if len(getattr(voxels, "shape", ())) != 3:
@@ -320,13 +382,7 @@ def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, s
             st = (k, lo, hi, reconstruction)
         spec = ChunkSpec(block_size=bs, grid=grid, shape=shape, chunk_blocks=cb, vmin=vmin, vmax=vmax,
                          pad_value=pad_value_for(dtype, vmin), stats=st)
-        sink = ChunkCollector(spec, dtype, chunk_grid)
+        sink = (ChunkCollector if collector is None else collector)(spec, dtype, chunk_grid)
         tasks = chunk_tasks(process_chunk, regions, index, spec)
         run_chunks(tasks, sink.add, client, local, "blocks + statistics" if stats else "blocks", progress)
-    out = sink.out
-    pyr = BlockPyramid(block_size=bs, grid=grid, shape=shape, dtype=_level_dtype(dtype),
-                       pad_value=float(spec.pad_value), value_range=(vmin, vmax), levels=out["levels"],
-                       bmin=out["bmin"], bmax=out["bmax"], bmean=out["bmean"], hist=out["hist"])
-    if stats:
-        pyr.distortion_stats = sink.stats(bool(np.issubdtype(dtype, np.integer)))
-    return pyr
+    return sink.result()
