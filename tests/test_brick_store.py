@@ -17,7 +17,7 @@ import zarr
 
 from benchmarks.phantom import phantom_volume
 from mrviewer.errors import InputError
-from mrviewer.preprocess import brick_store, cache
+from mrviewer.preprocess import brick_cache, brick_store, cache
 from mrviewer.preprocess.chunked import ChunkCollector, build_pyramid_chunked
 from mrviewer.preprocess.pipeline import load_or_build_pyramid_status
 from mrviewer.volume import Volume
@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def bricks_env(cache_env, monkeypatch):
     """Every volume of more than 1000 bytes goes to a brick store, in chunks of 1000 blocks and 300007
     entries: several chunks per array, bands (1024 blocks at 256^3) that end inside a chunk."""
-    monkeypatch.setenv(brick_store.BRICK_STORE_ENV, "1000")
+    monkeypatch.setenv(brick_cache.BRICK_STORE_ENV, "1000")
     monkeypatch.setattr(brick_store, "CHUNK_BYTES", 1)
     monkeypatch.setattr(brick_store, "CHUNK_BLOCKS", 1000)
     monkeypatch.setattr(brick_store, "CHUNK_ENTRIES", 300_007)
@@ -250,15 +250,15 @@ def test_cache_info_evict_and_clear_count_brick_stores(small, bricks_env, tmp_pa
 
 def test_threshold_from_the_environment(small, cache_env, monkeypatch):
     vol, _ = small
-    monkeypatch.setenv(brick_store.BRICK_STORE_ENV, str(vol.nbytes))    # not above it: today's .npz entry
+    monkeypatch.setenv(brick_cache.BRICK_STORE_ENV, str(vol.nbytes))    # not above it: today's .npz entry
     _, status, path = load_or_build_pyramid_status(vol, progress=False)
     assert status == "written" and path.endswith(".npz")
-    assert brick_store.brick_store_bytes() == vol.nbytes
-    monkeypatch.delenv(brick_store.BRICK_STORE_ENV)
-    assert brick_store.brick_store_bytes() == 1 << 30
+    assert brick_cache.brick_store_bytes() == vol.nbytes
+    monkeypatch.delenv(brick_cache.BRICK_STORE_ENV)
+    assert brick_cache.brick_store_bytes() == 1 << 30
     for bad in ("lots", "-5"):
-        monkeypatch.setenv(brick_store.BRICK_STORE_ENV, bad)
-        with pytest.raises(InputError, match=brick_store.BRICK_STORE_ENV):
+        monkeypatch.setenv(brick_cache.BRICK_STORE_ENV, bad)
+        with pytest.raises(InputError, match=brick_cache.BRICK_STORE_ENV):
             load_or_build_pyramid_status(vol, progress=False)
 
 

@@ -262,7 +262,7 @@ def _scan(folder: Path):
             continue
         if stat.S_ISREG(st.st_mode):
             kind.append((p, st))
-    from .brick_store import scan_stores
+    from .brick_cache import scan_stores
     stores, store_temps = scan_stores(folder / BRICKS)
     return entries + stores, temps + store_temps
 

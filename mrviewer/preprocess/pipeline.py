@@ -76,12 +76,12 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
     A failed write is reported on stderr and in the status, never raised; a bad
     ``$MRVIEWER_CACHE_MAX_GB`` raises InputError before any work.
 
-    A volume of more than :func:`~mrviewer.preprocess.brick_store.brick_store_bytes` bytes (1 GiB,
+    A volume of more than :func:`~mrviewer.preprocess.brick_cache.brick_store_bytes` bytes (1 GiB,
     ``$MRVIEWER_BRICK_STORE_BYTES``) goes to a Zarr brick store, its cache entry, instead
-    (:func:`mrviewer.preprocess.brick_store.load_or_build_store`): the pyramid's levels, histograms and
+    (:func:`mrviewer.preprocess.brick_cache.load_or_build_store`): the pyramid's levels, histograms and
     statistics stay on disk, read lazily.
     """
-    from .brick_store import brick_store_bytes, load_or_build_store
+    from .brick_cache import brick_store_bytes, load_or_build_store
     if volume.nbytes > brick_store_bytes():
         return load_or_build_store(volume, block_size, use_cache=use_cache, progress=progress, distortion=distortion)
     key = None
