@@ -2,13 +2,16 @@
 
 For an n^3 int16 phantom (:mod:`benchmarks.phantom`), written once as a ``.npy`` (memory-mapped
 while generated) and converted to OME-Zarr (``mrviewer.convert``, 64^3 chunks), each step runs in
-its own process so that its peak resident memory (``ru_maxrss``) is its own:
+its own process so that its peak resident memory (``VmHWM`` of ``/proc/self/status``) is its own:
 
+* ``baseline``: the imports and the store opened (the peak RSS every step starts from);
 * ``read``: one plain read pass over the store's level 0, slab by slab (the I/O and decompression
   floor);
 * ``in-memory``: the ``.npy`` loaded into memory, ``build_pyramid`` and the LOD statistics;
 * ``zarr``: the store read lazily and pre-processed per chunk on Dask (threads;
   :func:`mrviewer.preprocess.chunked.build_pyramid_chunked`, the value range from the store);
+* ``zarr-pyramid``: the same without the LOD statistics (the blocking, pyramid and block
+  statistics alone: the ablation that says where the time goes);
 * ``zarr-cluster``: the same on a ``dask.distributed.LocalCluster`` of 2 workers x 1 thread (with
   ``--cluster``).
 
@@ -28,6 +31,14 @@ from pathlib import Path
 from benchmarks.data import write_json
 
 STEP_CODE = {
+    "baseline": """
+import time
+from mrviewer.reading import read_volume
+import mrviewer.preprocess.pipeline, mrviewer.preprocess.chunked  # noqa: F401  (what the steps import)
+t = time.perf_counter()
+read_volume(STORE)
+RESULT = {"seconds": time.perf_counter() - t}
+""",
     "read": """
 import numpy as np, time
 from mrviewer.reading import read_volume
@@ -57,6 +68,15 @@ vol = read_volume(STORE)
 pyr, _, _ = load_or_build_pyramid_status(vol, 16, use_cache=False, progress=False)
 RESULT = {"seconds": time.perf_counter() - t, "blocks": int(pyr.n_blocks)}
 """,
+    "zarr-pyramid": """
+import time
+from mrviewer.reading import read_volume
+from mrviewer.preprocess.chunked import build_pyramid_chunked
+t = time.perf_counter()
+vol = read_volume(STORE)
+pyr = build_pyramid_chunked(vol.voxels, 16, stats=False, value_range=vol.value_range, progress=False)
+RESULT = {"seconds": time.perf_counter() - t, "blocks": int(pyr.n_blocks)}
+""",
     "zarr-cluster": """
 import time
 from distributed import Client, LocalCluster
@@ -75,7 +95,9 @@ WRAP = """
 import json, resource, sys
 STORE, NPY = sys.argv[1], sys.argv[2]
 {code}
-RESULT["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+# VmHWM: this process's own peak resident set (ru_maxrss would carry the parent's over fork + exec)
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")]
+RESULT["peak_rss_mb"] = (int(hwm[0].split()[1]) if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1024
 print("RESULT " + json.dumps(RESULT))
 """
 
@@ -117,7 +139,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=512)
     ap.add_argument("--work", type=Path, default=Path("/tmp/mrviewer-scale"))
-    ap.add_argument("--steps", nargs="+", default=["read", "in-memory", "zarr"], choices=list(STEP_CODE))
+    ap.add_argument("--steps", nargs="+", default=["baseline", "read", "in-memory", "zarr"], choices=list(STEP_CODE))
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
     npy, store, prep = prepare(a.n, a.work)
@@ -129,6 +151,8 @@ def main(argv=None) -> int:
     base = result["steps"].get("read", {}).get("seconds")
     if base:
         for name, r in result["steps"].items():
+            if name == "baseline":
+                continue
             print(f"    {name:13s} {r['seconds'] / base:6.1f} x the read pass")
     if a.out is not None:
         write_json(a.out, result)
