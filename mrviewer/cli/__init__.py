@@ -9,6 +9,7 @@ mode and crop the options ask for), ``snapshot`` and ``commands`` (the sub-comma
 from __future__ import annotations
 
 import argparse
+from contextlib import contextmanager
 import os
 import sys
 
@@ -103,9 +104,31 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if getattr(args, "scheduler", None):
-        from ..preprocess.dask_runner import SCHEDULER_ENV
-        os.environ[SCHEDULER_ENV] = args.scheduler     # read by preprocess.dask_runner.dask_scheduler
+    with _scheduler_env(getattr(args, "scheduler", None)):
+        return _run(args)
+
+
+@contextmanager
+def _scheduler_env(scheduler):
+    """``--scheduler`` as ``$MRVIEWER_DASK_SCHEDULER`` (what preprocess.dask_runner reads) for this
+    command only: the caller's environment is restored afterwards (``main`` called from Python)."""
+    if not scheduler:
+        yield
+        return
+    from ..preprocess.dask_runner import SCHEDULER_ENV
+    old = os.environ.get(SCHEDULER_ENV)
+    os.environ[SCHEDULER_ENV] = scheduler
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(SCHEDULER_ENV, None)
+        else:
+            os.environ[SCHEDULER_ENV] = old
+
+
+def _run(args) -> int:
+    """Run the parsed command: a user error is one line on stderr and exit status 2."""
     try:
         return int(args.func(args) or 0)
     except InputError as exc:
