@@ -114,17 +114,22 @@ class Volume:
 SLAB_BYTES = 64 << 20
 
 
-def slab_min_max(voxels, slab_bytes: int = SLAB_BYTES) -> tuple[float, float]:
-    """(min, max) of an array-like ``[z, y, x]``, read in slabs of whole z-slices of about ``slab_bytes``
-    (a whole number of the store's z-chunks where it has chunks), so memory stays bounded."""
+def slabs(voxels, slab_bytes: int = SLAB_BYTES):
+    """The voxels of an array-like ``[z, y, x]`` as numpy slabs of whole z-slices of about ``slab_bytes``
+    (a whole number of the store's z-chunks where it has chunks, so each chunk is read once), in order."""
     nz = int(voxels.shape[0])
     slice_bytes = max(1, int(np.prod(voxels.shape[1:], dtype=np.int64)) * np.dtype(voxels.dtype).itemsize)
     step = max(1, slab_bytes // slice_bytes)
     chunks = getattr(voxels, "chunks", None)
     if chunks and isinstance(chunks[0], (int, np.integer)) and chunks[0] > 0:
         step = max(int(chunks[0]), step // int(chunks[0]) * int(chunks[0]))
-    lo, hi = np.inf, -np.inf
     for z0 in range(0, nz, step):
-        slab = np.asarray(voxels[z0:z0 + step])
+        yield np.asarray(voxels[z0:z0 + step])
+
+
+def slab_min_max(voxels, slab_bytes: int = SLAB_BYTES) -> tuple[float, float]:
+    """(min, max) of an array-like ``[z, y, x]``, read :func:`slabs` at a time, so memory stays bounded."""
+    lo, hi = np.inf, -np.inf
+    for slab in slabs(voxels, slab_bytes):
         lo, hi = min(lo, float(slab.min())), max(hi, float(slab.max()))
     return lo, hi

@@ -127,16 +127,12 @@ STREAM_SLAB_BYTES = 64 << 20
 
 
 def _hash_slabs(voxels) -> bytes:
-    """SHA-256 over the per-slab SHA-256s of a chunked store's voxels, z-slabs of whole chunks of about
+    """SHA-256 over the per-slab SHA-256s of a chunked store's voxels, :func:`mrviewer.volume.slabs` of about
     :data:`STREAM_SLAB_BYTES` (each chunk read once; memory: one slab)."""
-    nz = int(voxels.shape[0])
-    slice_bytes = max(1, int(np.prod(voxels.shape[1:], dtype=np.int64)) * np.dtype(voxels.dtype).itemsize)
-    step = max(1, STREAM_SLAB_BYTES // slice_bytes)
-    cz = (getattr(voxels, "chunks", None) or (1,))[0]
-    step = max(int(cz), step // int(cz) * int(cz))
+    from ..volume import slabs
     h = hashlib.sha256()
-    for z0 in range(0, nz, step):
-        h.update(_hash_bytes(memoryview(np.ascontiguousarray(voxels[z0:z0 + step])).cast("B")))
+    for slab in slabs(voxels, STREAM_SLAB_BYTES):
+        h.update(_hash_bytes(memoryview(np.ascontiguousarray(slab)).cast("B")))
     return h.digest()
 
 

@@ -69,6 +69,16 @@ def toggle_w(label: str) -> float:
     return imgui.get_frame_height() + imgui.get_style().item_inner_spacing.x + imgui.calc_text_size(label).x
 
 
+def radio_row(options, current, pick) -> None:
+    """One radio button per option, flowing onto new lines as the width needs; ``pick(option)`` on a click."""
+    from imgui_bundle import imgui
+    for k, option in enumerate(options):
+        if k:
+            flow(toggle_w(option))
+        if imgui.radio_button(option, current == option):
+            pick(option)
+
+
 def room_for_label(label: str) -> None:
     """Size the next labelled widget so that it and its label fill the content width."""
     from imgui_bundle import imgui
@@ -234,11 +244,7 @@ class Panel:
         from imgui_bundle import imgui
         v = self.v
         imgui.separator_text("Sampling")
-        for k, m in enumerate(MODES):
-            if k:
-                flow(toggle_w(m))
-            if imgui.radio_button(m, v.mode == m):
-                v.set_mode(m)
+        radio_row(MODES, v.mode, v.set_mode)
         flow(toggle_w("interaction LOD"))
         changed, lod = imgui.checkbox("interaction LOD", v.interaction_lod)
         if changed:

@@ -144,13 +144,9 @@ class SceneControls:
     # -- the panel section ---------------------------------------------------------------------------
     def panel_section(self) -> None:
         from imgui_bundle import imgui
-        from .panel import flow, room_for_label, toggle_w
+        from .panel import radio_row, room_for_label
         imgui.separator_text("Blend, crop")
-        for k, b in enumerate(BLENDS):
-            if k:
-                flow(toggle_w(b))
-            if imgui.radio_button(b, self.blend == b):
-                self.set_blend(b)
+        radio_row(BLENDS, self.blend, self.set_blend)
         pr = self.v.obj.projection
         if pr.is_projection:
             imgui.text(f"window {pr.window.describe()} (ctrl+drag)")
