@@ -102,13 +102,42 @@ print("RESULT " + json.dumps(RESULT))
 """
 
 
-def run_step(name: str, store: Path, npy: Path) -> dict:
-    proc = subprocess.run([sys.executable, "-c", WRAP.format(code=STEP_CODE[name]), str(store), str(npy)],
-                          capture_output=True, text=True)
-    line = next((l for l in proc.stdout.splitlines() if l.startswith("RESULT ")), None)
+def run_code(code: str, store: Path, npy: Path, *, env=None, extra: str = "", echo=None) -> dict:
+    """Run a step's code in its own process (``WRAP``): its RESULT, with its peak RSS.
+
+    ``extra`` is the step's ``sys.argv[3]``; ``echo`` gets every other line the step prints."""
+    proc = subprocess.run([sys.executable, "-c", WRAP.format(code=code), str(store), str(npy), extra],
+                          capture_output=True, text=True, env=env)
+    line = None
+    for out in proc.stdout.splitlines():
+        if out.startswith("RESULT "):
+            line = out
+        elif echo is not None:
+            echo(out)
     if proc.returncode != 0 or line is None:
-        raise SystemExit(f"step {name} failed:\n{proc.stderr[-2000:]}")
+        raise SystemExit(f"step failed:\n{proc.stderr[-3000:]}")
     return json.loads(line[7:])
+
+
+def run_step(name: str, store: Path, npy: Path) -> dict:
+    return run_code(STEP_CODE[name], store, npy)
+
+
+def finish(result: dict, out) -> int:
+    """Print each step's time against the read pass's (when there is one); write the results to ``out``."""
+    print_ratios(result["steps"])
+    if out is not None:
+        write_json(out, result)
+    return 0
+
+
+def print_ratios(steps: dict) -> None:
+    """Each step's time against the read pass's (when there is one)."""
+    base = steps.get("read", {}).get("seconds")
+    if base:
+        for name, r in steps.items():
+            if name not in ("baseline", "read", "render"):
+                print(f"    {name:13s} {r['seconds'] / base:6.1f} x the read pass")
 
 
 def prepare(n: int, work: Path) -> tuple[Path, Path, dict]:
@@ -148,15 +177,7 @@ def main(argv=None) -> int:
         r = run_step(name, store, npy)
         result["steps"][name] = r
         print(f"{a.n}^3 {name:13s} {r['seconds']:8.2f} s  peak RSS {r['peak_rss_mb']:8.0f} MB", flush=True)
-    base = result["steps"].get("read", {}).get("seconds")
-    if base:
-        for name, r in result["steps"].items():
-            if name == "baseline":
-                continue
-            print(f"    {name:13s} {r['seconds'] / base:6.1f} x the read pass")
-    if a.out is not None:
-        write_json(a.out, result)
-    return 0
+    return finish(result, a.out)
 
 
 if __name__ == "__main__":

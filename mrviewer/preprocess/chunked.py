@@ -46,10 +46,11 @@ from .dask_runner import SCHEDULER_ENV, as_dask, chunk_tasks, dask_scheduler, ru
 
 __all__ = ["build_pyramid_chunked", "process_chunk", "ChunkSpec", "ChunkResult", "ChunkCollector", "SCHEDULER_ENV"]
 
-#: Blocks per statistics call inside a chunk (any grouping gives the same rows). Its dense bincount over the
-#: blocks' bin ranges dominates a worker's memory: on the 256^3 CT phantom (sync scheduler, traced peak incl.
-#: 23 MiB of outputs) 64 blocks: 95 MiB, 32: 58 MiB, 16: 42 MiB, 8: 35 MiB, at equal time (2.9-3.9 s, noisy VM).
-STATS_BLOCKS = 16
+#: Blocks per statistics call inside a chunk (any grouping gives the same rows): a 64^3 chunk's 64 blocks in one call.
+#: On the 256^3 CT phantom (sync scheduler, tracemalloc peak incl. 23 MiB of outputs, VM) 16 blocks: 2.28 s,
+#: 33 MiB; 64: 2.02 s, 46 MiB; threaded on the 512^3 phantom from OME-Zarr, 16: 12.6 s, 64: 9.7 s (fewer,
+#: larger numpy calls hold the GIL less).
+STATS_BLOCKS = 64
 
 
 @dataclass(frozen=True)

@@ -217,7 +217,11 @@ def _bins(values: np.ndarray, vmin: float, vmax: float, k: int) -> np.ndarray:
         x *= k
         x //= int(vmax) - int(vmin)
     else:
-        x = np.floor((values.astype(np.float64) - vmin) * (k / (vmax - vmin)))
+        x = values.astype(np.float64)
+        x -= vmin
+        x *= k / (vmax - vmin)
+        np.clip(x, 0, k - 1, out=x)       # then truncation is the floor
+        return x.astype(np.int32)
     return np.clip(x, 0, k - 1).astype(np.int32)
 
 
@@ -265,44 +269,36 @@ def block_stats_rows(v0: np.ndarray, levels: dict, ids: np.ndarray, shape, block
     nvox = bs ** 3
     b0 = _bins(v0, vmin, vmax, k)
     inside = _inside_mask(ids, shape, bs)
-    drop = None if inside is None else ~inside.reshape(n, nvox)
-    # Joint bins of all levels >= 1; cells laid out block-major, then level, then (i, j) within
-    # the block's own bin range [lo, hi] (R^2 cells): one bincount, rows come out sorted.
+    keep_inside = None if inside is None else inside.reshape(n, nvox)
+    # One key per (voxel, level >= 1) whose folded pair is off the diagonal: (block, level) major, then
+    # the pair code i * k + j (i < j; the cost is symmetric and 0 on the diagonal). Sorted, the keys
+    # come out in the rows' order; runs of equal keys are the counts. (A dense bincount over each
+    # block's bin range, R^2 cells per level, was slower: 3.8 s against 2.9 s for 128 chunks of 64^3
+    # of the 512^3 CT phantom, one thread, VM; heterogeneous blocks have R ~ 100-250.)
     nlv = nl - 1
-    lo = np.empty((n, nlv), np.int64)
-    hi = np.empty((n, nlv), np.int64)
-    lv_bins = np.empty((nlv, n, nvox), np.int32)
+    key_dtype = np.uint32 if n * nlv * k * k < 1 << 32 else np.uint64
+    seg = (np.arange(n, dtype=key_dtype) * key_dtype(nlv))[:, None]
+    none = key_dtype(np.iinfo(key_dtype).max)         # the key of a dropped voxel: sorts last
+    keys = []
     for level in range(1, nl):
         vl = reconstruct_level(levels[level], bs, level, reconstruction).reshape(n, nvox)
         bl = _bins(vl, vmin, vmax, k)
-        lv_bins[level - 1] = bl
-        lo[:, level - 1] = np.minimum(b0.min(axis=1), bl.min(axis=1))
-        hi[:, level - 1] = np.maximum(b0.max(axis=1), bl.max(axis=1))
-    R = hi - lo + 1
-    base = np.zeros(n * nlv + 1, np.int64)
-    np.cumsum((R * R).ravel(), out=base[1:])
-    total = int(base[-1])
-    base2 = base[:-1].reshape(n, nlv)
-    codes = np.empty((nlv, n, nvox), np.int64)
-    for li in range(nlv):
-        bl = lv_bins[li]
-        i = np.minimum(b0, bl)           # fold (i, j) and (j, i): the cost is symmetric
+        i = np.minimum(b0, bl)
         j = np.maximum(b0, bl)
-        c = base2[:, li, None] + (i - lo[:, li, None]) * R[:, li, None] + (j - lo[:, li, None])
-        keep = i != j                    # the diagonal costs 0 under any TF
-        if drop is not None:
-            keep &= ~drop
-        codes[li] = np.where(keep, c, total)
-    counts = np.bincount(codes.transpose(1, 0, 2).ravel(), minlength=total + 1)[:total]
-    cell = np.flatnonzero(counts)
-    seg = np.searchsorted(base, cell, side="right") - 1            # index into (block, level - 1)
-    local = cell - base[seg]
-    r = R.ravel()[seg]
-    i = local // r + lo.ravel()[seg]
-    j = local % r + lo.ravel()[seg]
-    blk, lvl = np.divmod(seg, nlv)
+        keep = i != j
+        if keep_inside is not None:
+            keep &= keep_inside
+        code = (seg + key_dtype(level - 1)) * key_dtype(k * k) + (i * k + j).astype(key_dtype)
+        keys.append(np.where(keep, code, none))      # branch-free (a boolean index costs ~4x this)
+    keys = np.concatenate(keys, axis=None)
+    keys.sort()
+    keys = keys[:np.searchsorted(keys, none)]
+    first = np.flatnonzero(np.concatenate(([keys.size > 0], keys[1:] != keys[:-1])))
+    counts = np.diff(np.append(first, keys.size)).astype(np.int64)
+    rowseg, pair = np.divmod(keys[first].astype(np.int64), k * k)
+    blk, lvl = np.divmod(rowseg, nlv)
     row = ids[blk].astype(np.int64) * nl + lvl + 1
-    return (row, (i * k + j).astype(np.uint16), counts[cell]) + _cell_rows(b0, ids, bs, k)
+    return (row, pair.astype(np.uint16), counts) + _cell_rows(b0, ids, bs, k)
 
 
 def _cell_rows(b0: np.ndarray, ids: np.ndarray, block_size: int, k: int):
@@ -363,8 +359,9 @@ def distortion_stats(voxels: np.ndarray, pyramid: BlockPyramid, n_bins: int = DE
 
     Notes
     -----
-    Vectorized per chunk of blocks: one reconstruction per level (matrix products), one
-    ``bincount`` over the blocks' own bin ranges, one ``flatnonzero``. No loop over blocks or voxels.
+    Vectorized per chunk of blocks: one reconstruction per level (matrix products), one sort of
+    the (block, level, pair) keys of the off-diagonal voxels, whose runs are the counts. No loop over
+    blocks or voxels.
     """
     if tuple(voxels.shape) != tuple(pyramid.shape):
         raise ValueError(f"voxels {voxels.shape} are not the pyramid's volume {pyramid.shape}")
