@@ -1,8 +1,9 @@
-"""Seeded mutation fuzzing of every reader through ``mrviewer info`` (tools/fuzz_readers.py, the
-package tools/fuzz/).
+"""Seeded mutation fuzzing of every reader through ``mrviewer info`` (and ``mrviewer convert`` for the
+chunks of Zarr stores; tools/fuzz_readers.py, the package tools/fuzz/).
 
 Contract for every input: exit 0, or exactly one ``mrviewer: error: `` line on stderr and
-exit 2; no traceback, abort, timeout or memory blow-up (workers run under RLIMIT_AS 4 GiB).
+exit 2; no traceback, abort, timeout or memory blow-up (workers run under RLIMIT_AS 4 GiB); a failed
+conversion leaves no output behind.
 Needs no external data (the fuzzer builds its own seed files).  The long run (>= 10^4
 inputs) and its recorded result are in docs/robustness.md.
 """
@@ -53,7 +54,8 @@ def test_corpus_is_deterministic_and_covers_every_reader(fz):
     a = fz.Corpus(SEED)
     time.sleep(1.1)                   # a writer that stamps the time (pynrrd does) would show
     b = fz.Corpus(SEED)
-    assert {s.reader for s in a.seeds} == {"NIfTI", "NRRD", "MetaImage", "VTI", "NPY", "DICOM"}
+    assert {s.reader for s in a.seeds} == {"NIfTI", "NRRD", "MetaImage", "VTI", "NPY", "DICOM", "Zarr", "Zarr-chunks"}
+    assert {s.command for s in a.seeds if s.reader == "Zarr-chunks"} == {"convert"}
     for i in (0, a.n_fixed - 1, a.n_fixed, a.n_fixed + 17, 5000):
         ca, cb = a.case(i), b.case(i)
         assert ca.files == cb.files and ca.mutations == cb.mutations and ca.links == cb.links
@@ -72,6 +74,11 @@ def test_classify():
     assert fz.classify(2, b"mrviewer: error: x.nii: not enough memory to read this NIfTI file\n") == "oom-error"
     assert fz.classify(None, b"", "ValueError: boom") == "traceback"
     assert fz.classify(1, b"") == "other-rc"
+    # a conversion that works may note things (after its work); info may not, and neither may fail noisily
+    assert fz.classify(0, b"mrviewer: note: axes taken as [z, y, x]\n", notes_ok=True) == "ok"
+    assert fz.classify(0, b"mrviewer: note: axes taken as [z, y, x]\n") == "noisy-ok"
+    assert fz.classify(0, b"mrviewer: note: a\nzarr says hi\n", notes_ok=True) == "noisy-ok"
+    assert fz.classify(2, b"mrviewer: note: a\nmrviewer: error: x.zarr: corrupt\n", notes_ok=True) == "bad-stderr"
 
 
 def test_fuzz_every_reader(fz, tmp_path):
@@ -82,7 +89,7 @@ def test_fuzz_every_reader(fz, tmp_path):
     print(f"\n{res.summary()}\n{res.table()}")
     assert res.count == COUNT >= 500
     readers = {r.reader for r in res.records}
-    assert {"NIfTI", "NRRD", "MetaImage", "VTI", "NPY", "DICOM"} <= readers
+    assert {"NIfTI", "NRRD", "MetaImage", "VTI", "NPY", "DICOM", "Zarr", "Zarr-chunks"} <= readers
     fails = res.failures
     if fails:
         lines = [f"{len(fails)} of {res.count} inputs broke the `mrviewer info` contract "
@@ -105,6 +112,9 @@ def test_harness_detects_every_failure_kind(fz, tmp_path):
     kinds = {first: "raise", first + 1: "abort", first + 2: "hang", first + 3: "noise", first + 4: "memory"}
     # 10 s per input: the memory case writes 1.5 GiB, which took over 3 s once on a loaded 2-core
     # machine (then classified as a timeout); the hang case waits the whole 10 s.
+    corpus = fz.Corpus(SEED)
+    convert = next(i for i in range(first + 6, first + 200) if corpus.case(i).command == "convert")
+    kinds[convert] = "half-written"
     res = fz.run_fuzz(cases=list(kinds) + [first + 5], seed=SEED, workers=2, out=tmp_path, timeout=10.0,
                       selftest=kinds)
     got = {r.index: r.outcome for r in res.records}
@@ -114,6 +124,7 @@ def test_harness_detects_every_failure_kind(fz, tmp_path):
     assert got[first + 3] in ("noisy-ok", "bad-stderr")
     assert got[first + 4] == "memory"
     assert got[first + 5] in fz.PASSING
+    assert got[convert] == "half-written"          # a clean error line, but the output was left behind
     assert "RuntimeError: selftest" in next(r for r in res.records if r.index == first).exc
     for i in kinds:  # kept for reproduction
         assert list((tmp_path / "failures").glob(f"{i:06d}-*.json"))

@@ -15,11 +15,12 @@ SPACING_RANGE_MM = (1e-6, 1e4)
 
 def _add_volume_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("path", nargs="?", default=None,
-                   help="volume: DICOM folder, .nii/.nii.gz, .nrrd, .mha/.mhd, .vti, .npy "
-                        "(default: the embedded sample)")
+                   help="volume: DICOM folder, .nii/.nii.gz, .nrrd, .mha/.mhd, .vti, .npy, a .zarr folder "
+                        "(OME-Zarr image or 3-D Zarr array) (default: the embedded sample)")
     p.add_argument("--series", default=None, help="DICOM SeriesInstanceUID to read when a folder holds several")
     p.add_argument("--spacing", default=None,
-                   help="voxel spacing 'sx,sy,sz' in mm (required for .npy, overrides nothing else)")
+                   help="voxel spacing 'sx,sy,sz' in mm (required for .npy; for a plain Zarr array without a "
+                        "'spacing' attribute; overrides nothing else)")
 
 
 def _budget(text: str) -> float:

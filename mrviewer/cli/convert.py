@@ -49,9 +49,9 @@ def cmd_convert(args) -> int:
     t0 = time.perf_counter()
     vol = _read(args)
     lay = layout(vol, chunk=args.chunk, levels=args.levels)
-    for note in vol.notes + ([lay.note] if lay.note else []):
-        print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
     out = convert(vol, args.out, chunk=args.chunk, levels=args.levels, overwrite=args.overwrite)
+    for note in vol.notes + ([lay.note] if lay.note else []):   # after the work: a failure is one line
+        print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
     seconds = time.perf_counter() - t0
     order = "LPS order" + (f" (reoriented from {vol.orientation_code()})" if lay.reoriented else "") \
         if lay.note is None else f"its own voxel order {vol.orientation_code()} (oblique)"

@@ -3,7 +3,10 @@
 The contract checked for every input: ``mrviewer info INPUT`` either works (exit status 0,
 nothing on stderr) or ends with exactly ONE line on stderr that starts ``mrviewer: error: ``
 and exit status 2, without a traceback, an abort (signal), a timeout or a memory blow-up;
-each input runs under a 4 GiB address-space limit (RLIMIT_AS).
+each input runs under a 4 GiB address-space limit (RLIMIT_AS). A Zarr store's chunks are read by
+``mrviewer convert INPUT out.zarr`` instead (``info`` reads a store's metadata only): the same
+contract, ``mrviewer: note:`` lines allowed on success, and a failed conversion leaves no
+``out.zarr`` (nor a partial folder) behind.
 
 How it works (see docs/robustness.md):
 
@@ -11,7 +14,8 @@ How it works (see docs/robustness.md):
   NIfTI-1 .nii / .nii.gz, NIfTI-2 .nii, a crop of the embedded sample CT (.nii.gz), NRRD
   raw / gzip / text / detached .nhdr+.raw, MetaImage .mha (LOCAL raw, zlib, ASCII) and
   .mhd+.raw, VTK XML .vti (inline base64 raw and zlib, ASCII, appended raw), .npy, a DICOM
-  series folder (explicit and implicit VR) and a single DICOM file.
+  series folder (explicit and implicit VR) and a single DICOM file, Zarr v2 and v3 arrays and an
+  OME-Zarr image (each twice: its metadata mutated for ``info``, its chunks for ``convert``).
 * **Mutations** (seeded, 1-4 stacked per input): bit flips, interesting byte values,
   truncation, chunk duplication / deletion / insertion, format-aware header edits (numbers
   in text headers, whole NRRD / MetaImage header lines, VTI XML attributes and structure,
@@ -35,7 +39,8 @@ Usage::
 Modules (each imports only those above it):
 
 * :mod:`.seeds` the valid seed files; :mod:`.case` one input (files, links, folders);
-* :mod:`.byte_mutations`, :mod:`.format_mutations`, :mod:`.dicom_mutations` the mutators;
+* :mod:`.byte_mutations`, :mod:`.format_mutations`, :mod:`.dicom_mutations`, :mod:`.zarr_mutations` the
+  mutators;
 * :mod:`.corpus` the specials, the mutators per reader, input ``i`` of a run;
 * :mod:`.harness` the worker process and the parent's handle on it;
 * :mod:`.outcomes` the classification of one input's call; :mod:`.report` a run's tallies;

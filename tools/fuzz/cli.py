@@ -92,13 +92,18 @@ def main(argv=None) -> int:
 
 
 def _kept_argv(r: Record) -> list:
-    """`info PATH [args]` pointing into the kept copy of the input."""
+    """The input's command (`info PATH [args]`, `convert PATH OUT [args]`) pointing into the kept copy."""
     if not r.kept:
         return r.argv
-    work_root = Path(r.argv[1])
-    # argv[1] = <work>/<index>/<target>; the kept folder mirrors <work>/<index>
-    idx_dir = next(p for p in work_root.parents if p.name == f"{r.index:06d}")
-    return ["info", str(Path(r.kept) / work_root.relative_to(idx_dir))] + r.argv[2:]
+    # every path argument lies in <work>/<index>/; the kept folder mirrors <work>/<index>
+    idx = f"{r.index:06d}"
+
+    def moved(arg: str) -> str:
+        p = Path(arg)
+        base = next((q for q in p.parents if q.name == idx), None)
+        return arg if base is None else str(Path(r.kept) / p.relative_to(base))
+
+    return [r.argv[0]] + [moved(a) for a in r.argv[1:]]
 
 
 def _safe(s: str) -> str:

@@ -11,6 +11,7 @@ from .dicom_mutations import m_dicom_bytes, m_dicom_element, m_dicom_series
 from .format_mutations import (m_gzip_payload, m_header_line, m_nifti_field, m_npy_header, m_vti_attr,
                                m_vti_binary_header)
 from .seeds import SPACING_ARGS, build_seeds, met_header
+from .zarr_mutations import m_json_field, m_zarr_chunk
 
 
 #: The mutators of each reader, with their weights.
@@ -22,10 +23,12 @@ _MUTATORS = {
     "VTI": _BYTE_MUTATORS + ((m_text_number, 4), (m_vti_attr, 8), (m_vti_binary_header, 3)),
     "NPY": _BYTE_MUTATORS + ((m_text_number, 3), (m_npy_header, 5)),
     "DICOM": ((m_dicom_bytes, 5), (m_dicom_element, 10), (m_dicom_series, 4)),
+    "Zarr": _BYTE_MUTATORS + ((m_text_number, 4), (m_json_field, 10)),
+    "Zarr-chunks": ((m_zarr_chunk, 1),),
 }
 
 
-_EXTS = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd", ".vti", ".npy", ".dcm")
+_EXTS = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd", ".vti", ".npy", ".dcm", ".zarr")
 
 
 def _specials() -> list[Case]:
@@ -107,7 +110,7 @@ class Corpus:
         k = (i - ns) % len(self.seeds)
         s = self.seeds[k]
         c = Case(files=dict(s.files), main=s.main, header_len=s.header_len, reader=s.reader, name=s.name,
-                 index=i, target=s.target, args=list(s.args))
+                 index=i, target=s.target, args=list(s.args), command=s.command)
         if i < self.n_fixed:
             c.mutations = [UNMUTATED]
             return c

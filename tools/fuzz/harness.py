@@ -22,6 +22,22 @@ REPO = Path(__file__).resolve().parents[2]
 ENTRY = Path(__file__).resolve().parents[1] / "fuzz_readers.py"
 
 
+def _warm_up() -> None:
+    """One small conversion to OME-Zarr (Dask's and Zarr's thread pools, the codecs), left in no file."""
+    import shutil
+    import tempfile
+    import numpy as np
+    from mrviewer.convert import convert
+    from mrviewer.volume import Volume
+    tmp = tempfile.mkdtemp(prefix="warm-up-", dir=".")
+    try:
+        v = np.arange(4 * 5 * 6, dtype=np.int16).reshape(4, 5, 6)
+        convert(Volume(v, (1.0, 1.0, 1.0), np.eye(4), "CT", "HU", "warm-up"), Path(tmp) / "w.zarr", chunk=16,
+                progress=False)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def worker_main(as_limit_mb: int) -> int:
     import resource
     lim = as_limit_mb << 20
@@ -43,7 +59,8 @@ def worker_main(as_limit_mb: int) -> int:
     import warnings
     import mrviewer.cli
     import mrviewer.reading  # noqa: F401
-    for mod in ("nibabel", "pydicom", "nrrd", "pyvista", "vtkmodules.vtkIOXML", "tqdm"):
+    for mod in ("nibabel", "pydicom", "nrrd", "pyvista", "vtkmodules.vtkIOXML", "tqdm", "zarr", "dask.array",
+                "ome_zarr.writer", "mrviewer.convert"):
         try:
             __import__(mod)
         except Exception:
@@ -72,6 +89,7 @@ def worker_main(as_limit_mb: int) -> int:
         except (OSError, ValueError):
             return 0
 
+    _warm_up()      # the thread pools a conversion starts stay: part of the worker's baseline, not an input's growth
     proto_out.write(json.dumps({"ready": True, "rss_kb": rss_kb(), "vm_kb": vm_kb(), "pid": os.getpid()}) + "\n")
     proto_out.flush()
     for line in proto_in:
@@ -96,6 +114,10 @@ def worker_main(as_limit_mb: int) -> int:
                 time.sleep(3600)
             if st == "noise":
                 os.write(2, b"a C library writes here\n")
+            if st == "half-written":      # a failed convert that leaves its output behind
+                os.makedirs(req["argv"][2], exist_ok=True)
+                print("mrviewer: error: selftest: a conversion failed", file=sys.stderr)
+                raise SystemExit(2)
             if st == "memory":
                 hog = b"x" * (1536 << 20)  # written, so RSS grows by 1.5 GiB
                 del hog

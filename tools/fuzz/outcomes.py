@@ -10,7 +10,7 @@ PREFIX = b"mrviewer: error: "
 
 #: Every outcome, in report order.  Only the first three meet the contract.
 OUTCOMES = ("ok", "clean-error", "oom-error",
-            "traceback", "bad-stderr", "control-chars", "noisy-ok", "seed-not-ok",
+            "traceback", "bad-stderr", "control-chars", "noisy-ok", "seed-not-ok", "half-written",
             "other-rc", "abort", "timeout", "memory")
 PASSING = frozenset(("ok", "clean-error", "oom-error"))
 
@@ -18,11 +18,19 @@ PASSING = frozenset(("ok", "clean-error", "oom-error"))
 _CTRL = re.compile("[\x00-\x08\x0a-\x1f\x7f-\x9f\u2028\u2029]")
 
 
-def classify(rc, stderr: bytes, exc: str | None = None) -> str:
-    """Outcome of one finished call of mrviewer.cli.main (abort/timeout/memory are decided outside)."""
+NOTE = b"mrviewer: note: "
+
+
+def classify(rc, stderr: bytes, exc: str | None = None, *, notes_ok: bool = False) -> str:
+    """Outcome of one finished call of mrviewer.cli.main (abort/timeout/memory are decided outside).
+
+    ``notes_ok``: a command that works may write ``mrviewer: note:`` lines (``convert`` does, after its
+    work); ``info`` writes nothing to stderr when it works."""
     if exc is not None:
         return "traceback"
     if rc == 0:
+        if notes_ok and all(line.startswith(NOTE) for line in stderr.splitlines()):
+            return "ok"
         return "ok" if not stderr.strip() else "noisy-ok"
     if rc == 2:
         if stderr.startswith(PREFIX) and stderr.endswith(b"\n") and stderr.count(b"\n") == 1:

@@ -25,7 +25,7 @@ def run_fuzz(count: int = 1000, seed: int = 1, *, workers: int = 2, out: str | P
     """Run inputs ``start .. start+count-1`` (or the given case indices) and classify each.
 
     Failing inputs are copied to ``out/failures/<index>-<outcome>/`` with ``<index>-<outcome>.json``.
-    ``selftest`` ({index: "raise" | "abort" | "hang" | "noise" | "memory"}) makes the worker misbehave
+    ``selftest`` ({index: "raise" | "abort" | "hang" | "noise" | "memory" | "half-written"}) makes the worker misbehave
     on purpose for those inputs (the harness's own test).
 
     An input whose call returned anything but ``ok`` / ``clean-error`` in a worker that had already
@@ -89,7 +89,7 @@ def run_fuzz(count: int = 1000, seed: int = 1, *, workers: int = 2, out: str | P
             shutil.copytree(root, dest, symlinks=True)
             rec.kept = str(dest)
             info = dataclasses.asdict(rec)
-            info["argv"] = ["info", str(dest / case.target)] + list(case.args)
+            info["argv"] = case.argv(dest)
             info["regenerate"] = f"python tools/fuzz_readers.py --seed {seed} --case {case.index} --out DIR"
             (dest.parent / f"{dest.name}.json").write_text(json.dumps(info, indent=1, default=str))
         shutil.rmtree(root, ignore_errors=True)
@@ -130,7 +130,12 @@ def run_fuzz(count: int = 1000, seed: int = 1, *, workers: int = 2, out: str | P
                     continue
                 msg = w.read_line() if w.fileno() in ready or w.buf else None
                 if msg is not None:
-                    outcome = classify(msg["rc"], msg["stderr"].encode("latin-1"), msg["exc"])
+                    outcome = classify(msg["rc"], msg["stderr"].encode("latin-1"), msg["exc"],
+                                       notes_ok=w.case.command != "info")
+                    left = w.case.half_written(work / f"{w.case.index:06d}") if outcome != "ok" else []
+                    if left and outcome in PASSING:
+                        outcome = "half-written"
+                        msg = dict(msg, stderr=msg["stderr"] + f"[fuzzer] left behind: {', '.join(left)}\n")
                     grew_mb = (int(msg["rss_kb"]) - w.base_rss_kb) / 1024
                     restart = False
                     if grew_mb > rss_limit_mb:
@@ -150,8 +155,10 @@ def run_fuzz(count: int = 1000, seed: int = 1, *, workers: int = 2, out: str | P
                         rechecks[0] += 1
                         w.close()
                         pool[k] = new_worker()
-                        pool[k].send(case, case.argv(work / f"{case.index:06d}"), timeout,
-                                     (selftest or {}).get(case.index))
+                        root = work / f"{case.index:06d}"
+                        shutil.rmtree(root)          # the input afresh: without what its first run wrote
+                        case.write(root)
+                        pool[k].send(case, case.argv(root), timeout, (selftest or {}).get(case.index))
                         continue
                     finish(w, outcome, msg)
                     if restart:

@@ -3,7 +3,12 @@
 NIfTI-1 .nii / .nii.gz, NIfTI-2 .nii, a crop of the embedded sample CT (.nii.gz), NRRD raw /
 gzip / text / detached .nhdr+.raw, MetaImage .mha (LOCAL raw, zlib, ASCII) and .mhd+.raw, VTK
 XML .vti (inline base64 raw and zlib, ASCII, appended raw), .npy, a DICOM series folder
-(explicit and implicit VR) and a single DICOM file.  Every seed is the same bytes on every run.
+(explicit and implicit VR) and a single DICOM file, Zarr v2 and v3 arrays and an OME-Zarr image.
+Every seed is the same bytes on every run.
+
+Zarr seeds come twice: as reader "Zarr" (``mrviewer info``: the metadata, which is all that ``info``
+reads of a store) and as "Zarr-chunks" (``mrviewer convert``: every chunk decoded; their mutations
+touch only the chunks, so that a mutated shape cannot make a conversion legitimately long).
 """
 from __future__ import annotations
 
@@ -30,6 +35,7 @@ class Seed:
     main: str = ""             # the file most mutations go to
     header_len: int = 0        # bytes of header in `main` (0: the whole file is header-ish)
     expect_ok: bool = True     # the unmutated seed must read (a single DICOM slice must not)
+    command: str = "info"      # "convert": the input converted to OUTPUT (every voxel read)
 
 
 def _volume(dtype="int16", shape=(4, 5, 6)):
@@ -159,7 +165,43 @@ def build_seeds() -> list[Seed]:
     seeds.append(Seed("dicom-implicit", "DICOM", files, "series", main="series/IM0001"))
     seeds.append(Seed("dcm-file", "DICOM", {"c.dcm": _dicom_slice(vol[0], 0)}, "c.dcm", main="c.dcm",
                       expect_ok=False))
+
+    # --- Zarr ---------------------------------------------------------------------------
+    for name, files, main in _zarr_stores(vol):
+        seeds.append(Seed(name, "Zarr", files, "c.zarr", main=main))
+        chunk = sorted(f for f in files if not f.endswith(ZARR_METADATA))[0]
+        seeds.append(Seed(name + "-chunks", "Zarr-chunks", dict(files), "c.zarr", main=chunk, command="convert"))
     return seeds
+
+
+#: The file names of Zarr metadata (every other file of a store is a chunk).
+ZARR_METADATA = (".zarray", ".zattrs", ".zgroup", "zarr.json")
+
+
+def _folder_files(root: Path) -> dict:
+    """Every file under ``root``, by its path relative to it."""
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _zarr_stores(vol) -> list:
+    """(name, files under c.zarr/, main file) of a plain v2 array, a plain v3 array and an OME-Zarr image."""
+    import numpy as np
+    import zarr
+    from mrviewer.convert import convert
+    from mrviewer.volume import Volume
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for fmt, main in ((2, ".zarray"), (3, "zarr.json")):
+            path = Path(tmp) / f"v{fmt}" / "c.zarr"
+            a = zarr.create_array(str(path), shape=vol.shape, chunks=(2, 3, 4), dtype=vol.dtype, zarr_format=fmt,
+                                  attributes={"spacing": [0.5, 0.6, 2.0]})
+            a[...] = vol
+            out.append((f"zarr-v{fmt}", {f"c.zarr/{k}": v for k, v in _folder_files(path).items()}, f"c.zarr/{main}"))
+        path = Path(tmp) / "c.zarr"
+        aff = np.diag([0.5, 0.6, 2.0, 1.0])
+        convert(Volume(vol, (0.5, 0.6, 2.0), aff, "CT", "HU", "fuzz seed"), path, chunk=16, progress=False)
+        out.append(("ome-zarr", {f"c.zarr/{k}": v for k, v in _folder_files(path).items()}, "c.zarr/.zattrs"))
+    return out
 
 
 def _drop_nrrd_date(data: bytes) -> bytes:
