@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -140,8 +141,8 @@ def print_ratios(steps: dict) -> None:
                 print(f"    {name:13s} {r['seconds'] / base:6.1f} x the read pass")
 
 
-def prepare(n: int, work: Path) -> tuple[Path, Path, dict]:
-    """The phantom as .npy and as OME-Zarr in ``work`` (kept between runs)."""
+def prepare(n: int, work: Path, *, make_store: bool = True) -> tuple[Path, Path, dict]:
+    """The phantom as .npy and (``make_store``) as OME-Zarr in ``work`` (kept between runs)."""
     import numpy as np
     from benchmarks.phantom import phantom_ct
     from mrviewer.convert import convert
@@ -152,11 +153,11 @@ def prepare(n: int, work: Path) -> tuple[Path, Path, dict]:
     if not npy.exists():
         t = time.perf_counter()
         mm = np.lib.format.open_memmap(npy, mode="w+", dtype=np.int16, shape=(n,) * 3)
-        phantom_ct(n, out=mm)
+        phantom_ct(n, out=mm, workers=os.cpu_count())
         mm.flush()
         del mm
         times["generate_s"] = time.perf_counter() - t
-    if not store.exists():
+    if make_store and not store.exists():
         t = time.perf_counter()
         vox = np.load(npy, mmap_mode="r")
         convert(Volume(vox, (1.0, 1.0, 1.0), np.eye(4), "CT", "HU", "phantom"), store, chunk=64, progress=False)

@@ -135,11 +135,12 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
     """
     t0 = time.perf_counter()
     status, path = "off", None
+    strategy = lod or default_strategy(view)
+    needs_stats = strategy != "thesis" and force_level is None      # the thesis's LOD uses the block histograms
     if pyramid is None:
         pyramid, status, path = load_or_build_pyramid_status(volume, block_size, use_cache=use_cache,
-                                                             progress=progress)
-    strategy = lod or default_strategy(view)
-    if strategy != "thesis" and force_level is None and getattr(pyramid, "distortion_stats", None) is None:
+                                                             progress=progress, distortion=needs_stats)
+    if needs_stats and getattr(pyramid, "distortion_stats", None) is None:
         add_distortion_stats(volume, pyramid)         # a pyramid passed in without them: once, kept on it
     t1 = time.perf_counter()
     levels_sel, report = select_levels(pyramid, tf, budget_mb, strategy=strategy, view=view,
