@@ -14,6 +14,10 @@
 * ``lod_quality``, ``lod_ceiling``, ``lod_distortion_bench``, ``lod_visibility_bench``, ``relod_bench``
   -- the LOD strategies: image quality, an oracle's ceiling, the distortion table, the visibility
   weights, re-LOD on a settled view;
+* ``blend_bench`` -- fps per blend mode (composite, MIP, MinIP, average) and jitter on/off, and the GL
+  against the numpy reference;
+* ``scale_bench``, ``scale_render`` -- volumes larger than memory: the phantom from OME-Zarr against in
+  memory (times, peak RSS, a read pass), and its brick store built, opened and rendered at a budget;
 * ``phantom`` -- the synthetic upper-body CT at any n^3;
 * ``transport`` -- pack real volumes for a machine without ../shared;
 * ``data`` -- the volumes by name (``chest``, ``head``, ``phantomN``, ``sample``), no main.

@@ -172,7 +172,8 @@ class VolumeRenderObject:
     # -- textures ---------------------------------------------------------------------------
     def _texture3d(self, arr_zyx: np.ndarray, components: int, dtype: str, linear: bool):
         z, y, x = arr_zyx.shape[:3]
-        tex = self.ctx.texture3d((x, y, z), components, np.ascontiguousarray(arr_zyx).tobytes(), dtype=dtype)
+        # the array itself through the buffer protocol: no bytes copy of a (budget-sized) atlas
+        tex = self.ctx.texture3d((x, y, z), components, np.ascontiguousarray(arr_zyx), dtype=dtype)
         import moderngl
         tex.filter = (moderngl.LINEAR, moderngl.LINEAR) if linear else (moderngl.NEAREST, moderngl.NEAREST)
         tex.repeat_x = tex.repeat_y = tex.repeat_z = False
