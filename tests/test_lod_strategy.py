@@ -64,6 +64,23 @@ def test_strategies_never_exceed_the_budget_and_name_themselves():
         select_levels(pyr, tf_opaque(), 1.0, strategy="best")
 
 
+def test_thesis_lod_builds_no_lod_statistics(tmp_path, monkeypatch):
+    """The thesis's LOD reads the block histograms only: its pre-processing skips the statistics (most of
+    a large volume's build), and the same levels come out as from a pyramid that has them; a later
+    tf LOD from the cache adds them."""
+    from mrviewer.preprocess.pipeline import preprocess
+    monkeypatch.setenv("MRVIEWER_CACHE", str(tmp_path))
+    vol, tf = slab_phantom(), tf_opaque()
+    thesis = preprocess(vol, tf, 0.2, lod="thesis", progress=False)
+    assert thesis.pyramid.distortion_stats is None and thesis.cache_status == "written"
+    full, _, _ = load_or_build_pyramid(vol, 16, use_cache=False, progress=False)
+    assert full.distortion_stats is not None
+    with_stats = preprocess(vol, tf, 0.2, lod="thesis", pyramid=full, progress=False)
+    assert np.array_equal(thesis.atlas.levels, with_stats.atlas.levels)
+    later = preprocess(vol, tf, 0.2, lod="tf", progress=False)
+    assert later.pyramid.distortion_stats is not None and later.cache_status == "written"
+
+
 def test_cli_lod_defaults_and_choice(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("MRVIEWER_CACHE", str(tmp_path / "cache"))
     assert main(["preprocess", "--preset", "skin", "--budget", "2"]) == 0
