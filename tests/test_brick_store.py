@@ -313,27 +313,27 @@ class _Discard(ChunkCollector):
 
 
 def test_streaming_writer_memory_stays_well_below_the_result(phantom, tmp_path):
-    """256^3 phantom from Zarr (37 x 41 x 29 chunks), traced peaks on 2 threads, default store chunks.
+    """256^3 phantom from Zarr (37 x 41 x 29 chunks), traced peaks, default store chunks, the synchronous
+    scheduler (on threads the peak also depends on whether the workers' temporaries, up to ~25 MiB a call of
+    :data:`~mrviewer.preprocess.chunked.STATS_BLOCKS` blocks, overlap a band's flush: the writer's share then
+    measured 4-16 MiB over runs of the same code).
 
-    Measured on the 2-core VM (MiB): the build alone, results dropped, 42-44; the in-memory collector 61-66
-    (its outputs: 23.1); the brick store 50-55. The writer's own share, 6.5-8 MiB (a third of the result it
-    writes), is one band of pending statistics (a quarter of them at 256^3, 1/32 at 2048^3), the unfilled
-    last chunk of each array (<= 1 MiB each) and Zarr's encoding of one chunk. It grows with a band, not
-    with the volume: 512^3 from 64^3 chunks (a benchmark, not run here) 52 / 168 (outputs 120) / 68 MiB, a
-    writer's share of 16 MiB, 24.0 s against 21.3 s in memory. Allowed: half the result, and below the
-    in-memory collector."""
+    Measured on the 2-core VM (MiB): the build alone, results dropped, 26.2-26.3; the brick store 34.8-35.0
+    (the result it writes: 23.1). The writer's own share, 8.6-8.8 MiB (a third of the result), is one band
+    of pending statistics (a quarter of them at 256^3, 1/32 at 2048^3), the unfilled last chunk of each
+    array (<= 1 MiB each) and Zarr's encoding of one chunk. It grows with a band, not with the volume.
+    Allowed: half the result, and below the in-memory collector."""
     vol, ref = phantom
     src = store(tmp_path / "v.zarr", vol.voxels)
     vr = ref.value_range
     sliced = brick_store._Slices(src)                      # what build_brick_store reads a Zarr source through
-    build_pyramid_chunked(sliced, progress=False, value_range=vr, collector=_Discard)   # imports outside the trace
-    _, base = traced_peak(lambda: build_pyramid_chunked(sliced, modality="CT", progress=False, value_range=vr,
-                                                        collector=_Discard))
-    pyr, in_memory = traced_peak(lambda: build_pyramid_chunked(sliced, modality="CT", progress=False, value_range=vr))
+    kw = dict(modality="CT", progress=False, value_range=vr, scheduler="synchronous")
+    build_pyramid_chunked(sliced, collector=_Discard, **kw)                  # imports outside the trace
+    _, base = traced_peak(lambda: build_pyramid_chunked(sliced, collector=_Discard, **kw))
+    pyr, in_memory = traced_peak(lambda: build_pyramid_chunked(sliced, **kw))
     out = output_bytes(pyr)
     del pyr
-    path, streamed = traced_peak(lambda: brick_store.build_brick_store(src, tmp_path / "b.zarr", "", modality="CT",
-                                                                       progress=False, value_range=vr))
+    path, streamed = traced_peak(lambda: brick_store.build_brick_store(src, tmp_path / "b.zarr", "", **kw))
     mib = 2 ** 20
     numbers = (base / mib, in_memory / mib, streamed / mib, out / mib)
     assert streamed - base < out / 2, numbers                          # the writer's own memory
