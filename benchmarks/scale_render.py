@@ -26,7 +26,7 @@ import json
 import os
 from pathlib import Path
 
-from benchmarks.scale_bench import STEP_CODE, finish, prepare, run_code
+from benchmarks.scale_bench import finish, prepare, run_code
 
 #: The volume a step opens: the OME-Zarr store, or (``--source npy``) the phantom's .npy memory-mapped, as CT in HU.
 OPEN = """
@@ -109,13 +109,14 @@ obj.release()
 """
 
 
-#: The read pass over the memory-mapped .npy, slab by slab (as scale_bench's over the store).
-READ_NPY = """
+#: One plain read pass, slab by slab (a store's slabs its chunks' height, as scale_bench's read step).
+READ = OPEN + """
 import time
 v = open_volume().voxels
+step = getattr(v, "chunks", (64,))[0]
 t = time.perf_counter()
-for z in range(0, v.shape[0], 64):
-    np.asarray(v[z:z + 64]).sum(dtype=np.int64)
+for z in range(0, v.shape[0], step):
+    np.asarray(v[z:z + step]).sum(dtype=np.int64)
 RESULT = {"seconds": time.perf_counter() - t}
 """
 
@@ -156,7 +157,7 @@ def main(argv=None) -> int:
                        "repack_preset": a.repack_preset, "sizes": a.sizes, "modes": a.modes, "backends": a.backends,
                        "frames": a.frames,
                        "png": str(a.png) if a.png else None})
-    codes = {"read": STEP_CODE["read"] if a.source == "zarr" else OPEN + READ_NPY, "build": BUILD, "render": RENDER}
+    codes = {"read": READ, "build": BUILD, "render": RENDER}
     for name in a.steps:
         r = run_code(codes[name], store, npy, env=env, extra=args, echo=echo)
         result["steps"][name] = r

@@ -59,8 +59,7 @@ def worker_main(as_limit_mb: int) -> int:
     import warnings
     import mrviewer.cli
     import mrviewer.reading  # noqa: F401
-    for mod in ("nibabel", "pydicom", "nrrd", "pyvista", "vtkmodules.vtkIOXML", "tqdm", "zarr", "dask.array",
-                "ome_zarr.writer", "mrviewer.convert"):
+    for mod in ("nibabel", "pydicom", "nrrd", "pyvista", "vtkmodules.vtkIOXML", "tqdm"):
         try:
             __import__(mod)
         except Exception:
@@ -89,7 +88,7 @@ def worker_main(as_limit_mb: int) -> int:
         except (OSError, ValueError):
             return 0
 
-    _warm_up()      # the thread pools a conversion starts stay: part of the worker's baseline, not an input's growth
+    _warm_up()      # zarr, dask, ome-zarr imported and their thread pools started: the baseline, not an input's growth
     proto_out.write(json.dumps({"ready": True, "rss_kb": rss_kb(), "vm_kb": vm_kb(), "pid": os.getpid()}) + "\n")
     proto_out.flush()
     for line in proto_in:

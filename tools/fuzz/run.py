@@ -18,6 +18,15 @@ from .outcomes import PASSING, Record, classify
 from .report import FuzzResult
 
 
+def _fresh(case, work: Path) -> Path:
+    """The input's folder under ``work``, written anew (whatever an earlier run of it left is gone)."""
+    root = work / f"{case.index:06d}"
+    if root.exists():
+        shutil.rmtree(root)
+    case.write(root)
+    return root
+
+
 def run_fuzz(count: int = 1000, seed: int = 1, *, workers: int = 2, out: str | Path | None = None,
              timeout: float = 20.0, as_limit_mb: int = 4096, rss_limit_mb: int = 1024,
              progress: bool = False, cases=None, start: int = 0, keep_ok: bool = False,
@@ -114,10 +123,7 @@ def run_fuzz(count: int = 1000, seed: int = 1, *, workers: int = 2, out: str | P
                 if w.case is None and todo:
                     i = todo.popleft()
                     case = corpus.case(i)
-                    root = work / f"{i:06d}"
-                    if root.exists():
-                        shutil.rmtree(root)
-                    case.write(root)
+                    root = _fresh(case, work)
                     w.send(case, case.argv(root), timeout, (selftest or {}).get(i))
             busy = [w for w in pool if w.case is not None]
             if not busy:
@@ -155,9 +161,7 @@ def run_fuzz(count: int = 1000, seed: int = 1, *, workers: int = 2, out: str | P
                         rechecks[0] += 1
                         w.close()
                         pool[k] = new_worker()
-                        root = work / f"{case.index:06d}"
-                        shutil.rmtree(root)          # the input afresh: without what its first run wrote
-                        case.write(root)
+                        root = _fresh(case, work)    # the input afresh: without what its first run wrote
                         pool[k].send(case, case.argv(root), timeout, (selftest or {}).get(case.index))
                         continue
                     finish(w, outcome, msg)
