@@ -1,12 +1,11 @@
-"""The brick stores in the cache: when a volume goes to one, finding, opening or building it, and the
-cache's view of them (:mod:`mrviewer.preprocess.cache`'s info, eviction and clearing).
+"""The brick stores in the cache: when a volume goes to one, finding, opening or building it.
 
-The store's format, writer and reader are :mod:`mrviewer.preprocess.brick_store`.
+The store's format, writer and reader are :mod:`mrviewer.preprocess.brick_store`; the cache's view of the
+stores (its info, eviction and clearing) is :mod:`mrviewer.preprocess.cache_folder`'s scan.
 """
 from __future__ import annotations
 
 import atexit
-from collections import namedtuple
 import os
 from pathlib import Path
 import shutil
@@ -14,10 +13,12 @@ import sys
 import tempfile
 
 from .blocking import BlockPyramid
-from .brick_store import _STORE_RE, _TEMP_RE, build_brick_store, open_brick_store, remove_store
+from . import cache
+from .brick_store import build_brick_store, open_brick_store
+from .cache_folder import CacheWriteError, remove_store, tree_stat
 from ..errors import InputError, printable
 
-__all__ = ["BRICK_STORE_BYTES", "BRICK_STORE_ENV", "brick_store_bytes", "load_or_build_store", "scan_stores"]
+__all__ = ["BRICK_STORE_BYTES", "BRICK_STORE_ENV", "brick_store_bytes", "load_or_build_store"]
 
 
 #: Volumes of more bytes than this go to a brick store (1 GiB); ``$MRVIEWER_BRICK_STORE_BYTES`` overrides it.
@@ -25,9 +26,6 @@ BRICK_STORE_BYTES = 1 << 30
 
 
 BRICK_STORE_ENV = "MRVIEWER_BRICK_STORE_BYTES"
-
-
-TreeStat = namedtuple("TreeStat", "st_size st_mtime st_mtime_ns")
 
 
 def brick_store_bytes() -> int:
@@ -45,46 +43,6 @@ def brick_store_bytes() -> int:
     return n
 
 
-
-
-def _tree(path: Path) -> TreeStat:
-    """Bytes of the files under ``path`` and its newest modification time (the folder's own included)."""
-    st = path.stat()
-    size, newest = 0, st.st_mtime_ns
-    for root, _, files in os.walk(path):
-        for f in files:
-            try:
-                s = os.stat(os.path.join(root, f))
-            except FileNotFoundError:
-                continue
-            size, newest = size + s.st_size, max(newest, s.st_mtime_ns)
-    return TreeStat(size, newest / 1e9, newest)
-
-
-def scan_stores(folder) -> tuple[list, list]:
-    """(stores, temporary stores) in ``folder``: lists of (path, TreeStat). A store's time is its folder's
-    modification time (touched on each hit: the LRU clock); a temporary one's, its newest file's."""
-    stores, temps = [], []
-    try:
-        names = os.listdir(folder)
-    except (FileNotFoundError, NotADirectoryError):
-        return stores, temps
-    for name in names:
-        p = Path(folder, name)
-        is_store = bool(_STORE_RE.fullmatch(name))
-        if not (is_store or _TEMP_RE.fullmatch(name)) or not p.is_dir():
-            continue
-        try:
-            t = _tree(p)
-            if is_store:
-                st = p.stat()
-                t = TreeStat(t.st_size, st.st_mtime, st.st_mtime_ns)
-        except FileNotFoundError:
-            continue
-        (stores if is_store else temps).append((p, t))
-    return stores, temps
-
-
 def _session_store(voxels, block_size: int, kw: dict) -> BlockPyramid:
     """A store in a fresh folder of the system's temporary folder ($TMPDIR), removed at exit (``atexit``)."""
     try:
@@ -97,7 +55,6 @@ def _session_store(voxels, block_size: int, kw: dict) -> BlockPyramid:
 
 
 def _build(voxels, path: Path, key: str, block_size: int, kw: dict) -> Path:
-    from .cache import CacheWriteError
     try:
         return build_brick_store(voxels, path, key, block_size, **kw)
     except CacheWriteError as exc:
@@ -115,13 +72,12 @@ def load_or_build_store(volume, block_size: int = 16, *, use_cache: bool = True,
     written, is used for this run and removed at exit (status "not written: ..."). Write failures during the
     build raise InputError (nothing is left behind).
     """
-    from . import cache as _cache
     kw = dict(stats=distortion, modality=volume.modality, value_range=volume.value_range, progress=progress)
     if not use_cache:
         return _session_store(volume.voxels, block_size, kw), "off", None
-    limit = _cache.max_bytes()
-    key = _cache.fingerprint(volume.voxels, volume.spacing, volume.affine, block_size)
-    path = _cache.brick_path(key)
+    limit = cache.max_bytes()
+    key = cache.fingerprint(volume.voxels, volume.spacing, volume.affine, block_size)
+    path = cache.brick_path(key)
     if path.exists():
         try:
             pyr = open_brick_store(path, key, shape=volume.voxels.shape, dtype=volume.voxels.dtype,
@@ -143,16 +99,16 @@ def load_or_build_store(volume, block_size: int = 16, *, use_cache: bool = True,
         print(f"mrviewer: cannot write brick stores in {path.parent} ({exc}); using a temporary one", file=sys.stderr)
         return _session_store(volume.voxels, block_size, kw), f"not written: {exc}", None
     _build(volume.voxels, path, key, block_size, kw)
-    size = _tree(path).st_size
+    size = tree_stat(path).st_size
     pyr = open_brick_store(path, key, verify=False)
     if size > limit:
         atexit.register(remove_store, path)
         why = (f"the brick store ({size / 1e9:.2f} GB) alone exceeds the cache limit of {limit / 1e9:.2f} GB in "
-               f"{path.parent}; raise {_cache.MAX_GB_ENV} to keep it (removed at exit)")
+               f"{path.parent}; raise {cache.MAX_GB_ENV} to keep it (removed at exit)")
         print(f"mrviewer: {why}", file=sys.stderr)
         return pyr, f"not written: {why}", None
     try:
-        _cache.evict(keep=path, limit=limit)
+        cache.evict(keep=path, limit=limit)
     except OSError as exc:
-        print(f"mrviewer: could not evict old cache entries in {_cache.cache_dir()} ({exc})", file=sys.stderr)
+        print(f"mrviewer: could not evict old cache entries in {cache.cache_dir()} ({exc})", file=sys.stderr)
     return pyr, "written", str(path)

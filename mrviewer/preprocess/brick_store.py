@@ -38,19 +38,18 @@ import hashlib
 import math
 import os
 from pathlib import Path
-import re
 import shutil
 import tempfile
-import uuid
 
 import numpy as np
 
 from .blocking import BlockPyramid, block_outputs
 from .cache_entry import _FIELDS, FORMAT_VERSION, BadEntry, _check, _validate, array_sha, manifest_digest
+from .cache_folder import CacheWriteError, remove_store
 from .chunked import ChunkCollector, _append_band, _rows, build_pyramid_chunked
 from .lod.statistics import DistortionStats, count_dtype
 
-__all__ = ["BrickCollector", "build_brick_store", "open_brick_store", "remove_store", "BadEntry"]
+__all__ = ["BrickCollector", "build_brick_store", "open_brick_store", "BadEntry"]
 
 #: Bytes per chunk (before compression) of every array, at least :data:`CHUNK_BLOCKS` blocks (per-block
 #: arrays) or :data:`CHUNK_ENTRIES` entries (1-D): 1024 blocks of int16 level 1, 8192 of level 2 and of
@@ -67,8 +66,6 @@ _ENTRY = {"bmin": "bmin", "bmax": "bmax", "bmean": "bmean", "hist": "hist", "ind
           "pair": "dist_pair", "count": "dist_count", "cell_indptr": "cell_indptr", "cell_bin": "cell_bin",
           "cell_count": "cell_count"}
 _SMALL = ("bmin", "bmax", "bmean", "indptr", "cell_indptr")
-_STORE_RE = re.compile(r"[0-9a-f]{32}\.zarr")
-_TEMP_RE = re.compile(r"\.tmp-.*\.zarr")
 
 
 def _entry_name(path: str) -> str | None:
@@ -157,7 +154,7 @@ class BrickCollector(ChunkCollector):
 
     Use as ``build_pyramid_chunked(..., collector=functools.partial(BrickCollector, folder, key))``; the
     build then returns ``folder`` with the manifest written (:meth:`result`). Write failures raise
-    :class:`~mrviewer.preprocess.cache.CacheWriteError` naming the folder.
+    :class:`~mrviewer.preprocess.cache_folder.CacheWriteError` naming the folder.
     """
 
     def __init__(self, folder, key: str, spec, dtype, chunk_grid, *, chunk_blocks: int | None = None,
@@ -171,7 +168,6 @@ class BrickCollector(ChunkCollector):
         try:
             return fn(*args)
         except OSError as exc:
-            from .cache import CacheWriteError
             raise CacheWriteError(f"cannot write the brick store {self.folder} ({exc}); free disk space there "
                                   "or set MRVIEWER_CACHE (TMPDIR with --no-cache) to a folder with room") from exc
 
@@ -383,18 +379,6 @@ class _Slices:
 
     def __getitem__(self, key) -> np.ndarray:
         return np.asarray(self.array[key])
-
-
-def remove_store(path) -> bool:
-    """Delete a store: renamed to ``.tmp-*`` first (atomic: never seen half deleted), then removed."""
-    path = Path(path)
-    gone = path.parent / f".tmp-del-{uuid.uuid4().hex}.zarr"
-    try:
-        os.rename(path, gone)
-    except FileNotFoundError:
-        return False
-    shutil.rmtree(gone, ignore_errors=True)
-    return True
 
 
 def build_brick_store(voxels, path, key: str = "", block_size: int = 16, **kw) -> Path:

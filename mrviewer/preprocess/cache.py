@@ -34,7 +34,8 @@ loaded on later runs; LOD selection and packing depend on the TF and are recompu
   files of concurrent writers are left alone while young and deleted once older than
   :data:`STALE_TEMP_SECONDS`. Only files named like entries or temporary files are ever
   deleted, whatever else the folder holds.
-* Location: ``$MRVIEWER_CACHE`` or the platform's user cache folder.
+* Location: ``$MRVIEWER_CACHE`` or the platform's user cache folder. The folder's file names, its scan and
+  the removal of an entry are :mod:`mrviewer.preprocess.cache_folder`'s, shared with the brick stores.
 * For ``mrviewer cache info|clear``: :func:`info` (a :class:`CacheInfo` with ``summary()``)
   and :func:`clear`.
 * Volumes larger than memory have a Zarr brick store instead (:mod:`mrviewer.preprocess.brick_store`),
@@ -50,8 +51,6 @@ import json
 import math
 import os
 from pathlib import Path
-import re
-import stat
 import sys
 import tempfile
 import time
@@ -61,6 +60,7 @@ import numpy as np
 from .blocking import N_BINS, BlockPyramid
 from .cache_entry import (FORMAT_VERSION, BadEntry, array_sha, distortion_manifest, entry_arrays,
                           manifest_digest, read_entry)
+from .cache_folder import BRICKS, CacheWriteError, cache_dir, remove_entry, scan_folder
 from ..errors import InputError
 
 
@@ -71,24 +71,10 @@ DEFAULT_MAX_GB = 4.0
 #: A temporary file untouched for this long belongs to a writer that died: deleted.
 STALE_TEMP_SECONDS = 3600.0
 
-_ENTRY_RE = re.compile(r"[0-9a-f]{32}\.npz")
-_TEMP_RE = re.compile(r"\.tmp-.*\.npz")
 #: Zip and .npy header bytes per array, on top of the data, and the manifest with its headers
 #: (about 1.5 kB for 16^3 blocks): the size check before writing.
 _ARRAY_OVERHEAD = 512
 _MANIFEST_ESTIMATE = 4096
-
-
-class CacheWriteError(OSError):
-    """The cache entry was not written; the message names the folder and the fix."""
-
-
-def cache_dir() -> Path:
-    env = os.environ.get("MRVIEWER_CACHE")
-    if env:
-        return Path(env)
-    import platformdirs
-    return Path(platformdirs.user_cache_dir("mrviewer"))
 
 
 def max_bytes() -> int:
@@ -164,10 +150,6 @@ def entry_path(key: str) -> Path:
     return cache_dir() / f"{key[:32]}.npz"
 
 
-#: Sub-folder of the cache holding the brick stores.
-BRICKS = "bricks"
-
-
 def brick_path(key: str) -> Path:
     """The brick store of ``key`` (:mod:`mrviewer.preprocess.brick_store`)."""
     return cache_dir() / BRICKS / f"{key[:32]}.zarr"
@@ -229,7 +211,7 @@ def save(pyr: BlockPyramid, key: str) -> Path:
         raise CacheWriteError(f"the cache entry {path} vanished right after writing ({exc}); "
                               "is another process clearing the cache?") from exc
     if size > limit:  # the estimate above was short: the header overhead is all that differs
-        _remove(path)
+        remove_entry(path)
         raise CacheWriteError(f"the entry ({_fmt_bytes(size)}) alone exceeds the cache limit of "
                               f"{_fmt_bytes(limit)} in {folder}; raise {MAX_GB_ENV} or use --no-cache")
     try:
@@ -240,40 +222,6 @@ def save(pyr: BlockPyramid, key: str) -> Path:
     return path
 
 
-def _scan(folder: Path):
-    """(entries, temps) of ``folder``: lists of (path, stat), files that vanish meanwhile skipped."""
-    entries, temps = [], []
-    try:
-        names = os.listdir(folder)
-    except (FileNotFoundError, NotADirectoryError):
-        return entries, temps
-    for name in names:
-        kind = entries if _ENTRY_RE.fullmatch(name) else temps if _TEMP_RE.fullmatch(name) else None
-        if kind is None:
-            continue
-        p = folder / name
-        try:
-            st = p.stat()
-        except FileNotFoundError:
-            continue
-        if stat.S_ISREG(st.st_mode):
-            kind.append((p, st))
-    from .brick_cache import scan_stores
-    stores, store_temps = scan_stores(folder / BRICKS)
-    return entries + stores, temps + store_temps
-
-
-def _remove(path: Path) -> bool:
-    if path.suffix == ".zarr" and path.is_dir():
-        from .brick_store import remove_store
-        return remove_store(path)
-    try:
-        path.unlink()
-        return True
-    except FileNotFoundError:
-        return False
-
-
 def evict(keep: Path | None = None, limit: int | None = None) -> list[Path]:
     """Delete stale temporary files, then entries used longest ago until the total fits ``limit``.
 
@@ -281,12 +229,12 @@ def evict(keep: Path | None = None, limit: int | None = None) -> list[Path]:
     """
     limit = max_bytes() if limit is None else limit
     folder = cache_dir()
-    entries, temps = _scan(folder)
+    entries, temps = scan_folder(folder)
     now = time.time()
     for p, st in temps:
         if now - st.st_mtime > STALE_TEMP_SECONDS:
             try:
-                _remove(p)
+                remove_entry(p)
             except OSError:
                 pass
     total = sum(st.st_size for _, st in entries)
@@ -297,7 +245,7 @@ def evict(keep: Path | None = None, limit: int | None = None) -> list[Path]:
         if keep is not None and p == keep:
             continue
         try:
-            gone = _remove(p)
+            gone = remove_entry(p)
         except OSError as exc:
             print(f"mrviewer: could not evict cache entry {p} ({exc})", file=sys.stderr)
             continue
@@ -389,7 +337,7 @@ def info() -> CacheInfo:
     """The cache folder's entries, sizes and limit (raises InputError for a bad $MRVIEWER_CACHE_MAX_GB)."""
     limit = max_bytes()
     folder = cache_dir()
-    entries, temps = _scan(folder)
+    entries, temps = scan_folder(folder)
     items = sorted((EntryInfo(p.stem, p, st.st_size, st.st_mtime, "bricks" if p.suffix == ".zarr" else "npz")
                     for p, st in entries),
                    key=lambda e: (-e.last_used, e.key))
@@ -404,13 +352,13 @@ def clear() -> tuple[int, int]:
     are kept; other files in the folder are never touched. Raises :class:`CacheWriteError`
     naming the file when one cannot be deleted.
     """
-    entries, temps = _scan(cache_dir())
+    entries, temps = scan_folder(cache_dir())
     now = time.time()
     n, freed = 0, 0
     stale = [t for t in temps if now - t[1].st_mtime > STALE_TEMP_SECONDS]
     for is_entry, (p, st) in [(True, e) for e in entries] + [(False, t) for t in stale]:
         try:
-            gone = _remove(p)
+            gone = remove_entry(p)
         except OSError as exc:
             raise CacheWriteError(f"cannot delete {p} ({exc}); delete it by hand or fix the "
                                   "folder's permissions") from exc
