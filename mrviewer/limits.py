@@ -5,6 +5,8 @@ Every reader runs these *before* it allocates what a header declares: a 132-byte
 that declares 1024^3 voxels, a ``CompressedDataSize`` of 100 GB or ``/dev/zero`` named
 ``.nrrd`` must end as one :class:`~mrviewer.errors.InputError` line, never as a
 ``MemoryError`` after gigabytes were touched.
+
+Also the value limits that the readers and the command line share (:data:`SPACING_RANGE_MM`).
 """
 from __future__ import annotations
 
@@ -19,7 +21,12 @@ import numpy as np
 from .errors import InputError
 
 __all__ = ["available_memory", "check_memory", "check_regular_file", "check_fits_file",
-           "inflate_into", "inflate_exact", "read_into", "fmt_bytes", "empty_bytes", "CappedReader"]
+           "inflate_into", "inflate_exact", "read_into", "fmt_bytes", "empty_bytes", "CappedReader",
+           "SPACING_RANGE_MM"]
+
+#: Voxel spacings outside this range (mm) are refused (by the readers and by ``--spacing``): 1 nm .. 10 m
+#: covers electron microscopy to whole-body CT; beyond it the physical box overflows or the numbers are a typo.
+SPACING_RANGE_MM = (1e-6, 1e4)
 
 #: Compressed bytes read per step of a bounded decompression.
 CHUNK = 1 << 20

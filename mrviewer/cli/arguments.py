@@ -5,12 +5,8 @@ import argparse
 import math
 
 from ..errors import InputError
+from ..limits import SPACING_RANGE_MM  # noqa: F401  (the readers' limit; cli.scene imports it from here)
 from ..projection import BLENDS, COLORS
-
-
-#: Voxel spacings outside this range (mm) are refused: 1 nm .. 10 m covers electron microscopy to
-#: whole-body CT; beyond it the physical box overflows or the numbers are a typo.
-SPACING_RANGE_MM = (1e-6, 1e4)
 
 
 def _add_volume_args(p: argparse.ArgumentParser) -> None:

@@ -188,8 +188,7 @@ def _mrviewer_attrs(attrs: dict, where, notes: list[str]) -> dict:
 
 
 def _check_spacing_range(where, sp_mm) -> None:
-    from ..cli.arguments import SPACING_RANGE_MM
-    lo, hi = SPACING_RANGE_MM
+    lo, hi = limits.SPACING_RANGE_MM
     if not all(lo <= float(v) <= hi for v in sp_mm):   # NaN fails too
         txt = " x ".join(f"{float(v):.4g}" for v in sp_mm)
         raise _bad(where, f"voxel spacing {txt} mm (scale times unit) is outside {lo:g} .. {hi:g} mm")

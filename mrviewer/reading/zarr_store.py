@@ -18,7 +18,7 @@ S and T composed from the dataset's ``coordinateTransformations`` then the multi
 multiplies, ``translation`` adds, in list order); spatial units converted to mm (none given: mm, noted);
 the axes named x, y, z are taken as the patient's LPS x, y, z (names other than x, y, z: positional
 [z, y, x]); a note says the orientation was assumed. Spacing must lie in
-:data:`mrviewer.cli.arguments.SPACING_RANGE_MM`.
+:data:`mrviewer.limits.SPACING_RANGE_MM`.
 
 Voxels: a :class:`StoreArray` (a ``zarr.Array``) or, with leading axes or a dtype that must change
 (bool -> uint8, float16/float64 -> float32), a :class:`StoreView` of one; nothing is read at open (only
