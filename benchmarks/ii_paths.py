@@ -37,7 +37,8 @@ from benchmarks.data import load_volume
 from mrviewer.camera import Camera
 from mrviewer.preprocess.packing import INDEX_INVISIBLE, index_levels, index_reach
 from mrviewer.preprocess.pipeline import preprocess
-from mrviewer.reference import _march, _rays, intersect_unit_box, trilinear
+from mrviewer.rays import intersect_unit_box
+from mrviewer.reference import _march, _rays, trilinear
 from mrviewer.preprocess.skipping import skippable_blocks
 from mrviewer.transfer import correct_opacity, load_preset
 

@@ -30,7 +30,8 @@ from mrviewer.preprocess.blocking import build_pyramid
 from mrviewer.camera import Camera, model_matrix
 from mrviewer.preprocess.lod.visibility import (block_extinction, block_weights, coarse_rays, floor_weights,
                                      spacing_of)
-from mrviewer.reference import block_contributions, make_rays, render_reference
+from mrviewer.rays import make_rays
+from mrviewer.reference import block_contributions, render_reference
 from mrviewer.transfer import TransferFunction, load_preset
 from mrviewer.volume import Volume
 
@@ -94,7 +95,7 @@ def test_transparent_tf_weights_every_reached_block_one(slab):
     fine = block_weights(pyr, CLEAR, cam, m, size, rays=rays, level=1, step=0.5)   # 1-voxel steps
     # Every block the same rays pass through, found by dense sampling (0.05 voxel steps).
     o, d, _ = make_rays(m, cam, *size)
-    from mrviewer.reference import intersect_unit_box
+    from mrviewer.rays import intersect_unit_box
     t0, t1 = intersect_unit_box(o, d)
     hit = t0 < t1
     dims = np.array(vol.shape_xyz, float)

@@ -12,7 +12,7 @@ minimises ``sum_b W[b] D[b, l_b]`` under the budget, with ``D`` the TF distortio
 ``|dq|^2`` shows as ``T^2 |dq|^2``.
 
 How ``T_b`` is measured (:func:`block_weights`): a coarse grid of the renderer's own rays (the
-pixel-centre rays of :func:`mrviewer.reference.make_rays` for the real viewport's camera matrices,
+pixel-centre rays of :func:`mrviewer.rays.make_rays` for the real viewport's camera matrices,
 only fewer of them: 96 on the longer side by default) is marched through a coarse copy of the
 volume -- the cells of pyramid level ``level`` (default 3: 2^3 cells per 16^3 block, 8 voxels on a
 side), each with an extinction ``sigma`` per mm (a step of ``dt`` mm has opacity
@@ -59,6 +59,7 @@ import numpy as np
 from ..blocking import BlockPyramid
 from ..row_reads import read_rows, row_entries, row_ranges
 from ...camera import Camera
+from ...rays import intersect_unit_box, make_rays
 
 __all__ = ["block_extinction", "cell_extinction", "coarse_rays", "block_weights", "floor_weights", "spacing_of"]
 
@@ -147,7 +148,7 @@ def coarse_rays(model: np.ndarray, camera: Camera, size, rays=64):
 
     The camera matrices are those of the real ``size = (W, H)`` viewport (so the frustum and its
     aspect are the renderer's); the rays go through the centres of a ``gw x gh`` grid of cells
-    covering the viewport, exactly as :func:`mrviewer.reference.make_rays` (which this equals when
+    covering the viewport, exactly as :func:`mrviewer.rays.make_rays` (which this equals when
     ``(gw, gh) = (W, H)``). ``rays`` is ``(gw, gh)``, or an int for the longer side (the shorter
     side in proportion).
     """
@@ -159,14 +160,7 @@ def coarse_rays(model: np.ndarray, camera: Camera, size, rays=64):
         gw, gh = int(rays[0]), int(rays[1])
     if gw < 1 or gh < 1:
         raise ValueError("rays must be >= 1 per side")
-    from ...reference import make_rays
     return make_rays(model, camera, w, h, grid=(gw, gh))
-
-
-def _unit_box(o, d):
-    """Slab test against [0, 1]^3 (as :func:`mrviewer.reference.intersect_unit_box`)."""
-    from ...reference import intersect_unit_box
-    return intersect_unit_box(o, d)
 
 
 def block_weights(pyramid: BlockPyramid, tf, camera: Camera, model: np.ndarray, size=(512, 512), *,
@@ -237,7 +231,7 @@ def block_weights(pyramid: BlockPyramid, tf, camera: Camera, model: np.ndarray, 
     tau_stop = -0.5 * np.log(t2_min)
 
     o_tex, d_tex, _ = coarse_rays(model, camera, size, rays)
-    t0, t1 = _unit_box(o_tex, d_tex)
+    t0, t1 = intersect_unit_box(o_tex, d_tex)
     hit = np.flatnonzero(t0 < t1)
     w = np.zeros(pyramid.n_blocks)
     if not hit.size:
