@@ -26,12 +26,14 @@ from mrviewer.render.context import create_context, gl_info
 from mrviewer.render.volume_object import MultiResolutionObject
 from mrviewer.render.raycast import RayCaster, choose_backend
 from mrviewer.transfer import load_preset
+from mrviewer.preprocess.request import PreprocessRequest
 
 
 def measure(ctx, vol, name: str, sizes, modes, shadings, pairs: int, budget: float, preset: str) -> list[dict]:
     rows = []
     tf = load_preset(preset)
-    with MultiResolutionObject(ctx, vol, tf, budget_mb=budget, progress=False, lod="thesis") as obj:
+    with MultiResolutionObject.of(ctx, vol, tf, PreprocessRequest(strategy="thesis", progress=False),
+                                  budget_mb=budget) as obj:
         casters = {b: RayCaster(ctx, backend=b) for b in ("fragment", "compute")}
         try:
             for size in sizes:

@@ -26,7 +26,8 @@ import numpy as np
 from benchmarks.data import load_volume, write_json
 from benchmarks.render_bench import machine, synthetic
 from mrviewer.camera import Camera
-from mrviewer.projection import BLENDS, Projection
+from mrviewer.modes import Blend
+from mrviewer.projection import Projection
 from mrviewer.reference import render_reference
 from mrviewer.render.context import create_context, gl_info
 from mrviewer.render.raycast import RayCaster, RenderSettings
@@ -34,6 +35,7 @@ from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObj
 from mrviewer.transfer import load_preset
 from mrviewer.volume import Volume
 from mrviewer.windowing import Window
+from mrviewer.preprocess.request import LevelChoice, PreprocessRequest
 
 
 def smooth_volume() -> Volume:
@@ -49,12 +51,12 @@ def check(ctx, backends) -> list[dict]:
     vol, tf = smooth_volume(), load_preset("CT-Bone")
     cam, size = Camera(azimuth=30, elevation=20), (56, 48)
     rows = []
-    for blend in BLENDS:
+    for blend in Blend.choices():
         pr = Projection(blend, Window.from_range(300, 700)) if blend != "composite" else None
         ref = render_reference(vol, tf, cam, size, projection=pr)
-        full = VolumeRenderObject(ctx, vol, tf, block_size=8, projection=pr)
-        ii = MultiResolutionObject(ctx, vol, tf, block_size=8, projection=pr, force_level=0, use_cache=False,
-                                   progress=False)
+        full = VolumeRenderObject.of(ctx, vol, tf, PreprocessRequest(block_size=8, projection=pr))
+        ii = MultiResolutionObject.of(ctx, vol, tf, PreprocessRequest(levels=LevelChoice(force=0), block_size=8,
+                                                                      projection=pr, use_cache=False, progress=False))
         for backend in backends:
             rc = RayCaster(ctx, backend=backend)
             for obj, mode in ((full, "full"), (ii, "ii")):
@@ -71,11 +73,11 @@ def check(ctx, backends) -> list[dict]:
 def bench(ctx, vol, name, size, modes, backends, frames, budget, window) -> list[dict]:
     tf = load_preset("CT-Bone")
     rows = []
-    for blend in BLENDS:
+    for blend in Blend.choices():
         pr = Projection(blend, window) if blend != "composite" else None
         t0 = time.perf_counter()
-        obj = MultiResolutionObject(ctx, vol, tf, budget_mb=budget, use_cache=False, progress=False, lod="tf",
-                                    projection=pr)
+        obj = MultiResolutionObject.of(ctx, vol, tf, PreprocessRequest(strategy="tf", use_cache=False, progress=False,
+                                                                       projection=pr), budget_mb=budget)
         t_pre = time.perf_counter() - t0
         r = obj.report
         for backend in backends:

@@ -21,6 +21,7 @@ from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObj
 from mrviewer.render.raycast import RayCaster
 from mrviewer.reading import read_volume, sample_path
 from mrviewer.transfer import load_preset
+from mrviewer.preprocess.request import LevelChoice, PreprocessRequest
 
 
 def main(out=None) -> dict:
@@ -29,8 +30,10 @@ def main(out=None) -> dict:
     res = {"gl": gl_info(ctx), "cases": []}
     for preset in ("CT-Bone", "skin"):
         tf = load_preset(preset)
-        full = VolumeRenderObject(ctx, vol, tf)
-        multi = MultiResolutionObject(ctx, vol, tf, levels=0, pack_invisible=True, use_cache=False, progress=False)
+        full = VolumeRenderObject.of(ctx, vol, tf)
+        request = PreprocessRequest(levels=LevelChoice(per_block=0, pack_invisible=True), use_cache=False,
+                                    progress=False)
+        multi = MultiResolutionObject.of(ctx, vol, tf, request)
         backends = ["fragment"] + (["compute"] if ctx.version_code >= 430 else [])
         imgs = {}
         for backend in backends:
@@ -57,8 +60,9 @@ def main(out=None) -> dict:
     # II corner variants (sparse vs dense) on random mixed levels 0..4, shaded and unshaded.
     from mrviewer.preprocess.blocking import block_grid
     nb = int(np.prod(block_grid(vol.voxels.shape, 16)))
-    mixed = MultiResolutionObject(ctx, vol, load_preset("CT-Bone"), levels=np.random.default_rng(3).integers(0, 5, nb),
-                                  use_cache=False, progress=False)
+    levels = LevelChoice(per_block=np.random.default_rng(3).integers(0, 5, nb))
+    mixed = MultiResolutionObject.of(ctx, vol, load_preset("CT-Bone"),
+                                     PreprocessRequest(levels=levels, use_cache=False, progress=False))
     rcs = {c: RayCaster(ctx, ii_corners=c) for c in ("sparse", "dense")}
     for shading in (False, True):
         a, b = (rcs[c].render(mixed, Camera(azimuth=30), (128, 128), mode="ii", shading=shading) for c in rcs)

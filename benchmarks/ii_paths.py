@@ -41,6 +41,7 @@ from mrviewer.rays import intersect_unit_box
 from mrviewer.reference import _march, _rays, trilinear
 from mrviewer.preprocess.skipping import skippable_blocks
 from mrviewer.transfer import correct_opacity, load_preset
+from mrviewer.preprocess.request import PreprocessRequest
 
 HERE = Path(__file__).resolve().parent
 
@@ -71,7 +72,7 @@ def _path_counts(n_axes: np.ndarray) -> np.ndarray:
 def analyse(volume, tf, camera: Camera, size: int = 512, budget_mb: float = 32.0, step: float = 0.5,
             max_alpha: float = 0.99, block_size: int = 16, max_iterations: int = 255 * 255) -> dict:
     """Lane and warp-step shares of II's paths for one volume, TF and camera (see the module doc)."""
-    pre = preprocess(volume, tf, budget_mb, block_size=block_size, progress=False)
+    pre = preprocess(volume, tf, budget_mb, PreprocessRequest(block_size=block_size, progress=False))
     levels = index_levels(pre.atlas.index)                      # (nbz, nby, nbx)
     reach = index_reach(pre.atlas.index).astype(np.int64)
     invisible = levels == INDEX_INVISIBLE

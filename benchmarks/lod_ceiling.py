@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,8 @@ from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObj
 from mrviewer.preprocess.pipeline import bytes_per_voxel, load_or_build_pyramid
 from mrviewer.render.raycast import RayCaster
 from mrviewer.transfer import load_preset
+from mrviewer.preprocess.lod.strategy import View
+from mrviewer.preprocess.request import LevelChoice, PreprocessRequest
 
 
 def level_volume(pyramid, level: int, shape) -> np.ndarray:
@@ -102,7 +105,7 @@ def run(volume: str, preset: str, ratios, azimuths, size: int, data_dir=None, el
     try:
         for az in azimuths:
             cam = Camera(azimuth=az, elevation=elevation, zoom=zoom)
-            with VolumeRenderObject(ctx, vol, tf) as full:
+            with VolumeRenderObject.of(ctx, vol, tf) as full:
                 ref = rc.render(full, cam, sz, mode="full")
             t0 = time.perf_counter()
             E = oracle_costs(vol, pyramid, tf, cam, sz)
@@ -114,10 +117,11 @@ def run(volume: str, preset: str, ratios, azimuths, size: int, data_dir=None, el
                 budget, _ = budget_texels(mb, bytes_per_voxel(vol.voxels.dtype), pyramid.block_size, max_texture)
                 oracle, _ = allocate(E, visible, pyramid.block_size, budget, max_texture=max_texture)
                 for name in ("thesis", "view", "oracle"):
-                    kw = {"thesis": dict(lod="thesis"), "view": dict(lod="view"),
-                          "oracle": dict(lod="tf", levels=np.maximum(oracle, 0))}[name]
-                    with MultiResolutionObject(ctx, vol, tf, cam if name == "view" else None, budget_mb=mb,
-                                               lod_size=sz, progress=False, **kw) as obj:
+                    request = {"thesis": PreprocessRequest(strategy="thesis"),
+                               "view": PreprocessRequest(strategy="view", view=View.of(cam, vol, sz)),
+                               "oracle": PreprocessRequest(strategy="tf",
+                                                           levels=LevelChoice(per_block=np.maximum(oracle, 0)))}[name]
+                    with MultiResolutionObject.of(ctx, vol, tf, replace(request, progress=False), budget_mb=mb) as obj:
                         row[name] = psnr(rc.render(obj, cam, sz, mode="ii"), ref)
                 rows.append(row)
                 print(f"{volume} {preset} {ratio:g}:1 az {az:5.0f}: thesis {row['thesis']:5.2f}  "

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.data import load_volume, write_json
+from mrviewer.modes import LodStrategy
 from mrviewer.camera import Camera
 from mrviewer.render.context import create_context, gl_info
 from mrviewer.metrics import compare
@@ -30,8 +31,10 @@ from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObj
 from mrviewer.preprocess.pipeline import load_or_build_pyramid
 from mrviewer.render.raycast import RayCaster
 from mrviewer.transfer import load_preset
+from mrviewer.preprocess.request import PreprocessRequest
+from mrviewer.preprocess.lod.strategy import View
 
-STRATEGIES = ("thesis", "tf", "view")
+STRATEGIES = LodStrategy.choices()
 AZIMUTHS = (0.0, 90.0, 180.0, 270.0)
 OFFSET_DEG = 45.0
 
@@ -52,7 +55,7 @@ def run(volumes, presets=("CT-Bone", "skin"), ratios=(8.0, 30.0), azimuths=AZIMU
                 tf = load_preset(preset)
                 cams = [Camera(azimuth=a, elevation=elevation, zoom=zoom) for a in azimuths]
                 offs = [Camera(azimuth=a + OFFSET_DEG, elevation=elevation, zoom=zoom) for a in azimuths]
-                with VolumeRenderObject(ctx, vol, tf) as full:
+                with VolumeRenderObject.of(ctx, vol, tf) as full:
                     refs = [rc.render(full, c, sz, mode="full") for c in cams]
                     refs_off = [rc.render(full, c, sz, mode="full") for c in offs]
                 for ratio in ratios:
@@ -60,8 +63,9 @@ def run(volumes, presets=("CT-Bone", "skin"), ratios=(8.0, 30.0), azimuths=AZIMU
                     for k, cam in enumerate(cams):
                         for strategy in STRATEGIES:
                             t0 = time.perf_counter()
-                            obj = MultiResolutionObject(ctx, vol, tf, cam if strategy == "view" else None,
-                                                        budget_mb=mb, lod=strategy, lod_size=sz, progress=False)
+                            view = View.of(cam, vol, sz) if strategy == "view" else None
+                            request = PreprocessRequest(strategy=strategy, view=view, progress=False)
+                            obj = MultiResolutionObject.of(ctx, vol, tf, request, budget_mb=mb)
                             obj_s = time.perf_counter() - t0
                             try:
                                 r = obj.report

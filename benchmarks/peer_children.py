@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.vtk_scene import _gl_strings, _readback, _set_vtk_camera, camera_params, vtk_image, vtk_property
+from mrviewer.preprocess.request import PreprocessRequest
 
 
 # --------------------------------------------------------------------------------------------
@@ -247,10 +248,10 @@ def child_mrviewer(spec: dict) -> dict:
     for kind, gmodes in groups:
         t1 = time.perf_counter()
         if kind == "full":
-            obj = VolumeRenderObject(ctx, vol, tf)
+            obj = VolumeRenderObject.of(ctx, vol, tf)
         else:
-            obj = MultiResolutionObject(ctx, vol, tf, budget_mb=float(spec.get("budget_mb", 32.0)),
-                                        use_cache=False, progress=False, lod="thesis")
+            request = PreprocessRequest(strategy="thesis", use_cache=False, progress=False)
+            obj = MultiResolutionObject.of(ctx, vol, tf, request, budget_mb=float(spec.get("budget_mb", 32.0)))
             res["lod"] = {"B": obj.report.counts, "invisible": obj.report.invisible,
                           "reduction": obj.report.reduction, "atlas_mb": obj.report.atlas_mb,
                           "budget_mb": obj.report.budget_mb}

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.data import load_volume
+from mrviewer.preprocess.request import PreprocessRequest
 
 BUDGETS_PCT = (100.0, 50.0, 25.0, 12.0, 6.0, 3.0, 1.5, 1.0)
 PRESETS = ("CT-Bone", "skin")
@@ -88,7 +89,7 @@ def run(volumes: dict, *, ctx=None, presets=PRESETS, budgets_pct=BUDGETS_PCT, si
                         case["skipped"] = "time budget"
                         continue
                     t0 = time.perf_counter()
-                    full = VolumeRenderObject(ctx, vol, tf)
+                    full = VolumeRenderObject.of(ctx, vol, tf)
                     try:
                         refs = [rc.render(full, _cam(c), sz, mode="full") for c in cameras]
                     finally:
@@ -101,8 +102,8 @@ def run(volumes: dict, *, ctx=None, presets=PRESETS, budgets_pct=BUDGETS_PCT, si
                             continue
                         t1 = time.perf_counter()
                         if multi is None:
-                            multi = MultiResolutionObject(ctx, vol, tf, budget_mb=mb, use_cache=False,
-                                                          progress=False, lod="thesis")
+                            request = PreprocessRequest(strategy="thesis", use_cache=False, progress=False)
+                            multi = MultiResolutionObject.of(ctx, vol, tf, request, budget_mb=mb)
                         else:
                             if multi.tf is not tf:
                                 multi.budget_mb = mb

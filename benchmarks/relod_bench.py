@@ -24,13 +24,15 @@ from mrviewer.camera import Camera
 from mrviewer.render.context import create_context, gl_info
 from mrviewer.render.volume_object import MultiResolutionObject
 from mrviewer.transfer import load_preset
+from mrviewer.preprocess.request import PreprocessRequest
+from mrviewer.preprocess.lod.strategy import View
 
 
 def measure(ctx, vol, preset: str, budget_mb: float, views: int, size) -> dict:
     tf = load_preset(preset)
     cams = [Camera(azimuth=30.0 * k, elevation=10.0, zoom=1.2) for k in range(views + 1)]
-    with MultiResolutionObject(ctx, vol, tf, cams[0], budget_mb=budget_mb, incremental=True, lod="view",
-                               lod_size=size, progress=False) as obj:
+    request = PreprocessRequest(strategy="view", view=View.of(cams[0], vol, size), incremental=True, progress=False)
+    with MultiResolutionObject.of(ctx, vol, tf, request, budget_mb=budget_mb, camera=cams[0]) as obj:
         total, lod_pack, upload, written = [], [], [], []
         for cam in cams[1:]:
             t0 = time.perf_counter()

@@ -30,6 +30,7 @@ from mrviewer.render.volume_object import MultiResolutionObject
 from mrviewer.render.raycast import RayCaster
 from mrviewer.transfer import load_preset
 from mrviewer.volume import Volume
+from mrviewer.preprocess.request import PreprocessRequest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -70,7 +71,8 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset,
     skip = dict(skip or {})
     tf = load_preset(preset)
     t0 = time.perf_counter()
-    obj = MultiResolutionObject(ctx, vol, tf, budget_mb=budget, use_cache=False, progress=False, lod="thesis")
+    obj = MultiResolutionObject.of(ctx, vol, tf, PreprocessRequest(strategy="thesis", use_cache=False, progress=False),
+                                   budget_mb=budget)
     ctx.finish()
     t_pre = time.perf_counter() - t0
     r = obj.report

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .modes import ProjectionColors
+
 #: Fraction of the shown span added on each side of the TF's (or window's) span.
 PAD = 0.05
 #: Smallest legend width (px): below it the tick labels do not fit; narrower images are padded.
@@ -191,8 +193,7 @@ def legend_function(tf, projection=None, volume=None):
     """What the legend shows for a render: the grey window of a grey-scale projection (MIP,
     MinIP, average: ``projection.blend`` not ``"composite"`` and ``projection.colors`` ``"grey"``;
     its ``window``, else the volume's :func:`~mrviewer.windowing.default_window`), else ``tf``."""
-    blend = getattr(projection, "blend", "composite")
-    if projection is None or blend == "composite" or getattr(projection, "colors", "grey") != "grey":
+    if projection is None or not projection.is_projection or projection.colors is not ProjectionColors.GREY:
         return tf
     window = getattr(projection, "window", None)
     if window is None:

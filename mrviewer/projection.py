@@ -35,41 +35,33 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .modes import Blend, ProjectionColors
 from .transfer import TransferFunction
 from .windowing import Window
 
-__all__ = ["BLENDS", "PROJECTIONS", "COLORS", "Projection", "classification_tf", "classification"]
-
-#: The blend modes, in the order the viewer cycles through them; the index is the GLSL's u_blend.
-BLENDS = ("composite", "mip", "minip", "average")
-#: The blend modes that project one value per ray.
-PROJECTIONS = BLENDS[1:]
-#: How a projection's value is shown: grey through the window, or the TF's colour.
-COLORS = ("grey", "tf")
+__all__ = ["Projection", "classification_tf", "classification"]
 
 
 @dataclass(frozen=True)
 class Projection:
     """A blend mode with the window (and colouring) of a projection; ``window`` None: the default."""
 
-    blend: str = "composite"
+    blend: Blend = Blend.COMPOSITE
     window: Window | None = None
-    colors: str = "grey"
+    colors: ProjectionColors = ProjectionColors.GREY
 
     def __post_init__(self):
-        if self.blend not in BLENDS:
-            raise ValueError(f"unknown blend mode {self.blend!r}; use one of {', '.join(BLENDS)}")
-        if self.colors not in COLORS:
-            raise ValueError(f"unknown projection colours {self.colors!r}; use one of {', '.join(COLORS)}")
+        object.__setattr__(self, "blend", Blend.parse(self.blend))
+        object.__setattr__(self, "colors", ProjectionColors.parse(self.colors))
 
     @property
     def is_projection(self) -> bool:
-        return self.blend != "composite"
+        return self.blend.is_projection
 
     @property
     def code(self) -> int:
         """The GLSL's ``u_blend``."""
-        return BLENDS.index(self.blend)
+        return self.blend.code
 
 
 def classification_tf(blend: str, window: Window, value_range) -> TransferFunction:
@@ -87,14 +79,15 @@ def classification_tf(blend: str, window: Window, value_range) -> TransferFuncti
     lo, hi = window.lo, window.hi
     a, b = min(lo, vmin) - 1.0, max(hi, vmax) + 1.0           # end points past both ranges
     grey = np.array([[a, 0, 0, 0], [lo, 0, 0, 0], [hi, 1, 1, 1], [b, 1, 1, 1]], dtype=np.float64)
-    if blend == "mip":
+    blend = Blend.parse(blend)
+    if blend is Blend.MIP:
         opacity = [[a, 0.0], [lo, 0.0], [max(hi, np.nextafter(lo, np.inf)), 1.0], [b, 1.0]]
-    elif blend == "minip":
+    elif blend is Blend.MINIP:
         opacity = [[a, 1.0], [min(lo, np.nextafter(hi, -np.inf)), 1.0], [hi, 0.0], [b, 0.0]]
-    elif blend == "average":
+    elif blend is Blend.AVERAGE:
         opacity = [[a, 1.0], [b, 1.0]]
     else:
-        raise ValueError(f"classification_tf is for the projections {', '.join(PROJECTIONS)} (got {blend!r})")
+        raise ValueError(f"classification_tf is for the projections {', '.join(Blend.projections())} (got {blend!r})")
     return TransferFunction(name=f"{blend} {window.describe()}", color=grey, opacity=np.array(opacity),
                             shade=False, modality="OT", source="mrviewer.projection",
                             description=f"block classification of the {blend} projection")
@@ -106,5 +99,5 @@ def classification(projection: Projection, tf: TransferFunction, value_range) ->
     visible, for a projection in the TF's colours, where every value has its own colour)."""
     if not projection.is_projection:
         return tf
-    blend = projection.blend if projection.colors == "grey" else "average"
+    blend = projection.blend if projection.colors is ProjectionColors.GREY else Blend.AVERAGE
     return classification_tf(blend, projection.window, value_range)

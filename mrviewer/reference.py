@@ -33,8 +33,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from .modes import Blend, ProjectionColors
 from .camera import Camera, model_matrix
+from .render.raycast import RenderSettings
+from .render.volume_object import LUT_SIZE
 from .rays import intersect_unit_box, make_rays
+
+#: The reference's default settings: the GL's, unshaded.
+REFERENCE_SETTINGS = RenderSettings(shading=False)
 
 __all__ = ["render_reference", "trilinear", "block_contributions"]
 
@@ -122,10 +128,8 @@ def _march(o_tex, d_tex, dt: float, alpha: np.ndarray, max_alpha: float, k: np.n
             k[active] += 1
 
 
-def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), step: float = 0.5,
-                     background=(0.0, 0.0, 0.0, 1.0), max_alpha: float = 0.99, *,
-                     shading: bool = False, tf_source: str = "exact", lut_size: int = 4096,
-                     return_steps: bool = False, jitter: bool = True, projection=None, crop=None):
+def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), settings: RenderSettings | None = None,
+                     *, tf_source: str = "exact", return_steps: bool = False, projection=None, crop=None):
     """Ray cast ``volume`` with ``tf`` like the GL ``full`` mode; (H, W, 4) float32 RGBA, top row first.
 
     Parameters
@@ -134,21 +138,19 @@ def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), 
     tf : TransferFunction
     camera : Camera (default ``Camera()``)
     size : (W, H) in pixels
-    step : float
-        Step length in voxels of the smallest spacing (``dt = step * min(spacing)`` mm).
-    background : RGBA
-    max_alpha : float
-        Early ray termination threshold.
-    shading : bool
-        Blinn-Phong headlight shading as glsl/shading.glsl (only where ``tf.shade``).
+    settings : RenderSettings
+        What the GL render would be given (:class:`mrviewer.render.raycast.RenderSettings`; default
+        :data:`REFERENCE_SETTINGS`, unshaded): ``step`` in voxels of the smallest spacing
+        (``dt = step * min(spacing)`` mm), ``background``, ``max_alpha`` (early ray termination),
+        ``shading`` (Blinn-Phong headlight as glsl/shading.glsl, only where ``tf.shade``) and
+        ``jitter`` (each ray's lattice offset by its pixel's :func:`mrviewer.jitter.pixel_jitter`, as
+        the GL does by default; False: every lattice starts at ``t_near``). ``mode`` and
+        ``skip_empty`` do not apply: the reference is ``full`` without skipping.
     tf_source : "exact" | "lut"
         ``exact``: ``tf.evaluate`` on the interpolated value (default); ``lut``: the baked
-        ``tf.lut(vmin, vmax, lut_size)`` with linear interpolation between texel centres.
+        ``tf.lut(vmin, vmax, LUT_SIZE)`` (the GL's table) with linear interpolation between texel centres.
     return_steps : bool
         Also return the number of lattice samples each ray took, (H, W) int.
-    jitter : bool
-        Offset each ray's lattice by its pixel's :func:`mrviewer.jitter.pixel_jitter` (as the GL
-        does by default); False: every lattice starts at ``t_near``.
     projection : mrviewer.projection.Projection, optional
         The blend mode (default compositing). MIP / MinIP / average: the largest / smallest /
         mean interpolated value of the ray's samples (normalized over the value range), shown
@@ -158,6 +160,9 @@ def render_reference(volume, tf, camera: Camera | None = None, size=(512, 512), 
         Only the part of each ray inside this patient-space box is sampled.
     """
     camera = camera or Camera()
+    settings = settings or REFERENCE_SETTINGS
+    step, background, max_alpha = settings.step, settings.background, settings.max_alpha
+    shading, jitter, lut_size = settings.shading, settings.jitter, LUT_SIZE
     w, h = int(size[0]), int(size[1])
     if tf_source not in ("exact", "lut"):
         raise ValueError("tf_source must be 'exact' or 'lut'")
@@ -222,22 +227,22 @@ def _project(vox, o_tex, d_tex, dt, interval, offsets, projection, tf, norm, ste
     blend = projection.blend
     n = o_tex.shape[0]
     hit = interval[0] <= interval[1]
-    ext = np.full(n, np.inf if blend == "minip" else -np.inf)
+    ext = np.full(n, np.inf if blend is Blend.MINIP else -np.inf)
     total = np.zeros(n)
     never = np.zeros(n)                               # a projection has no opacity: no early termination
     for active, p in _march(o_tex, d_tex, dt, never, 2.0, jitter=offsets, interval=interval):
         steps[active] += 1
         u = (trilinear(vox, p) - vmin) / span
-        if blend == "mip":
+        if blend is Blend.MIP:
             ext[active] = np.maximum(ext[active], u)
-        elif blend == "minip":
+        elif blend is Blend.MINIP:
             ext[active] = np.minimum(ext[active], u)
         else:
             total[active] += u
     hit = hit & (steps > 0)                           # rays with lattice points inside the box
-    x = total / np.maximum(steps, 1) if blend == "average" else np.clip(ext, -1e30, 1e30)
+    x = total / np.maximum(steps, 1) if blend is Blend.AVERAGE else np.clip(ext, -1e30, 1e30)
     win = projection.window
-    if projection.colors == "tf":
+    if projection.colors is ProjectionColors.TF:
         rgb = tf.evaluate(vmin + x * span)[:, :3].astype(np.float64)
     else:
         lo, hi = (win.lo - vmin) / span, (win.hi - vmin) / span

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .modes import LodStrategy
 from .errors import InputError
 
 #: Frame counts accepted.
@@ -140,10 +141,10 @@ def render_frames(rc, obj, cameras, size, settings, decorate=None, stats: Turnta
     changed are packed and uploaded; the same levels, so the same image up to float rounding:
     on the 512x512x160 head CT at 32 MB, 55 ms a frame against 180 ms for a full re-pack).
     """
-    relod = getattr(obj, "lod", None) == "view" and hasattr(obj, "set_view")
-    was = getattr(obj, "incremental", None)
-    if relod and was is not None:
-        obj.incremental = bool(incremental)
+    relod = getattr(obj, "lod", None) == LodStrategy.VIEW and hasattr(obj, "set_view")
+    was = obj.state.incremental if relod else None
+    if relod:
+        obj.state.incremental = bool(incremental)
     try:
         for cam in cameras:
             t0 = time.perf_counter()
@@ -160,8 +161,8 @@ def render_frames(rc, obj, cameras, size, settings, decorate=None, stats: Turnta
             if stats is not None:
                 stats.frame_seconds.append(time.perf_counter() - t0)
     finally:
-        if relod and was is not None:
-            obj.incremental = was
+        if relod:
+            obj.state.incremental = was
 
 
 def _progress(frames, n: int, progress):
@@ -240,9 +241,9 @@ def write_png_folder(path, frames) -> tuple[int, tuple]:
 
 
 def turntable(rc, obj, start, n: int, path, size=(512, 512), settings=None, decorate=None, progress="auto",
-              fps: float = FPS, incremental: bool = True) -> TurntableStats:
+              incremental: bool = True) -> TurntableStats:
     """Render ``n`` frames around ``obj`` from the start camera ``start`` and write them to ``path``
-    (``.mp4``, or a folder of PNGs); returns the :class:`TurntableStats`.
+    (``.mp4`` at :data:`FPS` frames a second, or a folder of PNGs); returns the :class:`TurntableStats`.
 
     ``settings``: the RenderSettings of every frame (the background also underlies the video);
     ``decorate(img, camera)``: labels, legend, ... applied to each frame before it is written;
@@ -257,7 +258,7 @@ def turntable(rc, obj, start, n: int, path, size=(512, 512), settings=None, deco
     cams = turntable_cameras(start, n)
     frames = _progress(render_frames(rc, obj, cams, size, settings, decorate, stats, incremental), n, progress)
     if kind == "video":
-        write_video(path, frames, settings.background, fps=fps)
+        write_video(path, frames, settings.background)
     else:
         write_png_folder(path, frames)
     return stats

@@ -10,7 +10,8 @@ import pytest
 
 from mrviewer.camera import Camera
 from mrviewer.jitter import pixel_jitter
-from mrviewer.projection import PROJECTIONS, Projection, classification_tf
+from mrviewer.modes import Blend
+from mrviewer.projection import Projection, classification_tf
 from mrviewer.reference import render_reference
 from mrviewer.render.raycast import RayCaster
 from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
@@ -18,6 +19,8 @@ from mrviewer.transfer import load_preset
 from mrviewer.volume import Volume
 from mrviewer.windowing import Window
 from tests.phantoms import tube_phantom
+from mrviewer.preprocess.request import LevelChoice, PreprocessRequest
+from mrviewer.render.raycast import RenderSettings
 
 SIZE = (56, 48)
 CAMERAS = [Camera(azimuth=30, elevation=20), Camera(azimuth=-110, elevation=-35, zoom=1.3)]
@@ -48,14 +51,15 @@ def _projection(blend: str, colors: str = "grey") -> Projection:
     return Projection(blend, Window.from_range(300, 700), colors)
 
 
-@pytest.mark.parametrize("blend", PROJECTIONS)
+@pytest.mark.parametrize("blend", [b.value for b in Blend.projections()])
 def test_projection_matches_reference(gl_ctx, caster, smooth_volume, blend):
     """full and II with every block at level 0 (eq. 4.6) against the reference, two cameras, jitter on."""
     tf = load_preset("CT-Bone")
     pr = _projection(blend)
-    full = VolumeRenderObject(gl_ctx, smooth_volume, tf, block_size=8, projection=pr)
-    ii = MultiResolutionObject(gl_ctx, smooth_volume, tf, block_size=8, projection=pr, force_level=0,
-                               use_cache=False, progress=False)
+    full = VolumeRenderObject.of(gl_ctx, smooth_volume, tf, PreprocessRequest(block_size=8, projection=pr))
+    request = PreprocessRequest(levels=LevelChoice(force=0), block_size=8, projection=pr, use_cache=False,
+                                progress=False)
+    ii = MultiResolutionObject.of(gl_ctx, smooth_volume, tf, request)
     try:
         for cam in CAMERAS:
             ref = render_reference(smooth_volume, tf, cam, SIZE, projection=pr)
@@ -73,8 +77,9 @@ def test_projections_differ_as_defined(gl_ctx, caster, smooth_volume):
     """MIP >= average >= MinIP per pixel (grey through one window), and none equals another."""
     tf = load_preset("CT-Bone")
     imgs = {}
-    for blend in PROJECTIONS:
-        obj = VolumeRenderObject(gl_ctx, smooth_volume, tf, block_size=8, projection=_projection(blend))
+    for blend in [b.value for b in Blend.projections()]:
+        obj = VolumeRenderObject.of(gl_ctx, smooth_volume, tf, PreprocessRequest(block_size=8,
+                                                                                 projection=_projection(blend)))
         imgs[blend] = caster.render(obj, CAMERAS[0], SIZE, mode="full")[..., 0]
         obj.release()
     hit = imgs["mip"] > 0
@@ -87,7 +92,7 @@ def test_projection_in_tf_colours(gl_ctx, caster, smooth_volume):
     """colors='tf': the TF's colour at the extremum, as the reference computes it."""
     tf = load_preset("CT-Bone")
     pr = _projection("mip", "tf")
-    obj = VolumeRenderObject(gl_ctx, smooth_volume, tf, block_size=8, projection=pr)
+    obj = VolumeRenderObject.of(gl_ctx, smooth_volume, tf, PreprocessRequest(block_size=8, projection=pr))
     try:
         img = caster.render(obj, CAMERAS[0], SIZE, mode="full")
         ref = render_reference(smooth_volume, tf, CAMERAS[0], SIZE, projection=pr)
@@ -104,9 +109,9 @@ def test_skipping_changes_no_projection_pixel(gl_ctx, caster, smooth_volume, ble
     """Empty-space skipping of the projection's invisible blocks leaves every pixel as it is."""
     tf = load_preset("CT-Bone")
     pr = Projection(blend, Window.from_range(450, 650) if blend == "mip" else Window.from_range(150, 300))
-    obj = (VolumeRenderObject(gl_ctx, smooth_volume, tf, block_size=8, projection=pr) if mode == "full" else
-           MultiResolutionObject(gl_ctx, smooth_volume, tf, block_size=8, projection=pr, budget_mb=0.05,
-                                 use_cache=False, progress=False))
+    request = PreprocessRequest(block_size=8, projection=pr, use_cache=False, progress=False)
+    obj = (VolumeRenderObject.of(gl_ctx, smooth_volume, tf, request) if mode == "full" else
+           MultiResolutionObject.of(gl_ctx, smooth_volume, tf, request, budget_mb=0.05))
     try:
         if mode != "full":
             assert obj.report.invisible > 0                  # the window leaves blocks to skip
@@ -141,21 +146,21 @@ def test_mip_lod_keeps_a_thin_bright_tube(gl_ctx, caster):
     size = (64, 64)
     mip = Projection("mip", window)
     bone = load_preset("CT-Bone")
-    full = VolumeRenderObject(gl_ctx, vol, bone, block_size=8, projection=mip)
+    full = VolumeRenderObject.of(gl_ctx, vol, bone, PreprocessRequest(block_size=8, projection=mip))
     ref = caster.render(full, cam, size, mode="full")[..., 0]
     full.release()
     tube = ref > 0.3
     assert tube.sum() > 150
     budget = vol.voxels.nbytes / 16 / 2**20
-    composite = MultiResolutionObject(gl_ctx, vol, load_preset("CT-Muscle"), block_size=8, budget_mb=budget,
-                                      lod="tf", use_cache=False, progress=False)
+    request = PreprocessRequest(strategy="tf", block_size=8, use_cache=False, progress=False)
+    composite = MultiResolutionObject.of(gl_ctx, vol, load_preset("CT-Muscle"), request, budget_mb=budget)
     levels = composite.pre.atlas.levels.copy()
     composite.release()
     levels[levels < 0] = 3            # blocks the TF hid: their mean, the pyramid's last level
     kept = {}
-    for name, kwargs in (("extremum", {}), ("tf", {"levels": levels})):
-        obj = MultiResolutionObject(gl_ctx, vol, bone, block_size=8, projection=mip, budget_mb=budget,
-                                    use_cache=False, progress=False, **kwargs)
+    for name, choice in (("extremum", LevelChoice()), ("tf", LevelChoice(per_block=levels))):
+        request = PreprocessRequest(block_size=8, projection=mip, levels=choice, use_cache=False, progress=False)
+        obj = MultiResolutionObject.of(gl_ctx, vol, bone, request, budget_mb=budget)
         assert obj.report.packed_voxels <= vol.voxels.size / 16
         img = caster.render(obj, cam, size, mode="ii")[..., 0]
         kept[name] = float(img[tube].mean() / ref[tube].mean())
@@ -185,13 +190,13 @@ def test_jitter_hash_matches_the_gl(gl_ctx, caster, smooth_volume):
     """The GL's jitter is pixel_jitter's: GL and reference agree with jitter on (and with it off),
     and differ when only one of them jitters."""
     tf = load_preset("CT-Bone")
-    obj = VolumeRenderObject(gl_ctx, smooth_volume, tf, block_size=8)
+    obj = VolumeRenderObject.of(gl_ctx, smooth_volume, tf, PreprocessRequest(block_size=8))
     try:
         cam = CAMERAS[0]
         on = caster.render(obj, cam, SIZE, mode="full", shading=False)
         off = caster.render(obj, cam, SIZE, mode="full", shading=False, jitter=False)
         ref_on = render_reference(smooth_volume, tf, cam, SIZE)
-        ref_off = render_reference(smooth_volume, tf, cam, SIZE, jitter=False)
+        ref_off = render_reference(smooth_volume, tf, cam, SIZE, RenderSettings(shading=False, jitter=False))
         assert float(np.abs(on - ref_on).max()) <= 5e-3
         assert float(np.abs(off - ref_off).max()) <= 5e-3
         assert float(np.abs(on - ref_off).max()) > 2e-2
@@ -206,9 +211,10 @@ def test_jitter_hash_matches_the_gl(gl_ctx, caster, smooth_volume):
 def test_ii_level0_equals_full_with_the_same_jitter(gl_ctx, caster, smooth_volume):
     """Eq. 4.6: II with every block at level 0 is the full-resolution render, jitter on."""
     tf = load_preset("CT-Bone")
-    full = VolumeRenderObject(gl_ctx, smooth_volume, tf, block_size=8)
-    ii = MultiResolutionObject(gl_ctx, smooth_volume, tf, block_size=8, force_level=0, pack_invisible=False,
-                               use_cache=False, progress=False)
+    full = VolumeRenderObject.of(gl_ctx, smooth_volume, tf, PreprocessRequest(block_size=8))
+    request = PreprocessRequest(levels=LevelChoice(force=0, pack_invisible=False), block_size=8, use_cache=False,
+                                progress=False)
+    ii = MultiResolutionObject.of(gl_ctx, smooth_volume, tf, request)
     try:
         for cam in CAMERAS:
             a = caster.render(full, cam, SIZE, mode="full")
@@ -256,7 +262,7 @@ def test_jitter_removes_wood_grain_rings(gl_ctx, caster, step):
     vol = Volume(vox, (1.0, 1.0, 1.0), np.eye(4), modality="CT", unit="HU", source="sphere")
     tf = TransferFunction(name="surface", color=np.array([[0, 1, 1, 1], [1000, 1, 1, 1]]),
                           opacity=np.array([[0, 0.0], [450, 0.0], [520, 1.0], [1000, 1.0]]))
-    obj = VolumeRenderObject(gl_ctx, vol, tf, block_size=8)
+    obj = VolumeRenderObject.of(gl_ctx, vol, tf, PreprocessRequest(block_size=8))
     size, cam = (128, 128), Camera()
     try:
         truth = caster.render(obj, cam, size, mode="full", step=0.125, jitter=False)[..., 0]

@@ -20,6 +20,7 @@ from mrviewer.errors import InputError
 from mrviewer.preprocess import brick_cache, brick_store, cache
 from mrviewer.preprocess.chunked import ChunkCollector, build_pyramid_chunked
 from mrviewer.preprocess.pipeline import load_or_build_pyramid_status
+from mrviewer.preprocess.request import PreprocessRequest
 from mrviewer.volume import Volume
 from tests.test_chunked import output_bytes, reference, store, traced_peak
 
@@ -112,10 +113,10 @@ def test_atlas_from_the_store_equals_the_in_memory_atlas(small, bricks_env, tmp_
     from mrviewer.transfer import load_preset
     vol, _ = small
     tf = load_preset("CT-Bone")
-    mem = preprocess(vol, tf, 0.3, progress=False, use_cache=False)
+    mem = preprocess(vol, tf, 0.3, PreprocessRequest(progress=False, use_cache=False))
     assert set(np.unique(mem.atlas.levels)) >= {0, 1, 2}
     for status in ("written", "hit"):
-        pre = preprocess(lazy(vol, tmp_path / "v.zarr"), tf, 0.3, progress=False)
+        pre = preprocess(lazy(vol, tmp_path / "v.zarr"), tf, 0.3, PreprocessRequest(progress=False))
         assert pre.cache_status == status and isinstance(pre.pyramid.levels[1], zarr.Array)
         for name in ("data", "index", "levels"):
             x, y = getattr(pre.atlas, name), getattr(mem.atlas, name)

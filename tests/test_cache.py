@@ -20,6 +20,7 @@ from mrviewer.errors import InputError
 from mrviewer.preprocess.pipeline import preprocess
 from mrviewer.transfer import TransferFunction
 from mrviewer.volume import Volume
+from mrviewer.preprocess.request import PreprocessRequest
 
 SPACING = (0.7, 0.8, 2.5)
 
@@ -41,8 +42,8 @@ def make_volume(shape=(40, 36, 50), seed=0, spacing=SPACING) -> Volume:
     return Volume(np.clip(np.rint(v), -1024, 3071).astype(np.int16), spacing, affine, modality="CT", unit="HU")
 
 
-def run(vol, **kw):
-    return preprocess(vol, tf_bone(), 0.05, progress=False, **kw)
+def run(vol, pyramid=None, **request):
+    return preprocess(vol, tf_bone(), 0.05, PreprocessRequest(progress=False, **request), pyramid=pyramid)
 
 
 def assert_same(a, b):
@@ -143,12 +144,12 @@ def test_fingerprint_depends_on_voxels_geometry_and_block_size():
 def test_other_block_size_or_geometry_is_another_entry(cache_env):
     vol = make_volume(seed=4)
     run(vol, block_size=16)
-    r8 = preprocess(vol, tf_bone(), 0.05, block_size=8, progress=False)
+    r8 = preprocess(vol, tf_bone(), 0.05, PreprocessRequest(block_size=8, progress=False))
     assert not r8.cache_hit and r8.pyramid.block_size == 8
     moved = Volume(vol.voxels, (0.7, 0.8, 3.0), np.diag([0.7, 0.8, 3.0, 1.0]))
     assert not run(moved).cache_hit
     assert len(files_in(cache_env)) == 3
-    assert preprocess(vol, tf_bone(), 0.05, block_size=8, progress=False).cache_hit
+    assert preprocess(vol, tf_bone(), 0.05, PreprocessRequest(block_size=8, progress=False)).cache_hit
     assert run(vol, block_size=16).cache_hit
 
 
@@ -748,7 +749,7 @@ def test_invalid_entry_replaced_meanwhile_is_not_deleted(cache_env, monkeypatch,
     path = Path(run(vol).cache_path)
     good_bytes = path.read_bytes()
     _edit(path, EDITS["grid-doubled"][0])
-    validate = cache_entry._validate
+    validate = cache_entry.validate_manifest
 
     def racing(*a, **k):                                     # a concurrent writer lands a good entry now
         tmp = path.with_name(".tmp-race.npz")
@@ -756,9 +757,9 @@ def test_invalid_entry_replaced_meanwhile_is_not_deleted(cache_env, monkeypatch,
         os.replace(tmp, path)
         return validate(*a, **k)
 
-    monkeypatch.setattr(cache_entry, "_validate", racing)
+    monkeypatch.setattr(cache_entry, "validate_manifest", racing)
     assert cache.load(_key(vol)) is None                     # this reader saw the bad entry ...
     assert "does not cover shape" in capsys.readouterr().err
     assert path.read_bytes() == good_bytes                   # ... and left the new one alone
-    monkeypatch.setattr(cache_entry, "_validate", validate)
+    monkeypatch.setattr(cache_entry, "validate_manifest", validate)
     assert run(vol).cache_hit

@@ -101,7 +101,7 @@ def test_full_texture_over_the_gpu_limit_is_refused(gl_ctx):
     from mrviewer.render.volume_object import VolumeRenderObject
     from mrviewer.reading import read_volume, sample_path
     from mrviewer.transfer import load_preset
-    obj = VolumeRenderObject(gl_ctx, read_volume(sample_path()), load_preset("bone"))
+    obj = VolumeRenderObject.of(gl_ctx, read_volume(sample_path()), load_preset("bone"))
     try:
         obj.max_texture = 128          # as if the GPU's GL_MAX_3D_TEXTURE_SIZE were 128
         with pytest.raises(InputError, match="3-D texture limit"):
@@ -262,17 +262,17 @@ def test_info_names_the_backend_auto_runs_and_works_without_gl(tmp_path):
 
 def test_huge_size_on_software_gl_gets_a_note(capsys):
     """8192^2 on llvmpipe takes minutes (about 2 s per megapixel on 2 cores): say so first."""
-    from mrviewer.cli import _note_slow_size
+    from mrviewer.cli import note_slow_size
 
     class Ctx:
         def __init__(self, renderer):
             self.info = {"GL_RENDERER": renderer}
 
-    _note_slow_size(Ctx("llvmpipe (LLVM 15.0.6, 256 bits)"), (8192, 8192))
+    note_slow_size(Ctx("llvmpipe (LLVM 15.0.6, 256 bits)"), (8192, 8192))
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "8192x8192" in err[0] and "minutes" in err[0]
-    _note_slow_size(Ctx("llvmpipe (LLVM 15.0.6, 256 bits)"), (1024, 1024))
-    _note_slow_size(Ctx("NVIDIA H100 80GB HBM3/PCIe/SSE2"), (8192, 8192))
+    note_slow_size(Ctx("llvmpipe (LLVM 15.0.6, 256 bits)"), (1024, 1024))
+    note_slow_size(Ctx("NVIDIA H100 80GB HBM3/PCIe/SSE2"), (8192, 8192))
     assert capsys.readouterr().err == ""
 
 

@@ -15,6 +15,7 @@ from mrviewer.render.raycast import RayCaster
 from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
 from mrviewer.windowing import Window
 from tests.phantoms import LEFT, asymmetric_phantom
+from mrviewer.preprocess.request import LevelChoice, PreprocessRequest
 
 SIZE = (56, 48)
 
@@ -64,9 +65,10 @@ def test_crop_matches_reference(gl_ctx, caster, blend):
     model = model_matrix(vol.shape_xyz, vol.affine)
     crop = CropBox.from_fractions(model, (0.3, 0.1, 0.2), (0.9, 0.7, 0.85))
     pr = Projection(blend, Window.from_range(0, 1000)) if blend == "mip" else None
-    full = VolumeRenderObject(gl_ctx, vol, tf, block_size=8, projection=pr, crop=crop)
-    ii = MultiResolutionObject(gl_ctx, vol, tf, block_size=8, projection=pr, crop=crop, force_level=0,
-                               use_cache=False, progress=False)
+    full = VolumeRenderObject.of(gl_ctx, vol, tf, PreprocessRequest(block_size=8, projection=pr, crop=crop))
+    request = PreprocessRequest(levels=LevelChoice(force=0), block_size=8, projection=pr, crop=crop, use_cache=False,
+                                progress=False)
+    ii = MultiResolutionObject.of(gl_ctx, vol, tf, request)
     try:
         for cam in (Camera(azimuth=35, elevation=25), Camera(azimuth=200, elevation=-40)):
             ref = render_reference(vol, tf, cam, SIZE, projection=full.projection, crop=crop)
@@ -87,7 +89,7 @@ def test_crop_removes_a_marker(gl_ctx, caster):
     model = model_matrix(vol.shape_xyz, vol.affine)
     pr = Projection("mip", Window.from_range(0, LEFT))
     cam = Camera()
-    obj = VolumeRenderObject(gl_ctx, vol, _marker_tf(), block_size=8, projection=pr)
+    obj = VolumeRenderObject.of(gl_ctx, vol, _marker_tf(), PreprocessRequest(block_size=8, projection=pr))
     try:
         whole = caster.render(obj, cam, SIZE, mode="full")[..., 0]
         obj.set_crop(CropBox.from_fractions(model, (0, 0, 0), (0.5, 1, 1)))   # the right half only
@@ -105,9 +107,10 @@ def test_blocks_outside_take_no_budget(gl_ctx):
     mask = block_mask(crop, model, vol.shape_xyz, 8, block_grid(vol.voxels.shape, 8))
     assert 0.4 < mask.mean() < 0.7
     tf = _marker_tf()
-    whole = MultiResolutionObject(gl_ctx, vol, tf, block_size=8, budget_mb=1.0, use_cache=False, progress=False)
-    cut = MultiResolutionObject(gl_ctx, vol, tf, block_size=8, budget_mb=1.0, use_cache=False, progress=False,
-                                crop=crop)
+    whole = MultiResolutionObject.of(gl_ctx, vol, tf, PreprocessRequest(block_size=8, use_cache=False, progress=False),
+                                     budget_mb=1.0)
+    cut = MultiResolutionObject.of(gl_ctx, vol, tf, PreprocessRequest(block_size=8, use_cache=False, progress=False,
+                                                                      crop=crop), budget_mb=1.0)
     try:
         vis_whole = whole.pre.atlas.levels >= 0
         vis_cut = cut.pre.atlas.levels >= 0

@@ -9,6 +9,7 @@ from mrviewer.preprocess.blocking import block_coords, build_pyramid
 from mrviewer.preprocess.lod import INVISIBLE, LodReport, block_significance, level_voxels, select_lod
 from mrviewer.preprocess.packing import INDEX_INVISIBLE, atlas_dims, block_placement, index_levels, index_reach, pack
 from mrviewer.transfer import TransferFunction, load_preset
+from mrviewer.preprocess.request import PreprocessRequest
 
 
 # --- helpers ---------------------------------------------------------------------------------------
@@ -385,7 +386,7 @@ def test_real_chest_ct_end_to_end(chest):
     v = chest.voxels
     assert v.shape == (133, 512, 512) and v.dtype == np.int16
     tf = load_preset("bone")
-    res = preprocess(chest, tf, 32.0, use_cache=False, progress=False)
+    res = preprocess(chest, tf, 32.0, PreprocessRequest(use_cache=False, progress=False))
     pyr, atlas, report = res.pyramid, res.atlas, res.report
     assert not res.cache_hit and pyr.grid == (9, 32, 32) and pyr.pad_value == float(v.min())
     # block statistics against brute force over every block

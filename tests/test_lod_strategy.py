@@ -11,6 +11,7 @@ from mrviewer.preprocess.lod.strategy import View, select_levels
 from mrviewer.preprocess.pipeline import load_or_build_pyramid
 from mrviewer.transfer import TransferFunction
 from mrviewer.volume import Volume
+from mrviewer.preprocess.request import PreprocessRequest
 
 
 def slab_phantom() -> Volume:
@@ -71,13 +72,13 @@ def test_thesis_lod_builds_no_lod_statistics(tmp_path, monkeypatch):
     from mrviewer.preprocess.pipeline import preprocess
     monkeypatch.setenv("MRVIEWER_CACHE", str(tmp_path))
     vol, tf = slab_phantom(), tf_opaque()
-    thesis = preprocess(vol, tf, 0.2, lod="thesis", progress=False)
+    thesis = preprocess(vol, tf, 0.2, PreprocessRequest(strategy="thesis", progress=False))
     assert thesis.pyramid.distortion_stats is None and thesis.cache_status == "written"
     full, _, _ = load_or_build_pyramid(vol, 16, use_cache=False, progress=False)
     assert full.distortion_stats is not None
-    with_stats = preprocess(vol, tf, 0.2, lod="thesis", pyramid=full, progress=False)
+    with_stats = preprocess(vol, tf, 0.2, PreprocessRequest(strategy="thesis", progress=False), pyramid=full)
     assert np.array_equal(thesis.atlas.levels, with_stats.atlas.levels)
-    later = preprocess(vol, tf, 0.2, lod="tf", progress=False)
+    later = preprocess(vol, tf, 0.2, PreprocessRequest(strategy="tf", progress=False))
     assert later.pyramid.distortion_stats is not None and later.cache_status == "written"
 
 
@@ -126,11 +127,12 @@ def test_view_lod_beats_the_thesis_lod_on_the_real_cts(gl_ctx, shared_data, cach
     rc = RayCaster(gl_ctx)
     got, got_off = {}, {}
     try:
-        with VolumeRenderObject(gl_ctx, vol, tf) as full:
+        with VolumeRenderObject.of(gl_ctx, vol, tf) as full:
             ref, ref_off = rc.render(full, cam, size, mode="full"), rc.render(full, off, size, mode="full")
         for strategy in ("thesis", "view"):
-            with MultiResolutionObject(gl_ctx, vol, tf, cam if strategy == "view" else None, budget_mb=mb,
-                                       lod=strategy, lod_size=size, progress=False) as obj:
+            view = View.of(cam, vol, size) if strategy == "view" else None
+            request = PreprocessRequest(strategy=strategy, view=view, progress=False)
+            with MultiResolutionObject.of(gl_ctx, vol, tf, request, budget_mb=mb) as obj:
                 assert obj.report.reduction >= 8.0 and obj.report.strategy == strategy
                 got[strategy] = psnr(rc.render(obj, cam, size, mode="ii"), ref)
                 got_off[strategy] = psnr(rc.render(obj, off, size, mode="ii"), ref_off)

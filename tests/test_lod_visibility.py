@@ -34,6 +34,7 @@ from mrviewer.rays import make_rays
 from mrviewer.reference import block_contributions, render_reference
 from mrviewer.transfer import TransferFunction, load_preset
 from mrviewer.volume import Volume
+from mrviewer.render.raycast import RenderSettings
 
 
 #: Opaque above 400 HU: 0.9 per mm (16 mm of it leave T = 1e-16).
@@ -156,7 +157,7 @@ def test_reference_contributions_sum_to_the_image_alpha(slab):
                                                [1300, 1, 1, 1, 0.05]])
     cam = Camera(azimuth=20, elevation=10)
     con, tmax = block_contributions(vol, tf, cam, (24, 24), step=0.5)
-    img = render_reference(vol, tf, cam, (24, 24), step=0.5, background=(0, 0, 0, 0))
+    img = render_reference(vol, tf, cam, (24, 24), RenderSettings(step=0.5, shading=False, background=(0, 0, 0, 0)))
     assert con.sum() == pytest.approx(float(img[..., 3].astype(np.float64).sum()), rel=1e-5)
     assert tmax.max() == 1.0 and np.all((tmax >= 0) & (tmax <= 1))
 
@@ -206,7 +207,7 @@ def _cells_brute(vol, pyr, fn):
 
 
 def test_cell_extinction_is_the_transmittance_of_each_cell():
-    from mrviewer.preprocess.lod.statistics import _bins, bin_average, distortion_stats
+    from mrviewer.preprocess.lod.statistics import bin_average, distortion_stats, value_bins
     from mrviewer.preprocess.lod.visibility import cell_extinction, extinction_of
     rng = np.random.default_rng(4)
     # Values 0..200 (fewer integers than bins: every bin one integer, so the mean is exact), 40^3 with
@@ -229,7 +230,7 @@ def test_cell_extinction_is_the_transmittance_of_each_cell():
     stats = distortion_stats(v, pyr, 13, "trilinear")
     x = np.arange(0, 201)
     bar = bin_average(stats, lambda y: transmittance(y)[:, None])[:, 0]
-    bound = np.abs(transmittance(x) - bar[_bins(x, 0, 200, 13)]).max()
+    bound = np.abs(transmittance(x) - bar[value_bins(x, 0, 200, 13)]).max()
     err = np.abs(np.exp(-cell_extinction(stats, tf, L) * L) - np.exp(-want * L)).max()
     assert 0 < err <= bound + 1e-6
     with pytest.raises(ValueError, match="length_mm"):

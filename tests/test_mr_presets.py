@@ -183,28 +183,28 @@ def _args(**kw):
 
 
 def test_cli_default_is_relative_for_non_hu_and_ct_bone_for_hu(capsys):
-    from mrviewer.cli import _tf
+    from mrviewer.cli import tf_of
     vox = graded_head()
     for modality, unit in (("MR", ""), ("OT", ""), ("MR", "a.u."), ("CT", "")):
         vol = Volume(vox, (1, 1, 1), modality=modality, unit=unit, source="x.npy")
-        tf = _tf(_args(), vol)
+        tf = tf_of(_args(), vol)
         assert tf.name == DEFAULT_RELATIVE_PRESET and tf.modality == "MR" and tf.values == "absolute"
         assert tf == load_preset(DEFAULT_RELATIVE_PRESET, volume=vol)
     assert capsys.readouterr().err == ""                                  # no HU warning for the default
     ct = Volume(vox.astype(np.int16) - 1000, (1, 1, 1), modality="CT", unit="HU")
-    assert _tf(_args(), ct) == load_preset("CT-Bone")
+    assert tf_of(_args(), ct) == load_preset("CT-Bone")
 
 
 def test_cli_shift_applies_after_resolution_in_data_units(capsys):
-    from mrviewer.cli import _tf
+    from mrviewer.cli import tf_of
     vol = Volume(graded_head(), (1, 1, 1), modality="MR")
     resolved = load_preset("mr-auto", volume=vol)
-    tf = _tf(_args(tf_shift=7.0, tf_scale=2.0), vol)
+    tf = tf_of(_args(tf_shift=7.0, tf_scale=2.0), vol)
     assert tf.same_function(resolved.shifted(7.0, 2.0))
     c = resolved.ramp_centre()
     np.testing.assert_allclose(tf.opacity[:, 0], c + (resolved.opacity[:, 0] - c) * 2 + 7)
     # an explicit HU preset on MR still warns, once
-    _tf(_args(preset="CT-Bone"), vol)
+    tf_of(_args(preset="CT-Bone"), vol)
     assert capsys.readouterr().err.count("made for CT values in HU") == 1
 
 
@@ -289,7 +289,7 @@ def rc(gl_ctx):
 def render_alpha(gl_ctx, rc, vol: Volume, tf, shading=True) -> dict[str, np.ndarray]:
     """The rendered opacity per camera ("full" mode: the TF alone decides, no LOD)."""
     from mrviewer.render.volume_object import VolumeRenderObject
-    obj = VolumeRenderObject(gl_ctx, vol, tf)
+    obj = VolumeRenderObject.of(gl_ctx, vol, tf)
     try:
         return {k: rc.render(obj, cam, SIZE, mode="full", shading=shading, background=(0, 0, 0, 0))
                 for k, cam in CAMERAS.items()}

@@ -11,6 +11,7 @@ from mrviewer.orientation import EDGES, EdgeLabels, direction_letters, draw_labe
 from mrviewer.reference import render_reference
 from mrviewer.transfer.model import TransferFunction
 from mrviewer.volume import Volume
+from mrviewer.render.raycast import RenderSettings
 from tests.phantoms import ANTERIOR, BODY, LEFT, SUPERIOR, asymmetric_phantom
 
 MODEL = model_matrix((40, 48, 56), np.eye(4))
@@ -114,7 +115,8 @@ def test_reference_renders_put_each_marker_where_its_label_says(az, el):
         vol = asymmetric_phantom(**kw)
         labels = volume_edge_labels(cam, vol, (size, size))
         offsets = {letter: blob_offset(render_reference(only_marker(vol, value), MARKER_TF, cam, (size, size),
-                                                        step=1.0, background=(0, 0, 0, 0)))
+                                                        RenderSettings(step=1.0, shading=False, background=(0, 0, 0,
+                                                                                                            0))))
                    for letter, value in MARKERS.items()}
         check_labels_name_the_blobs(labels, offsets, size)
 
@@ -127,7 +129,7 @@ def test_gl_render_puts_the_left_marker_where_the_label_says(gl_ctx):
     with RayCaster(gl_ctx, backend="fragment") as rc:
         for az, el in ((30, 10), (200, -30)):
             cam = Camera(azimuth=az, elevation=el, zoom=1.6)
-            with VolumeRenderObject(gl_ctx, vol, MARKER_TF, cam) as obj:
+            with VolumeRenderObject.of(gl_ctx, vol, MARKER_TF, camera=cam) as obj:
                 img = rc.render(obj, cam, (64, 64), mode="full", step=1.0, shading=False,
                                 background=(0.0, 0.0, 0.0, 0.0))
             check_labels_name_the_blobs(volume_edge_labels(cam, vol, (64, 64)), {"L": blob_offset(img)}, 64)

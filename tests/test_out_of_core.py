@@ -15,6 +15,7 @@ from mrviewer.render.raycast import RayCaster
 from mrviewer.render.volume_object import MultiResolutionObject
 from mrviewer.transfer import load_preset
 from mrviewer.volume import Volume
+from mrviewer.preprocess.request import PreprocessRequest
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +44,8 @@ def test_store_renders_as_the_volume_in_memory(gl_ctx, ct_store, cache_env):
     imgs, atlases = [], []
     try:
         for vol in (mem, lazy, lazy):            # the second lazy run is a cache hit
-            obj = MultiResolutionObject(gl_ctx, vol, tf, cam, budget_mb=0.2, progress=False)
+            obj = MultiResolutionObject.of(gl_ctx, vol, tf, PreprocessRequest(progress=False), budget_mb=0.2,
+                                           camera=cam)
             atlases.append((obj.pre.atlas.data.copy(), obj.pre.atlas.index.copy(), obj.pre.cache_status))
             imgs.append(rc.render(obj, cam, (64, 56), mode="ii"))
             obj.release()
@@ -84,7 +86,8 @@ def test_memmap_volume_is_preprocessed_per_chunk(gl_ctx, tmp_path, monkeypatch):
     assert isinstance(lazy.voxels, np.memmap)
     mem = Volume(data, lazy.spacing, lazy.affine, modality=lazy.modality, unit=lazy.unit)
     tf = load_preset("CT-Bone")
-    objs = [MultiResolutionObject(gl_ctx, v, tf, budget_mb=0.05, use_cache=False, progress=False, lod="tf")
+    objs = [MultiResolutionObject.of(gl_ctx, v, tf, PreprocessRequest(strategy="tf", use_cache=False, progress=False),
+                                     budget_mb=0.05)
             for v in (mem, lazy)]
     try:
         assert np.array_equal(objs[0].pre.atlas.levels, objs[1].pre.atlas.levels)

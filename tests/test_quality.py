@@ -15,6 +15,7 @@ from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObj
 from mrviewer.render.raycast import RayCaster
 from mrviewer.reading import read_volume
 from mrviewer.transfer import load_preset
+from mrviewer.preprocess.request import PreprocessRequest
 
 SIZE = (128, 128)
 CAMERA = Camera(azimuth=20, elevation=10)
@@ -50,14 +51,15 @@ def test_multiresolution_quality_against_full(gl_ctx, rc, ct, preset, tmp_path, 
     monkeypatch.setenv("MRVIEWER_CACHE", str(tmp_path))
     name, vol = ct
     tf = load_preset(preset)
-    full = VolumeRenderObject(gl_ctx, vol, tf)
+    full = VolumeRenderObject.of(gl_ctx, vol, tf)
     try:
         ref = rc.render(full, CAMERA, SIZE, mode="full")
     finally:
         full.release()
     assert ref[..., 3].mean() > 0.2
     for budget in (16, 4):
-        multi = MultiResolutionObject(gl_ctx, vol, tf, budget_mb=budget, progress=False, lod="thesis")
+        multi = MultiResolutionObject.of(gl_ctx, vol, tf, PreprocessRequest(strategy="thesis", progress=False),
+                                         budget_mb=budget)
         try:
             r = multi.report
             assert r.atlas_mb <= budget

@@ -57,6 +57,8 @@ from mrviewer.render.raycast import RayCaster
 from mrviewer.reference import render_reference
 from mrviewer.transfer import TransferFunction
 from mrviewer.volume import Volume
+from mrviewer.preprocess.request import PreprocessRequest
+from mrviewer.render.raycast import RenderSettings
 
 BACKGROUND = (0.1, 0.2, 0.3, 0.5)
 SPACING = (0.9, 0.7, 1.6)
@@ -114,7 +116,7 @@ def gl(request):
     casters = {"fragment": RayCaster(ctx)}
     if ctx.version_code >= 430:  # llvmpipe: 4.5; the compute test fails (never skips) without it
         casters["compute"] = RayCaster(ctx, backend="compute")
-    obj = VolumeRenderObject(ctx, vol, tf, block_size=8)
+    obj = VolumeRenderObject.of(ctx, vol, tf, PreprocessRequest(block_size=8))
     renderer = ctx.info.get("GL_RENDERER", "")
     software = any(s in renderer.lower() for s in ("llvmpipe", "softpipe", "swrast"))
     tol = SOFTWARE_TOL if software else HW_TOL
@@ -152,7 +154,8 @@ def test_scene_is_not_trivial():
     """Rays composite many samples, some terminate early, some blocks are empty (for skipping)."""
     vol, tf = make_volume(), make_tf()
     _, cam, size, step = MAIN
-    img, steps = render_reference(vol, tf, cam, size, step, background=(0, 0, 0, 0), return_steps=True)
+    img, steps = render_reference(vol, tf, cam, size, RenderSettings(step=step, shading=False, background=(0, 0, 0, 0)),
+                                  return_steps=True)
     a = img[..., 3]
     hit = a > 0.05
     assert 0.1 < hit.mean() < 0.6                         # object and empty background in view
@@ -170,7 +173,8 @@ def test_scene_is_not_trivial():
 def test_gl_full_equals_reference(gl, case, backend):
     name, cam, size, step = case
     assert backend in gl["casters"], f"no GL 4.3 for the compute backend ({gl['ctx'].version_code})"
-    ref = render_reference(gl["vol"], gl["tf"], cam, size, step, background=BACKGROUND)
+    ref = render_reference(gl["vol"], gl["tf"], cam, size, RenderSettings(step=step, shading=False,
+                                                                          background=BACKGROUND))
     assert ref.shape == (size[1], size[0], 4)
     img = render_gl(gl, cam, size, step, backend)
     assert_close(img, ref, gl["tol"], f"{name} [{backend}, {gl['renderer']}]")
@@ -180,10 +184,12 @@ def test_gl_full_equals_reference(gl, case, backend):
 def test_gl_full_equals_reference_shaded(gl, case):
     """Blinn-Phong headlight shading (central differences) agrees too; measured max 9.4e-6."""
     name, cam, size, step = case
-    ref = render_reference(gl["vol"], gl["tf"], cam, size, step, background=BACKGROUND, shading=True)
+    ref = render_reference(gl["vol"], gl["tf"], cam, size, RenderSettings(step=step, shading=True,
+                                                                          background=BACKGROUND))
     img = render_gl(gl, cam, size, step, shading=True)
     assert_close(img, ref, gl["tol"], f"{name} shaded")
-    unshaded = render_reference(gl["vol"], gl["tf"], cam, size, step, background=BACKGROUND)
+    unshaded = render_reference(gl["vol"], gl["tf"], cam, size, RenderSettings(step=step, shading=False,
+                                                                               background=BACKGROUND))
     assert diff(ref, unshaded)[0] > 0.1                  # shading really changed the image
 
 
@@ -191,7 +197,8 @@ def test_skip_empty_does_not_change_the_image(gl):
     """Empty-space skipping (8^3 blocks, 4 of 18 invisible) gives the reference image too."""
     worst = (0.0, 0.0)
     for name, cam, size, step in CASES:
-        ref = render_reference(gl["vol"], gl["tf"], cam, size, step, background=BACKGROUND)
+        ref = render_reference(gl["vol"], gl["tf"], cam, size, RenderSettings(step=step, shading=False,
+                                                                              background=BACKGROUND))
         noskip = render_gl(gl, cam, size, step, skip_empty=False)
         skip = render_gl(gl, cam, size, step, skip_empty=True)
         mx, mean = diff(skip, ref)
@@ -222,7 +229,7 @@ def test_reference_catches_bugs(gl, monkeypatch):
     tol_max, tol_mean = SOFTWARE_TOL
 
     def ref(v=vol, t=tf, c=cam, s=step):
-        return render_reference(v, t, c, size, s, background=BACKGROUND)
+        return render_reference(v, t, c, size, RenderSettings(step=s, shading=False, background=BACKGROUND))
 
     def vol_with(voxels=None, spacing=None):
         sp = spacing or vol.spacing
@@ -257,7 +264,8 @@ def test_reference_api():
     """Shape, dtype, row order, background, early termination and the LUT option."""
     vol, tf = make_volume(), make_tf()
     cam, size = Camera(30.0, 20.0, 1.3), (48, 40)
-    img, steps = render_reference(vol, tf, cam, size, background=(0.2, 0.4, 0.6, 1.0), return_steps=True)
+    img, steps = render_reference(vol, tf, cam, size, RenderSettings(shading=False, background=(0.2, 0.4, 0.6, 1.0)),
+                                  return_steps=True)
     assert img.shape == (40, 48, 4) and img.dtype == np.float32 and steps.shape == (40, 48)
     # corners miss the volume: pure background, no samples
     np.testing.assert_allclose(img[0, 0], (0.2, 0.4, 0.6, 1.0), atol=1e-7)
@@ -265,15 +273,18 @@ def test_reference_api():
     # top row first, head up: a slab at the top (high z) of the volume lands in the image's top half
     slab = np.full(vol.voxels.shape, -1000, np.int16)
     slab[-4:] = 500
-    top = render_reference(Volume(slab, vol.spacing, vol.affine), tf, Camera(), size, background=(0, 0, 0, 0))
+    clear = RenderSettings(shading=False, background=(0, 0, 0, 0))
+    top = render_reference(Volume(slab, vol.spacing, vol.affine), tf, Camera(), size, clear)
     rows = top[..., 3].max(axis=1)
     assert rows[: size[1] // 2].max() > 0.9 and rows[size[1] // 2:].max() == 0.0
     # early termination at max_alpha: A stops within one sample's opacity above it
     a_step = 1 - (1 - 0.96) ** (0.5 * min(vol.spacing) / tf.unit_distance_mm)
-    stopped = render_reference(vol, tf, cam, size, background=(0, 0, 0, 0), max_alpha=0.5)[..., 3]
+    stopped = render_reference(vol, tf, cam, size, RenderSettings(shading=False, background=(0, 0, 0, 0),
+                                                                  max_alpha=0.5))[..., 3]
     assert 0.5 <= stopped.max() <= 0.5 + 0.5 * a_step + 1e-6
     # the LUT path agrees with the exact TF to the LUT's precision
-    lut = render_reference(vol, tf, cam, size, background=(0.2, 0.4, 0.6, 1.0), tf_source="lut")
+    lut = render_reference(vol, tf, cam, size, RenderSettings(shading=False, background=(0.2, 0.4, 0.6, 1.0)),
+                           tf_source="lut")
     assert diff(img, lut)[0] < 5e-5
     with pytest.raises(ValueError):
         render_reference(vol, tf, cam, size, tf_source="nearest")

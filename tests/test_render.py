@@ -15,6 +15,7 @@ from mrviewer.render.raycast import RayCaster
 from mrviewer.reading import read_volume, sample_path
 from mrviewer.transfer import TransferFunction, load_preset
 from mrviewer.volume import Volume
+from mrviewer.preprocess.request import LevelChoice, PreprocessRequest
 
 SIZE = (112, 96)   # non-square on purpose
 
@@ -64,9 +65,9 @@ def test_ii_all_level0_equals_full(gl_ctx, rc, sample, preset, shading):
     summation order in the gradient); the bound is one 8-bit step.
     """
     tf = load_preset(preset)
-    full = VolumeRenderObject(gl_ctx, sample, tf)
-    multi = MultiResolutionObject(gl_ctx, sample, tf, levels=0, pack_invisible=True, use_cache=False,
-                                  progress=False)
+    full = VolumeRenderObject.of(gl_ctx, sample, tf)
+    request = PreprocessRequest(levels=LevelChoice(per_block=0, pack_invisible=True), use_cache=False, progress=False)
+    multi = MultiResolutionObject.of(gl_ctx, sample, tf, request)
     try:
         assert multi.report.counts[0] == multi.report.n_blocks
         for cam in CAMERAS:
@@ -96,9 +97,10 @@ def _assert_ii_at_one_level_equals_full(gl_ctx, rc, vol, tf, level, cameras, blo
     times (the same TF table, the step scaled), unshaded, no empty-space skipping: max abs
     difference at most one 8-bit step."""
     ref_vol = downsampled_volume(vol, level) if level else vol
-    full = VolumeRenderObject(gl_ctx, ref_vol, tf, value_range=vol.value_range)  # same TF table
-    multi = MultiResolutionObject(gl_ctx, vol, tf, levels=level, pack_invisible=True, use_cache=False,
-                                  progress=False, block_size=block_size)
+    full = VolumeRenderObject.of(gl_ctx, ref_vol, tf, value_range=vol.value_range)  # same TF table
+    request = PreprocessRequest(levels=LevelChoice(per_block=level, pack_invisible=True), use_cache=False,
+                                progress=False, block_size=block_size)
+    multi = MultiResolutionObject.of(gl_ctx, vol, tf, request)
     try:
         assert multi.report.counts[level] == multi.report.n_blocks
         for cam in cameras:
@@ -157,7 +159,8 @@ def _seam_energy(img, cols, rows):
 
 def test_ii_has_no_seams_where_nb_has(gl_ctx, rc):
     vol, tf, levels = _seam_slab()
-    multi = MultiResolutionObject(gl_ctx, vol, tf, levels=levels, use_cache=False, progress=False)
+    multi = MultiResolutionObject.of(gl_ctx, vol, tf, PreprocessRequest(levels=LevelChoice(per_block=levels),
+                                                                        use_cache=False, progress=False))
     cam = Camera(zoom=1.35)
     size = (256, 256)
     try:
@@ -188,7 +191,7 @@ def test_sphere_in_mm_renders_round_with_anisotropic_voxels(gl_ctx, rc):
     vox = np.clip(np.rint(1000 * (20 - r) / 2.0), -1000, 1000).astype(np.int16)   # smooth edge at r = 20 mm
     vol = Volume(vox, tuple(sp), np.diag([*sp, 1.0]), "CT", "HU", "sphere")
     tf = TransferFunction.from_points("solid", [[-1, 1, 1, 1, 0], [1, 1, 1, 1, 1]])
-    obj = VolumeRenderObject(gl_ctx, vol, tf)
+    obj = VolumeRenderObject.of(gl_ctx, vol, tf)
     try:
         for cam in (Camera(), Camera(elevation=90), Camera(azimuth=90), Camera(azimuth=40, elevation=-30)):
             img = rc.render(obj, cam, (160, 160), mode="full", shading=False, background=(0, 0, 0, 0))
@@ -226,7 +229,7 @@ def test_orientation_anterior_view_markers(gl_ctx, rc):
         [-1000, 0, 1, 0, 1], [-500, 0, 1, 0, 1], [-400, 0, 1, 0, 0], [400, 1, 0, 0, 0],
         [500, 1, 0, 0, 1], [1000, 1, 0, 0, 1]])
     vol = Volume(vox, (1.0, 1.0, 1.0), np.eye(4), "CT", "HU", "markers")
-    obj = VolumeRenderObject(gl_ctx, vol, tf)
+    obj = VolumeRenderObject.of(gl_ctx, vol, tf)
     try:
         img = rc.render(obj, Camera(zoom=1.5), (96, 96), mode="full", shading=False)
         centre = img[48, 48, :3]
@@ -254,7 +257,7 @@ def test_head_ct_anterior_view_face_up(gl_ctx, rc, sample):
     soft-tissue voxel) nearest, so with an opaque skin TF that pixel is covered.
     """
     tf = load_preset("CT-Bone")
-    obj = VolumeRenderObject(gl_ctx, sample, tf)
+    obj = VolumeRenderObject.of(gl_ctx, sample, tf)
     try:
         size = (128, 128)
         cam = Camera()
@@ -298,7 +301,8 @@ def test_compute_backend_matches_fragment(gl_ctx, sample):
     if gl_ctx.version_code < 430:
         pytest.fail(f"GL {gl_ctx.version_code} < 4.3: the compute backend cannot be tested here")
     tf = load_preset("CT-Bone")
-    multi = MultiResolutionObject(gl_ctx, sample, tf, budget_mb=1.5, use_cache=False, progress=False)
+    multi = MultiResolutionObject.of(gl_ctx, sample, tf, PreprocessRequest(use_cache=False, progress=False),
+                                     budget_mb=1.5)
     frag, comp = RayCaster(gl_ctx, backend="fragment"), RayCaster(gl_ctx, backend="compute")
     try:
         for mode in ("full", "nb", "ii"):
@@ -356,8 +360,8 @@ def mixed(gl_ctx, sample):
     tf = load_preset("CT-Bone")
     rng = np.random.default_rng(3)
     nb = int(np.prod(block_grid(sample.voxels.shape, 16)))
-    obj = MultiResolutionObject(gl_ctx, sample, tf, levels=rng.integers(0, 5, nb), use_cache=False,
-                                progress=False)
+    request = PreprocessRequest(levels=LevelChoice(per_block=rng.integers(0, 5, nb)), use_cache=False, progress=False)
+    obj = MultiResolutionObject.of(gl_ctx, sample, tf, request)
     yield obj
     obj.release()
 

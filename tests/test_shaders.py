@@ -15,8 +15,8 @@ import re
 import pytest
 
 from mrviewer.resources import glsl_dir
-from mrviewer.render.shaders import (MODES, SAMPLING_FILES, ShaderIncludeError, _with_defines, compose,
-                              raycast_sources)
+from mrviewer.modes import SamplingMode
+from mrviewer.render.shaders import ShaderIncludeError, compose, raycast_sources, with_defines
 
 
 def write(folder, **files):
@@ -139,15 +139,15 @@ def test_version_line_and_flags(tmp_path):
     write(tmp_path, a_glsl='#version 330 core\n#include "b.glsl"\n', b_glsl="#ifdef FAST\nfloat b;\n#endif\n")
     src = compose("a.glsl", root=tmp_path)
     assert src.splitlines()[0] == "#version 330 core"             # compose keeps #version first
-    assert _with_defines(src, ()) == src
-    flagged = _with_defines(src, ("FAST", "II_DENSE")).splitlines()
+    assert with_defines(src, ()) == src
+    flagged = with_defines(src, ("FAST", "II_DENSE")).splitlines()
     assert flagged[:3] == ["#version 330 core", "#define FAST", "#define II_DENSE"]
     assert flagged[3:] == src.splitlines()[1:]
 
 
 # ---- the real sources --------------------------------------------------------------------------
 
-VARIANTS = [(mode, backend, flags) for mode in MODES for backend in ("fragment", "compute")
+VARIANTS = [(mode, backend, flags) for mode in SamplingMode.choices() for backend in ("fragment", "compute")
             for flags in ((), ("II_DENSE",))]
 _DEF = r"^[ \t]*{ret}[ \t]+{name}[ \t]*\([^;{{}}]*\)[ \t]*\{{"
 _FUNC_DEF = re.compile(r"^[ \t]*(?:float|int|uint|bool|void|[iu]?vec[234]|mat[234]|Ray)[ \t]+(\w+)[ \t]*\([^;{}]*\)"
@@ -173,22 +173,22 @@ def test_real_sources_compose(mode, backend, flags):
         assert _defs(src, "float", "sample_block") == 1, stage
         assert _defs(src, "bool", "skip_whole_block") == 1, stage
         assert "SAMPLING_II" not in src
-        own = src.index(f"// ---- {SAMPLING_FILES[mode]}\n")
+        own = src.index(f"// ---- {SamplingMode(mode).glsl_file}\n")
         assert own < src.index("float sample_block(vec3 v, ivec3 b, uvec4 e) {") \
-            < src.index(f"// ---- end {SAMPLING_FILES[mode]}")
+            < src.index(f"// ---- end {SamplingMode(mode).glsl_file}")
         # Every file inlined once, here and only here; the others are markers.
         for f in ("common.glsl", "transfer.glsl", "shading.glsl", "ray_setup.glsl", "composite.glsl",
-                  SAMPLING_FILES[mode]):
+                  SamplingMode(mode).glsl_file):
             assert src.count(f"// ---- {f}\n") == 1, (stage, f)
         atlas = mode in ("nb", "ii")
         assert src.count("// ---- atlas.glsl\n") == int(atlas), stage
         assert src.count("uniform sampler3D u_atlas;") == int(atlas), stage
 
 
-@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("mode", SamplingMode.choices())
 def test_sampling_file_alone_has_what_it_uses(mode):
     """A sampling file composes on its own (the sample probe, RayCaster.sample_points, does that)."""
-    src = compose(SAMPLING_FILES[mode])
+    src = compose(SamplingMode(mode).glsl_file)
     assert src.count("uniform vec3 u_dims;") == 1                  # common.glsl, once
     assert _defs(src, "float", "sample_value") == 1
     assert _defs(src, "float", "sample_block") == 1 and _defs(src, "bool", "skip_whole_block") == 1
@@ -214,7 +214,7 @@ def test_every_glsl_file_composes_alone():
             assert not re.search(r"^[ \t]*#[ \t]*include\b", src, re.M), path.name
 
 
-@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("mode", SamplingMode.choices())
 def test_real_sources_compile(gl_ctx, mode):
     """Each mode's programs, both II corner variants, compile and link on the test GL."""
     for flags in ((), ("II_DENSE",)):

@@ -22,6 +22,7 @@ from mrviewer.render.raycast import RayCaster
 from mrviewer.preprocess.skipping import INDEX_SKIP_WHOLE, neighbourhood_reduce, skippable_blocks
 from mrviewer.transfer import TransferFunction
 from mrviewer.volume import Volume
+from mrviewer.preprocess.request import PreprocessRequest
 
 BS = 16
 SIZE = (64, 56)
@@ -80,8 +81,9 @@ def test_skippable_blocks_follow_the_rule():
 @pytest.fixture(scope="module")
 def scene(gl_ctx):
     vol, tf = make_volume(), make_tf()
-    full = VolumeRenderObject(gl_ctx, vol, tf, block_size=BS)
-    multi = MultiResolutionObject(gl_ctx, vol, tf, budget_mb=64, block_size=BS, use_cache=False, progress=False)
+    full = VolumeRenderObject.of(gl_ctx, vol, tf, PreprocessRequest(block_size=BS))
+    multi = MultiResolutionObject.of(gl_ctx, vol, tf, PreprocessRequest(block_size=BS, use_cache=False, progress=False),
+                                     budget_mb=64)
     casters = {b: RayCaster(gl_ctx, backend=b) for b in ("fragment", "compute") if b == "fragment"
                or gl_ctx.version_code >= 430}
     yield vol, tf, full, multi, casters
@@ -127,13 +129,13 @@ def test_skipping_whole_blocks_changes_no_pixel(scene, mode, backend):
 
 def test_skipping_the_sheet_blocks_would_show(gl_ctx, monkeypatch):
     """The test above can fail: flag every invisible block (NB's rule) and full and II lose the sheet."""
-    import mrviewer.render.volume_object as objects
+    import mrviewer.preprocess.lod_state as objects
     vol, tf = make_volume(), make_tf()
     monkeypatch.setattr(objects, "skippable_blocks", lambda invisible, bmin, bmax, tf: invisible)
     rc = RayCaster(gl_ctx)
-    with VolumeRenderObject(gl_ctx, vol, tf, block_size=BS) as full, \
-            MultiResolutionObject(gl_ctx, vol, tf, budget_mb=64, block_size=BS, use_cache=False,
-                                  progress=False) as multi:
+    with VolumeRenderObject.of(gl_ctx, vol, tf, PreprocessRequest(block_size=BS)) as full, \
+            MultiResolutionObject.of(gl_ctx, vol, tf, PreprocessRequest(block_size=BS, use_cache=False, progress=False),
+                                     budget_mb=64) as multi:
         for obj, mode in ((full, "full"), (multi, "ii")):
             on = rc.render(obj, CAMERAS[0], SIZE, mode=mode, shading=False, skip_empty=True, background=(0, 0, 0, 0))
             off = rc.render(obj, CAMERAS[0], SIZE, mode=mode, shading=False, skip_empty=False,

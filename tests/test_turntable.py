@@ -15,6 +15,8 @@ from mrviewer.render.volume_object import MultiResolutionObject
 from mrviewer.transfer.model import TransferFunction
 from mrviewer.turntable import FRAME_NAME, check_frames, check_output, turntable, turntable_cameras, video_frame
 from tests.phantoms import asymmetric_phantom
+from mrviewer.preprocess.request import PreprocessRequest
+from mrviewer.preprocess.lod.strategy import View
 
 SIZE = (32, 32)
 START = Camera(azimuth=10, elevation=20, zoom=1.2)
@@ -26,8 +28,9 @@ TF = TransferFunction.from_points("tt", [[0, 0, 0, 0, 0], [50, 0.8, 0.8, 0.8, 0.
 
 def make_object(ctx, vol, camera):
     """A multi-resolution object with the ``view`` LOD chosen for ``camera`` (a small budget: levels vary)."""
-    return MultiResolutionObject(ctx, vol, TF, camera, budget_mb=0.02, block_size=8, use_cache=False, lod="view",
-                                 lod_size=SIZE, progress=False)
+    request = PreprocessRequest(strategy="view", view=View.of(camera, vol, SIZE), block_size=8, use_cache=False,
+                                progress=False)
+    return MultiResolutionObject.of(ctx, vol, TF, request, budget_mb=0.02, camera=camera)
 
 
 @pytest.fixture(scope="module")

@@ -14,23 +14,23 @@ import os
 import sys
 
 from ..errors import InputError
-from ..render.shaders import MODES
-from .arguments import (_add_backend_arg, _add_pre_args, _add_view_args, _add_volume_args, _color, _frames, _Parser,
-                        _size, _slice_spec)
+from ..modes import SamplingMode
+from .arguments import (Parser, add_backend_arg, add_pre_args, add_view_args, add_volume_args, parse_color,
+                        parse_frames, parse_size, parse_slice_spec)
 from .commands import cmd_cache, cmd_info, cmd_preprocess, cmd_presets, cmd_view
 from .convert import add_convert_args, cmd_convert
-from .scene import _tf
-from .snapshot import _note_slow_size, cmd_snapshot
+from .scene import tf_of
+from .snapshot import note_slow_size, cmd_snapshot
 
-__all__ = ["main", "build_parser", "_tf", "_note_slow_size"]
+__all__ = ["main", "build_parser", "tf_of", "note_slow_size"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="mrviewer", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = Parser(prog="mrviewer", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     p = sub.add_parser("info", help="print dims, spacing, dtype, value range, modality, unit, orientation")
-    _add_volume_args(p)
+    add_volume_args(p)
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("presets", help="list the transfer-function presets (mrviewer's and 3D Slicer's)")
@@ -38,9 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("preprocess",
                        help="blocking, pyramid, LOD and packing; prints the times and the blocks per level")
-    _add_volume_args(p)
-    _add_pre_args(p)
-    _add_view_args(p)                  # the camera of --lod view
+    add_volume_args(p)
+    add_pre_args(p)
+    add_view_args(p)                  # the camera of --lod view
     p.set_defaults(func=cmd_preprocess)
 
     p = sub.add_parser("cache", help="the pre-processing cache: info (entries, size, limit) or clear")
@@ -48,30 +48,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_cache)
 
     p = sub.add_parser("convert", help="write the volume as an OME-Zarr multiscale image (NGFF 0.4, Zarr v2, LPS)")
-    _add_volume_args(p)
+    add_volume_args(p)
     add_convert_args(p)
     p.set_defaults(func=cmd_convert)
 
     p = sub.add_parser("snapshot", help="render one image headless (EGL) to PNG/EXR")
-    _add_volume_args(p)
-    _add_pre_args(p)
+    add_volume_args(p)
+    add_pre_args(p)
     p.add_argument("-o", "--output", required=True, help="output image (.png 8-bit RGBA, .exr float RGBA)")
-    p.add_argument("--mode", choices=MODES, default="ii", help="sampling (default ii)")
-    p.add_argument("--size", type=_size, default=(512, 512), help="WxH pixels (default 512x512)")
-    _add_view_args(p)
-    p.add_argument("--background", type=_color, default=(0.0, 0.0, 0.0, 1.0),
+    p.add_argument("--mode", choices=SamplingMode.choices(), default=SamplingMode.II.value,
+                   help="sampling (default ii)")
+    p.add_argument("--size", type=parse_size, default=(512, 512), help="WxH pixels (default 512x512)")
+    add_view_args(p)
+    p.add_argument("--background", type=parse_color, default=(0.0, 0.0, 0.0, 1.0),
                    help="black, white, transparent, #rrggbb, r,g,b[,a]")
     p.add_argument("--no-shading", action="store_true", help="no gradient shading")
-    _add_backend_arg(p)
+    add_backend_arg(p)
     p.add_argument("--repeat", action="store_true", help="render twice and report the second (warm) frame time")
     p.add_argument("--labels", action="store_true",
                    help="orientation labels (L/R, A/P, S/I) at the image's edges (mrviewer.orientation)")
     p.add_argument("--colorbar", action="store_true",
                    help="the TF's legend under the image: value axis in the data's unit, opacity curve, colours")
-    p.add_argument("--turntable", type=_frames, default=None, metavar="N",
+    p.add_argument("--turntable", type=parse_frames, default=None, metavar="N",
                    help="N frames (1..3600) around the volume from --azimuth, elevation kept; -o is an .mp4 "
                         "(H.264) or a folder of PNGs (a name without a suffix)")
-    p.add_argument("--slice", type=_slice_spec, default=None, metavar="PLANE:INDEX",
+    p.add_argument("--slice", type=parse_slice_spec, default=None, metavar="PLANE:INDEX",
                    help="write one MPR slice instead of a render (no GL): axial|coronal|sagittal:INDEX, INDEX an "
                         "integer (axial counts inferior->superior, coronal anterior->posterior, sagittal "
                         "right->left), 'center' or a percentage such as 40%%; radiological orientation "
@@ -81,13 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_snapshot)
 
     p = sub.add_parser("view", help="desktop viewer: a window with the TF presets, TF editor and LOD report")
-    _add_volume_args(p)
-    _add_pre_args(p)
-    p.add_argument("--mode", choices=MODES, default="ii",
+    add_volume_args(p)
+    add_pre_args(p)
+    p.add_argument("--mode", choices=SamplingMode.choices(), default=SamplingMode.II.value,
                    help="sampling of the refined image (default ii)")
-    p.add_argument("--size", type=_size, default=(1280, 800), help="window WxH (default 1280x800)")
-    _add_view_args(p)
-    p.add_argument("--background", type=_color, default=(0.10, 0.10, 0.12, 1.0),
+    p.add_argument("--size", type=parse_size, default=(1280, 800), help="window WxH (default 1280x800)")
+    add_view_args(p)
+    p.add_argument("--background", type=parse_color, default=(0.10, 0.10, 0.12, 1.0),
                    help="black, white, #rrggbb, r,g,b (default 0.1,0.1,0.12)")
     p.add_argument("--no-shading", action="store_true", help="start with gradient shading off (key l)")
     p.add_argument("--no-jitter", action="store_true", help="no per-pixel ray-start jitter")
@@ -96,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--screenshot-dir", default=".", help="folder for the PNGs of keys s / S (default .)")
     p.add_argument("--script", default=None, metavar="FILE",
                    help="JSON list of timed input actions (tests, demos; see mrviewer.viewer.Script)")
-    _add_backend_arg(p)
+    add_backend_arg(p)
     p.set_defaults(func=cmd_view)
     return parser
 

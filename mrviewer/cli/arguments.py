@@ -6,10 +6,10 @@ import math
 
 from ..errors import InputError
 from ..limits import SPACING_RANGE_MM  # noqa: F401  (the readers' limit; cli.scene imports it from here)
-from ..projection import BLENDS, COLORS
+from ..modes import Backend, Blend, LodStrategy, ProjectionColors
 
 
-def _add_volume_args(p: argparse.ArgumentParser) -> None:
+def add_volume_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("path", nargs="?", default=None,
                    help="volume: DICOM folder, .nii/.nii.gz, .nrrd, .mha/.mhd, .vti, .npy, a .zarr folder "
                         "(OME-Zarr image or 3-D Zarr array) (default: the embedded sample)")
@@ -49,7 +49,7 @@ def _degrees(text: str) -> float:
     return v
 
 
-def _add_view_args(p: argparse.ArgumentParser) -> None:
+def add_view_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--azimuth", type=_degrees, default=0.0, help="degrees; 0 = anterior view (default)")
     p.add_argument("--elevation", type=_degrees, default=0.0, help="degrees; positive looks from above")
     p.add_argument("--zoom", type=_positive, default=1.0, help="1 fits the volume's bounding sphere")
@@ -57,7 +57,7 @@ def _add_view_args(p: argparse.ArgumentParser) -> None:
                    help="ray step in voxels of the smallest spacing (default 0.5)")
 
 
-def _add_pre_args(p: argparse.ArgumentParser) -> None:
+def add_pre_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=None,
                    help="TF preset name or JSON file (default CT-Bone / MR-Default); see `mrviewer presets`")
     p.add_argument("--tf-shift", type=_finite, default=0.0, metavar="VALUE",
@@ -67,14 +67,14 @@ def _add_pre_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--budget", type=_budget, default=32.0, help="texture budget in MB of atlas data (default 32)")
     p.add_argument("--block", type=_block, default=16, help="block edge in voxels, a power of two 2..128 (default 16)")
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the pre-processing cache")
-    p.add_argument("--lod", choices=("thesis", "tf", "view"), default=None,
+    p.add_argument("--lod", choices=LodStrategy.choices(), default=None,
                    help="LOD strategy: thesis (shared histogram bins, the thesis's), tf (TF-space distortion), "
                         "view (distortion weighted by visibility from the camera); default view where a camera "
                         "is known (snapshot, view), tf for preprocess")
-    p.add_argument("--blend", choices=BLENDS, default="composite",
+    p.add_argument("--blend", choices=Blend.choices(), default=Blend.COMPOSITE.value,
                    help="composite (default: the TF), mip / minip (maximum / minimum intensity projection) or "
                         "average, grey through --window/--level; the LOD follows the blend mode")
-    p.add_argument("--projection-colors", choices=COLORS, default="grey",
+    p.add_argument("--projection-colors", choices=ProjectionColors.choices(), default=ProjectionColors.GREY.value,
                    help="a projection in grey through the window (default) or in the TF's colours")
     p.add_argument("--window", type=_positive, default=None, metavar="W",
                    help="grey-scale window width in the data's unit, for slices and projections "
@@ -90,7 +90,7 @@ def _add_pre_args(p: argparse.ArgumentParser) -> None:
                         "anterior, inferior), or LPS mm with a trailing mm (write --crop=-100:100,...mm)")
 
 
-def _size(text: str):
+def parse_size(text: str):
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
@@ -100,7 +100,7 @@ def _size(text: str):
     return w, h
 
 
-def _color(text: str):
+def parse_color(text: str):
     named = {"black": (0, 0, 0, 1), "white": (1, 1, 1, 1), "transparent": (0, 0, 0, 0), "gray": (0.5, 0.5, 0.5, 1)}
     t = text.strip().lower()
     if t in named:
@@ -119,7 +119,7 @@ def _color(text: str):
     return tuple(vals)
 
 
-def _slice_spec(text: str):
+def parse_slice_spec(text: str):
     """``--slice PLANE:INDEX`` as (plane, INDEX text); INDEX's range is checked once the volume is read."""
     from ..mpr import PLANES
     plane, sep, index = text.strip().lower().partition(":")
@@ -131,7 +131,7 @@ def _slice_spec(text: str):
     return plane, index
 
 
-def _frames(text: str) -> int:
+def parse_frames(text: str) -> int:
     """``--turntable N``: a whole number of frames in :data:`mrviewer.turntable.FRAMES_RANGE`."""
     from ..turntable import FRAMES_RANGE, check_frames
     try:
@@ -141,8 +141,8 @@ def _frames(text: str) -> int:
         raise argparse.ArgumentTypeError(f"'{text}': give a whole number of frames from {lo} to {hi}") from None
 
 
-def _add_backend_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", choices=("auto", "fragment", "compute"), default="auto",
+def add_backend_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=Backend.choices(), default=Backend.AUTO.value,
                    help="auto (default): the GLSL 4.3 compute shader on a GPU, the GLSL 3.3 fragment pass on "
                         "software GL (llvmpipe) or GL < 4.3, where each is the faster")
 
@@ -167,7 +167,7 @@ def _positive(text: str) -> float:
     return v
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
     """argparse with one-line errors (``mrviewer: error: ...``, exit status 2)."""
 
     def error(self, message):  # noqa: D401

@@ -4,13 +4,15 @@ from __future__ import annotations
 import sys
 
 from ..errors import InputError, printable
-from .scene import _crop, _projection, _read, _tf
-from .snapshot import _backend_words
+from ..modes import LodStrategy
+from ..projection import classification
+from .scene import crop_of, projection_of, request_of, tf_of, volume_of
+from .snapshot import backend_words
 
 
 def cmd_info(args) -> int:
     from ..reading import describe
-    vol = _read(args)
+    vol = volume_of(args)
     print(describe(vol))
     print(f"render backend: {_auto_backend_words()}")
     return 0
@@ -27,7 +29,7 @@ def _auto_backend_words() -> str:
         return f"none ({str(exc).split(';')[0]})"
     try:
         rc = RayCaster(ctx)
-        words = _backend_words(rc)
+        words = backend_words(rc)
         rc.release()
         return words
     finally:
@@ -45,25 +47,16 @@ def cmd_preprocess(args) -> int:
     import time
     from ..preprocess.pipeline import preprocess
     t0 = time.perf_counter()
-    vol = _read(args)
+    vol = volume_of(args)
     t_read = time.perf_counter() - t0
-    tf = _tf(args, vol)
+    tf = tf_of(args, vol)
     view = None
-    if args.lod == "view":
-        from ..camera import Camera, model_matrix
+    if args.lod == LodStrategy.VIEW:          # preprocess has a camera only when the view LOD asks for one
+        from ..camera import Camera
         from ..preprocess.lod.strategy import View
-        view = View(Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom),
-                    model_matrix(vol.shape_xyz, vol.affine), (512, 512))
-    from ..camera import model_matrix
-    from ..crop import block_mask
-    from ..preprocess.blocking import block_grid
-    from ..projection import classification
-    projection, crop = _projection(args, vol), _crop(args, vol)
-    region = block_mask(crop, model_matrix(vol.shape_xyz, vol.affine), vol.shape_xyz, args.block,
-                        block_grid(vol.voxels.shape, args.block)).ravel()
-    pre = preprocess(vol, classification(projection, tf, vol.value_range), args.budget, block_size=args.block,
-                     use_cache=not args.no_cache, lod=args.lod or "tf", view=view, projection=projection,
-                     region=region)
+        view = View.of(Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom), vol)
+    request = request_of(args, vol, view)
+    pre = preprocess(vol, classification(request.projection, tf, vol.value_range), args.budget, request)
     r = pre.report
     for note in vol.notes + r.warnings:
         print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
@@ -89,17 +82,26 @@ def _cache_status(pre, no_cache: bool) -> str:
 
 
 def cmd_view(args) -> int:
-    from ..viewer import Script, check_display, run_viewer
-    check_display()                      # before reading: no display is a one-line error, exit 2
-    if args.script:
-        Script.load(args.script)         # a bad script fails before the window opens
+    """``mrviewer view``: the display and the script are checked here, once, before the volume is
+    read (either wrong is one line, exit 2); the :class:`~mrviewer.viewer.options.ViewerOptions`
+    are built here, once, from the arguments."""
     from pathlib import Path
+    from ..camera import Camera
+    from ..viewer import Script, ViewerOptions, check_display, run_viewer
+    check_display()                      # before reading: no display is a one-line error, exit 2
+    script = Script.load(args.script) if args.script else None   # a bad script fails before the window opens
     if not Path(args.screenshot_dir).is_dir():
         raise InputError(f"--screenshot-dir {args.screenshot_dir}: not a folder")
-    vol = _read(args)
-    tf = _tf(args, vol)
-    args.projection, args.crop_box = _projection(args, vol), _crop(args, vol)
-    return run_viewer(vol, tf, args)
+    vol = volume_of(args)
+    tf = tf_of(args, vol)
+    options = ViewerOptions(
+        mode=args.mode, budget_mb=args.budget, block_size=args.block, use_cache=not args.no_cache, lod=args.lod,
+        projection=projection_of(args, vol), crop=crop_of(args, vol), step=args.step,
+        shading=not args.no_shading, jitter=not args.no_jitter, background=args.background, backend=args.backend,
+        camera=Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom),
+        interaction_lod=not args.no_interaction_lod, size=args.size, mpr_window=(args.window, args.level),
+        screenshot_dir=args.screenshot_dir, script=script)
+    return run_viewer(vol, tf, options)
 
 
 def cmd_cache(args) -> int:

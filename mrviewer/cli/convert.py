@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from ..errors import printable
-from .scene import _read
+from .scene import volume_of
 
 
 def _count(text: str) -> int:
@@ -47,7 +47,7 @@ def cmd_convert(args) -> int:
     check_out(args.out, args.overwrite)               # before the read: a refused OUT or chunk costs nothing
     check_chunk(args.chunk, BLOCK_SIZE)
     t0 = time.perf_counter()
-    vol = _read(args)
+    vol = volume_of(args)
     lay = layout(vol, chunk=args.chunk, levels=args.levels)
     out = convert(vol, args.out, chunk=args.chunk, levels=args.levels, overwrite=args.overwrite)
     for note in vol.notes + ([lay.note] if lay.note else []):   # after the work: a failure is one line

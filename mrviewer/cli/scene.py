@@ -8,7 +8,7 @@ from ..errors import InputError, printable
 from .arguments import SPACING_RANGE_MM
 
 
-def _read(args):
+def volume_of(args):
     from ..reading import read_volume, sample_path
     path = args.path if args.path is not None else sample_path()
     spacing = None
@@ -24,7 +24,7 @@ def _read(args):
     return read_volume(path, series=args.series, spacing=spacing)
 
 
-def _tf(args, volume):
+def tf_of(args, volume):
     """The ``--preset`` (default: CT-Bone for data in HU, else ``mr-auto``, relative to the volume's
     intensities), resolved for ``volume`` (:func:`mrviewer.transfer.resolve_for`), then moved by
     ``--tf-shift`` (units of the data) and ``--tf-scale``; with a one-line warning when a preset made
@@ -40,15 +40,16 @@ def _tf(args, volume):
     return tf
 
 
-def _projection(args, volume):
+def projection_of(args, volume):
     """The blend mode of ``--blend`` / ``--projection-colors``, with ``--window/--level`` for a projection."""
+    from ..modes import Blend
     from ..projection import Projection
-    if args.blend == "composite":
+    if not Blend.parse(args.blend).is_projection:
         return Projection()
-    return Projection(args.blend, _grey_window(args, volume), args.projection_colors)
+    return Projection(args.blend, grey_window_of(args, volume), args.projection_colors)
 
 
-def _crop(args, volume):
+def crop_of(args, volume):
     """The ``--crop`` box (:func:`mrviewer.crop.parse_crop`), or None."""
     if args.crop is None:
         return None
@@ -57,7 +58,7 @@ def _crop(args, volume):
     return parse_crop(args.crop, model_matrix(volume.shape_xyz, volume.affine))
 
 
-def _grey_window(args, volume):
+def grey_window_of(args, volume):
     """The grey-scale window of ``--window W --level L``; either left out comes from the volume's
     default window (:func:`mrviewer.windowing.default_window`)."""
     from ..windowing import Window, default_window
@@ -65,3 +66,12 @@ def _grey_window(args, volume):
         return Window(args.level, args.window)
     auto = default_window(volume)
     return Window(auto.level if args.level is None else args.level, auto.width if args.window is None else args.window)
+
+
+def request_of(args, volume, view=None):
+    """The :class:`~mrviewer.preprocess.request.PreprocessRequest` of the options: ``--lod`` (None: the
+    default for ``view``, :meth:`mrviewer.modes.LodStrategy.default`), the blend mode, ``--crop``,
+    ``--block`` and ``--no-cache``; ``view`` the camera's, where the command has one."""
+    from ..preprocess.request import PreprocessRequest
+    return PreprocessRequest(strategy=args.lod, view=view, projection=projection_of(args, volume),
+                             crop=crop_of(args, volume), block_size=args.block, use_cache=not args.no_cache)

@@ -4,7 +4,9 @@ from __future__ import annotations
 import sys
 
 from ..errors import InputError, printable
-from .scene import _crop, _grey_window, _projection, _read, _tf
+from ..modes import Backend, SamplingMode
+from ..preprocess.lod.strategy import View
+from .scene import grey_window_of, request_of, tf_of, volume_of
 
 
 def cmd_snapshot(args) -> int:
@@ -18,39 +20,38 @@ def cmd_snapshot(args) -> int:
     out = _check_snapshot_output(args, check_output_path)   # before any reading or rendering
     if getattr(args, "slice", None) is not None:  # an MPR slice needs no GL
         return _snapshot_slice(args, out)
-    ctx = create_context(430 if args.backend == "compute" else 330)   # fail fast without GL
+    backend = Backend.parse(args.backend)
+    ctx = create_context(backend.version_code)   # fail fast without GL
     try:
-        rc = RayCaster(ctx, backend=args.backend)
+        rc = RayCaster(ctx, backend=backend)
     except ValueError as exc:
         ctx.release()
         raise InputError(f"--backend {args.backend}: {exc}") from None
     obj = None
     try:
         rc.allocate(args.size)                    # a size the GL refuses fails before the work
-        _note_slow_size(ctx, args.size)
-        vol = _read(args)
-        tf = _tf(args, vol)
+        note_slow_size(ctx, args.size)
+        vol = volume_of(args)
+        tf = tf_of(args, vol)
         camera = Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom)
+        mode = SamplingMode.parse(args.mode)
         t0 = time.perf_counter()
-        scene = dict(projection=_projection(args, vol), crop=_crop(args, vol))
-        if args.mode == "full":
-            obj = VolumeRenderObject(ctx, vol, tf, camera, block_size=args.block, **scene)
-        else:
-            obj = MultiResolutionObject(ctx, vol, tf, camera, budget_mb=args.budget, block_size=args.block,
-                                        use_cache=not args.no_cache, lod=args.lod, lod_size=args.size, **scene)
+        kind = MultiResolutionObject if mode.multiresolution else VolumeRenderObject
+        obj = kind.of(ctx, vol, tf, request_of(args, vol, View.of(camera, vol, args.size)), budget_mb=args.budget,
+                      camera=camera)
         t_prep = time.perf_counter() - t0
         for note in vol.notes:
             print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
         blend = obj.projection.blend + (f" {obj.projection.window.describe()}" if obj.projection.is_projection else "")
-        print(f"preset   {tf.name}; mode {args.mode}; blend {blend}; backend {_backend_words(rc)}"
+        print(f"preset   {tf.name}; mode {mode}; blend {blend}; backend {backend_words(rc)}"
               + (f"; {obj.crop.describe()}" if obj.crop is not None else ""))
-        if args.mode != "full":
+        if mode.multiresolution:
             for w in obj.report.warnings:
                 print(f"mrviewer: warning: {printable(w)}", file=sys.stderr)
             print("blocks per level " + obj.report.level_table().replace("\n", "\n                 "))
             print("         " + obj.report.summary())
         settings = _render_settings(args)
-        decorate = _decorations(args, vol, tf, settings, getattr(obj, "projection", None))
+        decorate = _decorations(args, vol, tf, settings, obj.projection)
         if args.turntable is not None:
             return _snapshot_turntable(args, rc, obj, camera, settings, decorate, out)
         t1 = time.perf_counter()
@@ -59,7 +60,7 @@ def cmd_snapshot(args) -> int:
         img = rc.render(obj, camera, args.size, settings) if args.repeat else img
         write_image(out, decorate(img, camera))
         info = ctx.info
-        print(f"render   {args.mode} {args.size[0]}x{args.size[1]} step {args.step:g} voxel: "
+        print(f"render   {mode} {args.size[0]}x{args.size[1]} step {args.step:g} voxel: "
               f"{rc.last_seconds * 1000:.1f} ms (first frame incl. compile {t_first * 1000:.0f} ms, "
               f"pre-processing + upload {t_prep:.2f} s) on {info.get('GL_RENDERER')}")
         print(f"wrote    {out}")
@@ -76,11 +77,11 @@ def _snapshot_slice(args, out) -> int:
     from .. import mpr
     from ..images import write_image
     plane, index_text = args.slice
-    vol = _read(args)
+    vol = volume_of(args)
     axes = mpr.patient_axes(vol)
     geom = mpr.slice_geometry(vol, plane, axes)
     index = mpr.parse_index(geom, index_text)
-    window = _grey_window(args, vol)
+    window = grey_window_of(args, vol)
     note = mpr.oblique_note(vol, axes)
     for n in vol.notes + ([note] if note else []):
         print(f"mrviewer: note: {printable(n)}", file=sys.stderr)
@@ -135,10 +136,9 @@ def _snapshot_turntable(args, rc, obj, camera, settings, decorate, out) -> int:
     return 0
 
 
-def _backend_words(rc) -> str:
+def backend_words(rc) -> str:
     """``compute (GLSL 4.3)`` or ``fragment (GLSL 3.3)``, and the GL it runs on."""
-    glsl = "GLSL 4.3" if rc.backend == "compute" else "GLSL 3.3"
-    return f"{rc.backend} ({glsl}) on {rc.ctx.info.get('GL_RENDERER')}"
+    return f"{rc.backend.label} on {rc.ctx.info.get('GL_RENDERER')}"
 
 
 #: Pixels beyond which a software-GL render gets a note that it will be slow (llvmpipe renders II
@@ -147,7 +147,7 @@ def _backend_words(rc) -> str:
 SLOW_SOFTWARE_PIXELS = 4096 * 4096
 
 
-def _note_slow_size(ctx, size) -> None:
+def note_slow_size(ctx, size) -> None:
     from ..render.raycast import is_software_gl
     w, h = size
     if w * h >= SLOW_SOFTWARE_PIXELS and is_software_gl(ctx):

@@ -18,8 +18,9 @@ import numpy as np
 from . import cache as _cache
 from .blocking import BlockPyramid, build_pyramid
 from .lod import LodReport
-from .lod.strategy import default_strategy, select_levels
+from .lod.strategy import select_levels
 from .packing import Atlas, pack, repack
+from .request import PreprocessRequest
 
 
 @dataclass
@@ -117,41 +118,38 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
         return pyr, f"not written: {exc}", None
 
 
-def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use_cache: bool = True,
-               max_texture: int = 2048, force_level: int | None = None, progress: bool = True,
-               pyramid: BlockPyramid | None = None, levels=None, pack_invisible: bool = False,
-               lod: str | None = None, view=None, memo: dict | None = None, projection=None,
-               region=None) -> Preprocessed:
+def preprocess(volume, tf, budget_mb: float = 32.0, request: PreprocessRequest | None = None, *,
+               pyramid: BlockPyramid | None = None, memo: dict | None = None) -> Preprocessed:
     """Run blocking/pyramid (or the cache), LOD selection under ``budget_mb`` and packing.
 
-    ``lod`` is the strategy (:mod:`mrviewer.preprocess.lod.strategy`: ``thesis``, ``tf``, ``view``; default
-    ``view`` when a ``view`` (:class:`mrviewer.preprocess.lod.strategy.View`) is given, else ``tf``).
-
-    ``levels`` (n_blocks,) overrides the LOD selection for visible blocks (tests, experiments):
-    invisible blocks stay invisible, visible ones take the given level; with ``pack_invisible``
-    every block is packed at the given level (an int sets one level for all). ``memo``: see
-    :func:`mrviewer.preprocess.lod.strategy.block_costs`. ``projection`` and ``region`` (the blend
-    mode and the crop box's blocks): see :func:`mrviewer.preprocess.lod.strategy.select_levels`.
+    ``request`` (:class:`~mrviewer.preprocess.request.PreprocessRequest`) says how: the strategy
+    (:mod:`mrviewer.preprocess.lod.strategy`; ``view`` when the request has a view, else ``tf``),
+    the view, the blend mode, the crop box's region, the block size, levels that override the LOD
+    (``request.levels``: invisible blocks stay invisible, visible ones take the given level; with
+    ``pack_invisible`` every block is packed at it), the texture limit and the cache use.
+    ``pyramid``: one already built (its cache status "off"). ``memo``: see
+    :func:`mrviewer.preprocess.lod.strategy.block_costs`.
     """
+    request = (request or PreprocessRequest()).resolved()
+    if not request.levels.atlas:
+        raise ValueError("the one-level case (full) packs no atlas: see mrviewer.preprocess.lod_state.LodState")
     t0 = time.perf_counter()
     status, path = "off", None
-    strategy = lod or default_strategy(view)
-    needs_stats = strategy != "thesis" and force_level is None      # the thesis's LOD uses the block histograms
+    needs_stats = request.needs_statistics           # the thesis's LOD uses the block histograms
     if pyramid is None:
-        pyramid, status, path = load_or_build_pyramid_status(volume, block_size, use_cache=use_cache,
-                                                             progress=progress, distortion=needs_stats)
+        pyramid, status, path = load_or_build_pyramid_status(volume, request.block_size, use_cache=request.use_cache,
+                                                             progress=request.progress, distortion=needs_stats)
     if needs_stats and getattr(pyramid, "distortion_stats", None) is None:
         add_distortion_stats(volume, pyramid)         # a pyramid passed in without them: once, kept on it
     t1 = time.perf_counter()
-    levels_sel, report = select_levels(pyramid, tf, budget_mb, strategy=strategy, view=view,
-                                       bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
-                                       max_texture=max_texture, force_level=force_level, memo=memo,
-                                       projection=projection, region=region)
-    if levels is not None:
+    levels_sel, report = _levels(pyramid, volume, tf, budget_mb, request, memo)
+    choice = request.levels
+    if choice.per_block is not None:
         from .lod import relevel
+        levels = choice.per_block
         if np.ndim(levels) == 0:
             levels = np.full(pyramid.n_blocks, int(levels))
-        levels_sel, report = relevel(pyramid, levels_sel, levels, report, max_texture, pack_invisible)
+        levels_sel, report = relevel(pyramid, levels_sel, levels, report, request.max_texture, choice.pack_invisible)
     atlas = pack(volume.voxels, pyramid, levels_sel, report)
     t2 = time.perf_counter()
     return Preprocessed(pyramid=pyramid, atlas=atlas, report=report, cache_hit=status == "hit", cache_path=path,
@@ -159,15 +157,28 @@ def preprocess(volume, tf, budget_mb: float = 32.0, *, block_size: int = 16, use
                         timings={"metadata": t1 - t0, "pack": t2 - t1})
 
 
-def update(previous: Preprocessed | None, volume, tf, budget_mb: float, *, incremental: bool = False,
-           lod: str | None = None, view=None, memo: dict | None = None, block_size: int = 16,
-           max_texture: int = 2048, force_level: int | None = None, levels=None, pack_invisible: bool = False,
-           use_cache: bool = True, progress: bool = True, projection=None, region=None):
+def _levels(pyramid, volume, tf, budget_mb: float, request: PreprocessRequest, memo: dict | None):
+    """The levels per block and the report: a forced level (the thesis's lowering with every visible
+    block at it), else the request's strategy (:func:`mrviewer.preprocess.lod.strategy.select_levels`)."""
+    bpv = bytes_per_voxel(volume.voxels.dtype)
+    region = request.region(volume)
+    if request.levels.force is not None:
+        from .lod.thesis import select_lod
+        levels, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bpv, max_texture=request.max_texture,
+                                    force_level=request.levels.force, region=region)
+        return levels, replace(report, strategy=request.strategy)
+    return select_levels(pyramid, tf, budget_mb, strategy=request.strategy, view=request.view,
+                         bytes_per_voxel=bpv, max_texture=request.max_texture, memo=memo,
+                         projection=request.projection, region=region)
+
+
+def update(previous: Preprocessed | None, volume, tf, budget_mb: float, request: PreprocessRequest | None = None,
+           memo: dict | None = None):
     """The pre-processing after a TF, budget or view change: the re-pack policy.
 
     Incremental (:func:`mrviewer.preprocess.packing.repack`: blocks whose level is unchanged stay in place,
-    only the changed ones are written) where ``incremental`` is asked for, a ``previous`` result
-    exists and the strategy chooses the levels (no ``force_level`` or ``levels``); otherwise, and
+    only the changed ones are written) where ``request.incremental`` is asked for, a ``previous`` result
+    exists and the strategy chooses the levels (no ``request.levels`` override); otherwise, and
     when the incremental re-pack cannot place the changed blocks, a full :func:`preprocess` that
     reuses the previous pyramid.
 
@@ -180,21 +191,17 @@ def update(previous: Preprocessed | None, volume, tf, budget_mb: float, *, incre
     info : dict
         ``incremental`` (bool), ``written`` (blocks written), ``pack_s`` (LOD + packing seconds).
     """
+    request = (request or PreprocessRequest()).resolved()
     t0 = time.perf_counter()
-    if incremental and previous is not None and force_level is None and levels is None:
-        levels_sel, report = select_levels(previous.pyramid, tf, budget_mb, strategy=lod or default_strategy(view),
-                                           view=view, bytes_per_voxel=bytes_per_voxel(volume.voxels.dtype),
-                                           max_texture=max_texture, memo=memo, projection=projection,
-                                           region=region)
+    if request.incremental and previous is not None and not request.levels.chosen:
+        levels_sel, report = _levels(previous.pyramid, volume, tf, budget_mb, request, memo)
         res = repack(previous.atlas, volume.voxels, previous.pyramid, levels_sel, report)
         if res is not None:
             atlas, written = res
             dt = time.perf_counter() - t0
             pre = replace(previous, atlas=atlas, report=atlas.report, timings={"metadata": 0.0, "pack": dt})
             return pre, written, {"incremental": True, "written": int(len(written)), "pack_s": dt}
-    pre = preprocess(volume, tf, budget_mb, block_size=block_size, use_cache=use_cache, max_texture=max_texture,
-                     force_level=force_level, levels=levels, pack_invisible=pack_invisible, progress=progress,
-                     pyramid=previous.pyramid if previous is not None else None, lod=lod, view=view, memo=memo,
-                     projection=projection, region=region)
+    pre = preprocess(volume, tf, budget_mb, request, pyramid=previous.pyramid if previous is not None else None,
+                     memo=memo)
     return pre, None, {"incremental": False, "written": int((pre.atlas.levels >= 0).sum()),
                        "pack_s": time.perf_counter() - t0}

@@ -15,10 +15,10 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import InputError
-from .shaders import MODES, raycast_sources
+from ..modes import Backend, SamplingMode
+from .shaders import compose, raycast_sources, with_defines
 
 II_CORNERS = {"sparse": (), "dense": ("II_DENSE",)}
-BACKENDS = ("auto", "fragment", "compute")
 
 
 def is_software_gl(ctx) -> bool:
@@ -27,7 +27,7 @@ def is_software_gl(ctx) -> bool:
     return "llvmpipe" in renderer or "softpipe" in renderer
 
 
-def choose_backend(ctx, backend: str = "auto") -> str:
+def choose_backend(ctx, backend: Backend = Backend.AUTO) -> Backend:
     """The backend ``"auto"`` stands for on ``ctx``: ``"compute"`` or ``"fragment"``.
 
     The GLSL 4.3 compute shader where the GL has compute shaders and runs on a GPU (13-30x the
@@ -35,14 +35,14 @@ def choose_backend(ctx, backend: str = "auto") -> str:
     rasterizers, where it is the faster of the two (llvmpipe, docs/benchmarks.md), and on GL
     below 4.3. An explicit ``"fragment"`` or ``"compute"`` is checked and returned as it is.
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(BACKENDS)} (got {backend!r})")
-    if backend == "compute" and ctx.version_code < 430:
+    backend = Backend.parse(backend)
+    if backend is Backend.COMPUTE and ctx.version_code < backend.version_code:
         raise ValueError(f"the compute backend needs OpenGL 4.3 (this context: {ctx.version_code}); "
                          f"use backend 'fragment' or 'auto'")
-    if backend != "auto":
+    if backend is not Backend.AUTO:
         return backend
-    return "compute" if ctx.version_code >= 430 and not is_software_gl(ctx) else "fragment"
+    compute = ctx.version_code >= Backend.COMPUTE.version_code and not is_software_gl(ctx)
+    return Backend.COMPUTE if compute else Backend.FRAGMENT
 
 
 def max_image_size(ctx) -> tuple[int, int]:
@@ -67,7 +67,7 @@ def check_image_size(ctx, size) -> None:
 class RenderSettings:
     """What a render depends on besides the object and the camera."""
 
-    mode: str = "ii"
+    mode: SamplingMode = SamplingMode.II
     step: float = 0.5            # in voxels of the smallest spacing
     shading: bool = True
     background: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
@@ -90,7 +90,7 @@ def _mat(m: np.ndarray) -> bytes:
 class RayCaster:
     """GL programs (one per sampling mode, compiled on first use) and the render target."""
 
-    def __init__(self, ctx, backend: str = "auto", ii_corners: str = "auto"):
+    def __init__(self, ctx, backend: Backend = Backend.AUTO, ii_corners: str = "auto"):
         """``backend``: ``"auto"`` (default; :func:`choose_backend`), ``"fragment"`` or ``"compute"``;
         :attr:`backend` holds the one in use. ``ii_corners``: ``"sparse"`` fetches only the II
         corners with non-zero weight (best on SIMD CPUs: llvmpipe), ``"dense"`` all eight without
@@ -112,12 +112,11 @@ class RayCaster:
     def _flags(self) -> tuple:
         return II_CORNERS[self.ii_corners]
 
-    def program(self, mode: str):
-        if mode not in MODES:
-            raise ValueError(f"unknown mode {mode!r}; use one of {', '.join(MODES)}")
+    def program(self, mode: SamplingMode):
+        mode = SamplingMode.parse(mode)
         if mode not in self._programs:
             src = raycast_sources(mode, self.backend, self._flags())
-            if self.backend == "compute":
+            if self.backend is Backend.COMPUTE:
                 self._programs[mode] = self.ctx.compute_shader(src["compute_shader"])
             else:
                 prog = self.ctx.program(**src)
@@ -137,7 +136,7 @@ class RayCaster:
         tex = fbo = None
         try:
             tex = self.ctx.texture((width, height), 4, dtype="f4")
-            if self.backend != "compute":
+            if self.backend is not Backend.COMPUTE:
                 fbo = self.ctx.framebuffer(color_attachments=[tex])
         except Exception as exc:
             if tex is not None:
@@ -202,7 +201,7 @@ class RayCaster:
         prog = self._prepare(obj, camera, (w, h), settings)
         tex, fbo = self._target
         t0 = time.perf_counter()
-        if self.backend == "compute":
+        if self.backend is Backend.COMPUTE:
             self._set(prog, "u_size", (w, h))
             tex.bind_to_image(0, read=False, write=True)
             prog.run((w + 7) // 8, (h + 7) // 8, 1)
@@ -210,7 +209,7 @@ class RayCaster:
         else:
             fbo.use()
             self.ctx.viewport = (0, 0, w, h)
-            self._vao[settings.mode].render(mode=self.ctx.TRIANGLES, vertices=3)
+            self._vao[SamplingMode.parse(settings.mode)].render(mode=self.ctx.TRIANGLES, vertices=3)
         self.ctx.finish()
         self.last_seconds = time.perf_counter() - t0
         if not readback:
@@ -253,7 +252,7 @@ class RayCaster:
         self._set(prog, "u_pixel_origin", vp[:2])          # the jitter counts pixels from the viewport's corner
         self.ctx.disable(moderngl.BLEND | moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         t0 = time.perf_counter()
-        if self.backend == "compute":
+        if self.backend is Backend.COMPUTE:
             self._draw_compute(prog, framebuffer, vp, sc)
         else:
             framebuffer.use()
@@ -261,7 +260,7 @@ class RayCaster:
             if sc is not None:
                 self.ctx.scissor = sc
             try:
-                self._vao[settings.mode].render(mode=self.ctx.TRIANGLES, vertices=3)
+                self._vao[SamplingMode.parse(settings.mode)].render(mode=self.ctx.TRIANGLES, vertices=3)
             finally:
                 if sc is not None:
                     self.ctx.scissor = None
@@ -295,7 +294,7 @@ class RayCaster:
         if key not in self._programs:                        # released with the ray-cast programs
             copy_fs = ("#version 330 core\nuniform sampler2D u_image;\nuniform ivec2 u_origin;\nout vec4 frag_color;\n"
                        "void main() { frag_color = texelFetch(u_image, ivec2(gl_FragCoord.xy) - u_origin, 0); }\n")
-            self._programs[key] = self.ctx.program(vertex_shader=raycast_sources("full")["vertex_shader"],
+            self._programs[key] = self.ctx.program(vertex_shader=raycast_sources(SamplingMode.FULL)["vertex_shader"],
                                                    fragment_shader=copy_fs)
             self._vao[key] = self.ctx.vertex_array(self._programs[key], [])
         copy = self._programs[key]
@@ -310,19 +309,19 @@ class RayCaster:
         finally:
             self.ctx.scissor = None
 
-    def sample_points(self, obj, points: np.ndarray, mode: str = "ii") -> np.ndarray:
+    def sample_points(self, obj, points: np.ndarray, mode: SamplingMode = SamplingMode.II) -> np.ndarray:
         """Values (in the volume's unit) of the sampling mode at texture coordinates ``points``.
 
         ``points`` is (N, 3) in [0, 1]^3 (x, y, z). Runs the mode's ``sample_value`` GLSL in a
         GLSL 4.3 compute shader (a probe for tests and tools; needs GL 4.3).
         """
-        from .shaders import SAMPLING_FILES, _with_defines, compose
-        if self.ctx.version_code < 430:
+        mode = SamplingMode.parse(mode)
+        if self.ctx.version_code < Backend.COMPUTE.version_code:
             raise ValueError("sample_points needs OpenGL 4.3")
         key = ("probe", mode)
         if key not in self._programs:
             # The sampling file includes common.glsl (sample_value, the uniforms) itself.
-            src = ("#version 430\nlayout(local_size_x = 64) in;\n" + compose(SAMPLING_FILES[mode]) + """
+            src = ("#version 430\nlayout(local_size_x = 64) in;\n" + compose(mode.glsl_file) + """
 layout(std430, binding = 0) readonly buffer Points { vec4 points[]; };
 layout(std430, binding = 1) writeonly buffer Values { float values[]; };
 uniform uint u_count;
@@ -331,7 +330,7 @@ void main() {
     if (i < u_count) values[i] = sample_value(points[i].xyz) * u_value_scale;
 }""")
             self._programs[key] = self.ctx.compute_shader(
-                _with_defines(src, self._flags()))
+                with_defines(src, self._flags()))
         prog = self._programs[key]
         pts = np.zeros((len(points), 4), np.float32)
         pts[:, :3] = points

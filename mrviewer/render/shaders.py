@@ -15,12 +15,9 @@ import posixpath
 import re
 from pathlib import Path
 
+from ..modes import Backend, SamplingMode
 from ..resources import glsl_dir
 
-#: The sampling modes and the GLSL file implementing each; the one list of modes (the CLI, the
-#: ray caster and the viewer, which cycles through them in this order, all read it).
-SAMPLING_FILES = {"nb": "sampling_nb.glsl", "ii": "sampling_ii.glsl", "full": "sampling_full.glsl"}
-MODES = tuple(SAMPLING_FILES)
 #: ``#include "file"`` or ``#include NAME`` alone on its line (a trailing ``//`` comment allowed).
 _INCLUDE = re.compile(r'^[ \t]*#[ \t]*include[ \t]+(?:"([^"]+)"|(\w+))[ \t]*(?://[^\n]*)?$', re.M)
 #: Any ``#include`` line, to catch those ``_INCLUDE`` does not understand.
@@ -73,7 +70,7 @@ def compose(name: str, defines: dict[str, str] | None = None, root: str | Path |
     return expand(posixpath.normpath(name), None)
 
 
-def _with_defines(src: str, flags) -> str:
+def with_defines(src: str, flags) -> str:
     """Insert ``#define FLAG`` lines after the ``#version`` line."""
     if not flags:
         return src
@@ -81,15 +78,14 @@ def _with_defines(src: str, flags) -> str:
     return head + "\n" + "".join(f"#define {f}\n" for f in flags) + rest
 
 
-def raycast_sources(mode: str, backend: str = "fragment", flags=()) -> dict[str, str]:
-    """Vertex+fragment (``backend='fragment'``) or compute sources for a sampling mode.
+def raycast_sources(mode: SamplingMode, backend: Backend = Backend.FRAGMENT, flags=()) -> dict[str, str]:
+    """Vertex+fragment (``backend='fragment'``) or compute sources for a sampling mode
+    (:class:`mrviewer.modes.SamplingMode`: its :attr:`~mrviewer.modes.SamplingMode.glsl_file` is ``SAMPLING_FILE``).
 
     ``flags`` are preprocessor switches, e.g. ``II_DENSE`` (all eight II corners, branch-free).
     """
-    if mode not in SAMPLING_FILES:
-        raise ValueError(f"unknown sampling mode {mode!r}; use one of {', '.join(SAMPLING_FILES)}")
-    defines = {"SAMPLING_FILE": SAMPLING_FILES[mode]}
-    if backend == "compute":
-        return {"compute_shader": _with_defines(compose("raycast.comp", defines), flags)}
+    defines = {"SAMPLING_FILE": SamplingMode.parse(mode).glsl_file}
+    if Backend.parse(backend) is Backend.COMPUTE:
+        return {"compute_shader": with_defines(compose("raycast.comp", defines), flags)}
     return {"vertex_shader": compose("raycast.vert"),
-            "fragment_shader": _with_defines(compose("raycast.frag", defines), flags)}
+            "fragment_shader": with_defines(compose("raycast.frag", defines), flags)}

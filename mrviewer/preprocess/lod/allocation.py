@@ -57,6 +57,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from ...modes import LodStrategy
 from ..atlas_format import atlas_dims
 from .report import INVISIBLE, LodReport, level_voxels
 
@@ -480,7 +481,7 @@ def allocate(cost, visible, block_size: int, budget_voxels: int, *, max_texture:
 
 
 def allocation_report(levels, pyramid, *, budget_mb: float, bytes_per_voxel: int = 2,
-                      max_texture: int = 2048, warnings=(), strategy: str = "tf") -> LodReport:
+                      max_texture: int = 2048, warnings=(), strategy: str = LodStrategy.TF) -> LodReport:
     """The :class:`~mrviewer.preprocess.lod.report.LodReport` of allocated ``levels`` for ``pyramid``.
 
     Parameters

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...modes import Blend
 from ..row_reads import read_rows, row_entries, row_ranges
 
 __all__ = ["level_extrema", "extremum_costs"]
@@ -45,10 +46,11 @@ def level_extrema(pyramid, kind: str) -> np.ndarray:
     return out
 
 
-def extremum_costs(pyramid, blend: str, window) -> np.ndarray:
-    """The cost table C[b, l] (n_blocks, n_levels) of ``blend`` ``"mip"`` or ``"minip"`` under ``window``."""
-    if blend not in ("mip", "minip"):
+def extremum_costs(pyramid, blend: Blend, window) -> np.ndarray:
+    """The cost table C[b, l] (n_blocks, n_levels) of ``blend`` MIP or MinIP under ``window``."""
+    blend = Blend.parse(blend)
+    if not blend.is_extremum:
         raise ValueError(f"extremum costs are for mip and minip (got {blend!r})")
-    m = level_extrema(pyramid, "max" if blend == "mip" else "min")
+    m = level_extrema(pyramid, "max" if blend is Blend.MIP else "min")
     g = np.clip((m - window.lo) / window.width, 0.0, 1.0)
     return (g - g[:, :1]) ** 2

@@ -5,6 +5,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ...modes import LodStrategy
 from ..atlas_format import atlas_dims
 from ..blocking import BlockPyramid
 
@@ -26,7 +27,7 @@ class LodReport:
     bytes_per_voxel: int
     budget_mb: float
     warnings: list[str] = field(default_factory=list)
-    strategy: str = "thesis"     # which LOD strategy chose the levels (mrviewer.preprocess.lod)
+    strategy: str = LodStrategy.THESIS   # which LOD strategy chose the levels (mrviewer.preprocess.lod)
 
     @property
     def reduction(self) -> float:

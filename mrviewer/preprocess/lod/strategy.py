@@ -14,7 +14,7 @@
   statistics).
 
 The default is ``view`` where a camera is known (snapshot, viewer) and ``tf`` otherwise
-(:func:`default_strategy`); every LOD report names the strategy that ran.
+(:meth:`mrviewer.modes.LodStrategy.default`); every LOD report names the strategy that ran.
 
 For the projections (:mod:`mrviewer.projection`) ``tf`` is the projection's stand-in TF (which
 blocks matter to it), and ``tf`` and ``view`` both allocate by view-independent costs: the loss of
@@ -29,36 +29,32 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ...modes import Blend, LodStrategy
 from .report import LodReport, budget_texels
 
-
-STRATEGIES = ("thesis", "tf", "view")
 
 #: Share of the view-independent floor in the ``view`` weights (``W' = (1 - f) W + f W_floor``).
 FLOOR_SHARE = 0.05
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class View:
-    """The camera a ``view`` LOD is chosen for: the camera, the volume's model matrix, the viewport."""
+    """The camera a ``view`` LOD is chosen for: the camera, the volume's model matrix, the viewport.
+
+    Compared by identity: each View a caller makes is a new view to choose the levels for."""
 
     camera: object
     model: np.ndarray
     size: tuple[int, int] = (512, 512)
 
-
-def default_strategy(view: View | None) -> str:
-    """``view`` where a camera is known, else ``tf``."""
-    return "view" if view is not None else "tf"
-
-
-def check_strategy(strategy: str) -> str:
-    if strategy not in STRATEGIES:
-        raise ValueError(f"unknown LOD strategy {strategy!r}; use one of {', '.join(STRATEGIES)}")
-    return strategy
+    @classmethod
+    def of(cls, camera, volume, size=(512, 512)) -> "View":
+        """The View of ``camera`` on ``volume`` (its model matrix) for a ``size`` viewport."""
+        from ...camera import model_matrix
+        return cls(camera, model_matrix(volume.shape_xyz, volume.affine), tuple(int(v) for v in size))
 
 
-def block_costs(pyramid, tf, strategy: str, view: View | None = None, *, floor_share: float = FLOOR_SHARE,
+def block_costs(pyramid, tf, strategy: LodStrategy, view: View | None = None, *, floor_share: float = FLOOR_SHARE,
                 memo: dict | None = None):
     """The cost table (n_blocks, n_levels) the allocation minimises: D for ``tf``, W' D for ``view``.
 
@@ -72,7 +68,7 @@ def block_costs(pyramid, tf, strategy: str, view: View | None = None, *, floor_s
         memo.clear()
         memo.update(tf=tf, pyramid=pyramid, D=distortion_table(stats, tf))
     D = memo["D"]
-    if strategy == "tf":
+    if strategy is LodStrategy.TF:
         return D
     if view is None:
         raise ValueError("the 'view' LOD strategy needs a camera (View)")
@@ -106,7 +102,7 @@ def projection_costs(pyramid, tf, projection, memo: dict | None = None) -> np.nd
     memo = {} if memo is None else memo
     key = ("projection", projection, tf.name)
     if key not in memo:
-        if projection.blend in ("mip", "minip"):
+        if Blend(projection.blend).is_extremum:
             from .extremum import extremum_costs
             memo[key] = extremum_costs(pyramid, projection.blend, projection.window)
         else:
@@ -115,8 +111,8 @@ def projection_costs(pyramid, tf, projection, memo: dict | None = None) -> np.nd
     return memo[key]
 
 
-def select_levels(pyramid, tf, budget_mb: float, *, strategy: str = "thesis", view: View | None = None,
-                  bytes_per_voxel: int = 2, max_texture: int = 2048, force_level: int | None = None,
+def select_levels(pyramid, tf, budget_mb: float, *, strategy: LodStrategy = LodStrategy.THESIS,
+                  view: View | None = None, bytes_per_voxel: int = 2, max_texture: int = 2048,
                   memo: dict | None = None, projection=None, region=None) -> tuple[np.ndarray, LodReport]:
     """Levels per block (``INVISIBLE`` = -1) under ``budget_mb`` by ``strategy``, and the report.
 
@@ -124,14 +120,13 @@ def select_levels(pyramid, tf, budget_mb: float, *, strategy: str = "thesis", vi
     :func:`mrviewer.preprocess.lod.allocation.allocate` on :func:`block_costs` (``memo``: see there),
     or, for a ``projection`` (:class:`mrviewer.projection.Projection` other than compositing, with
     ``tf`` its stand-in TF), on :func:`projection_costs`. ``region`` (n_blocks,) bool: blocks
-    outside it are invisible. ``force_level`` puts every visible block at one level, whatever the
-    strategy (tests; eq. 4.6).
+    outside it are invisible. ``strategy``: a :class:`mrviewer.modes.LodStrategy` or its name.
     """
     from .thesis import block_visibility, select_lod
-    check_strategy(strategy)
-    if strategy == "thesis" or force_level is not None:
+    strategy = LodStrategy.parse(strategy)
+    if strategy is LodStrategy.THESIS:
         levels, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bytes_per_voxel,
-                                    max_texture=max_texture, force_level=force_level, region=region)
+                                    max_texture=max_texture, region=region)
         return levels, replace(report, strategy=strategy)
     from .allocation import allocate, allocation_report
     bs = pyramid.block_size
@@ -142,10 +137,10 @@ def select_levels(pyramid, tf, budget_mb: float, *, strategy: str = "thesis", vi
         visible = visible & np.asarray(region, dtype=bool).ravel()
     if projection is not None and projection.is_projection:
         cost = projection_costs(pyramid, tf, projection, memo)
-        strategy = f"{strategy}, {projection.blend} costs"
+        label = f"{strategy}, {projection.blend} costs"
     else:
-        cost = block_costs(pyramid, tf, strategy, view, memo=memo)
+        cost, label = block_costs(pyramid, tf, strategy, view, memo=memo), strategy
     levels, info = allocate(cost, visible, bs, budget_voxels, max_texture=max_texture)
     report = allocation_report(levels, pyramid, budget_mb=budget_mb, bytes_per_voxel=bytes_per_voxel,
-                               max_texture=max_texture, warnings=warnings + list(info.warnings), strategy=strategy)
+                               max_texture=max_texture, warnings=warnings + list(info.warnings), strategy=label)
     return levels, report
