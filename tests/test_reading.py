@@ -1015,11 +1015,11 @@ def test_library_log_records_become_notes(tmp_path):
     from mrviewer import reading
 
     records: list = []
-    with reading._library_logs_captured(records):
+    with reading.library_logs_captured(records):
         logging.getLogger("nibabel.global").error("from nibabel: %s", "kept")
         logging.getLogger("pydicom.somewhere").warning("from pydicom")
     notes: list = []
-    reading._logs_to_notes(records, notes)
+    reading.logs_to_notes(records, notes)
     assert notes == ["reader log: nibabel.global: from nibabel: kept", "reader log: pydicom.somewhere: from pydicom"]
 
 

@@ -108,7 +108,7 @@ def check_block_size(block_size: int) -> int:
     return bs
 
 
-def _level_dtype(dtype: np.dtype) -> np.dtype:
+def level_dtype(dtype: np.dtype) -> np.dtype:
     return np.dtype(dtype) if np.issubdtype(dtype, np.integer) else np.dtype(np.float32)
 
 
@@ -172,7 +172,7 @@ def _block_bins(flat: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
 def block_outputs(n_blocks: int, dtype, block_size: int) -> dict:
     """Uninitialised per-block outputs of :func:`process_blocks` for ``n_blocks`` blocks of a volume of ``dtype``."""
     n_levels = int(np.log2(block_size)) + 1
-    ldt = _level_dtype(dtype)
+    ldt = level_dtype(dtype)
     return {
         "bmin": np.empty(n_blocks, dtype),
         "bmax": np.empty(n_blocks, dtype),
@@ -252,7 +252,7 @@ def build_pyramid(voxels: np.ndarray, block_size: int = 16, *, workers: int | No
     n_levels = int(np.log2(bs)) + 1
     vmin, vmax = float(voxels.min()), float(voxels.max())
     pad_value = pad_value_for(voxels.dtype, vmin)
-    ldt = _level_dtype(voxels.dtype)
+    ldt = level_dtype(voxels.dtype)
     out = block_outputs(nb, voxels.dtype, bs)
     workers = workers or min(os.cpu_count() or 1, 8)
 

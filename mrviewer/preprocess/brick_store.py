@@ -44,9 +44,10 @@ import tempfile
 import numpy as np
 
 from .blocking import BlockPyramid, block_outputs
-from .cache_entry import _FIELDS, FORMAT_VERSION, BadEntry, _check, _validate, array_sha, manifest_digest
+from .cache_entry import (BadEntry, FORMAT_VERSION, MANIFEST_FIELDS, array_sha, manifest_digest, require,
+                          validate_manifest)
 from .cache_folder import CacheWriteError, remove_store
-from .chunked import ChunkCollector, _append_band, _rows, build_pyramid_chunked
+from .chunked import ChunkCollector, append_band, block_rows, build_pyramid_chunked
 from .lod.statistics import DistortionStats, count_dtype
 
 __all__ = ["BrickCollector", "build_brick_store", "open_brick_store", "BadEntry"]
@@ -135,7 +136,7 @@ class _Appender:
 
 
 class _Staged:
-    """A ``_Growable`` stand-in for ``_append_band``: each ``reserve`` is a fresh buffer, taken once filled."""
+    """A ``_Growable`` stand-in for ``append_band``: each ``reserve`` is a fresh buffer, taken once filled."""
 
     def __init__(self, dtype):
         self.dtype, self.buf = np.dtype(dtype), None
@@ -234,9 +235,10 @@ class BrickCollector(ChunkCollector):
                         j0, j1 = np.searchsorted(ids, [l0, l0 + layer])
                         if j1 > j0:
                             e0, e1 = off[j0], off[j1]
-                            sub.append((_rows(ids[j0:j1], per), counts[j0 * per:j1 * per], [a[e0:e1] for a in arrays]))
+                            sub.append((block_rows(ids[j0:j1], per), counts[j0 * per:j1 * per],
+                                        [a[e0:e1] for a in arrays]))
                     staged = [_Staged(self.sparse[n].arr.dtype) for n in names]
-                    _append_band(staged, nnz[1 + l0 * per:1 + (l0 + layer) * per], l0 * per, sub)
+                    append_band(staged, nnz[1 + l0 * per:1 + (l0 + layer) * per], l0 * per, sub)
                     for st, n in zip(staged, names):
                         self.sparse[n].append(st.take())
         buf = self.bands.pop(self.next_band)
@@ -289,15 +291,15 @@ def _verify_crc(store: Path, name: str) -> None:
     for root, _, files in os.walk(store / name / "c"):
         for f in files:
             data = Path(root, f).read_bytes()
-            _check(len(data) >= 4 and np.uint32(google_crc32c.value(data[:-4])).tobytes() == data[-4:],
-                   f"chunk {Path(root, f).relative_to(store)} fails its CRC-32C")
+            require(len(data) >= 4 and np.uint32(google_crc32c.value(data[:-4])).tobytes() == data[-4:],
+                    f"chunk {Path(root, f).relative_to(store)} fails its CRC-32C")
 
 
 def _check_indptr(ip: np.ndarray, nnz: int, what: str, every: int = 0, positive: bool = False) -> None:
     d = np.diff(ip)
-    _check(ip[0] == 0 and ip[-1] == nnz and not np.any(d <= 0 if positive else d < 0),
-           f"'{what}' is not a row pointer over the stored entries")
-    _check(not every or not np.any(d[::every]), f"'{what}' gives level 0 a distortion")
+    require(ip[0] == 0 and ip[-1] == nnz and not np.any(d <= 0 if positive else d < 0),
+            f"'{what}' is not a row pointer over the stored entries")
+    require(not every or not np.any(d[::every]), f"'{what}' gives level 0 a distortion")
 
 
 def open_brick_store(path, key: str | None = None, *, shape=None, dtype=None, block_size: int | None = None,
@@ -311,40 +313,40 @@ def open_brick_store(path, key: str | None = None, *, shape=None, dtype=None, bl
     """
     import zarr
     path = Path(path)
-    _check((path / "zarr.json").is_file(), "no zarr.json: not a brick store")
+    require((path / "zarr.json").is_file(), "no zarr.json: not a brick store")
     group = zarr.open_group(str(path), mode="r", zarr_format=3)
     m = group.attrs.get(MANIFEST_ATTR)
-    _check(isinstance(m, dict), "no manifest (a build that did not finish)")
-    _check(set(m) == {"store_version", "entry", "stored", "manifest_sha256"}, f"manifest fields {sorted(m)}")
-    _check(m["manifest_sha256"] == manifest_digest(m), "manifest checksum mismatch (the manifest was edited)")
-    _check(m["store_version"] == STORE_VERSION, f"store version {m['store_version']!r}, expected {STORE_VERSION}")
+    require(isinstance(m, dict), "no manifest (a build that did not finish)")
+    require(set(m) == {"store_version", "entry", "stored", "manifest_sha256"}, f"manifest fields {sorted(m)}")
+    require(m["manifest_sha256"] == manifest_digest(m), "manifest checksum mismatch (the manifest was edited)")
+    require(m["store_version"] == STORE_VERSION, f"store version {m['store_version']!r}, expected {STORE_VERSION}")
     entry, stored = m["entry"], m["stored"]
-    _check(isinstance(entry, dict) and set(entry) == set(_FIELDS), "the manifest's entry has the wrong fields")
-    for name, typ in _FIELDS.items():
-        _check(isinstance(entry[name], typ) and not isinstance(entry[name], bool), f"entry field '{name}' type")
+    require(isinstance(entry, dict) and set(entry) == set(MANIFEST_FIELDS), "the manifest's entry has the wrong fields")
+    for name, typ in MANIFEST_FIELDS.items():
+        require(isinstance(entry[name], typ) and not isinstance(entry[name], bool), f"entry field '{name}' type")
     arrays = dict(_arrays(group))
     names = {p: _entry_name(p) for p in arrays}
-    _check(None not in names.values(), f"unknown arrays {sorted(p for p, n in names.items() if n is None)}")
-    want = _validate(entry, list(names.values()) + ["manifest"], entry["key"] if key is None else key,
-                     shape, dtype, block_size)
-    _check(isinstance(stored, dict) and set(stored) == set(arrays), "the manifest's stored sizes name other arrays")
+    require(None not in names.values(), f"unknown arrays {sorted(p for p, n in names.items() if n is None)}")
+    want = validate_manifest(entry, list(names.values()) + ["manifest"], entry["key"] if key is None else key,
+                             shape, dtype, block_size)
+    require(isinstance(stored, dict) and set(stored) == set(arrays), "the manifest's stored sizes name other arrays")
     for p, a in arrays.items():
         shp, dt = want[names[p]]
-        _check(a.shape == shp and a.dtype == dt, f"array '{p}' is {a.dtype}{list(a.shape)}, expected {dt}{list(shp)}")
+        require(a.shape == shp and a.dtype == dt, f"array '{p}' is {a.dtype}{list(a.shape)}, expected {dt}{list(shp)}")
         n_chunks = math.prod(-(-s // c) for s, c in zip(a.shape, a.chunks))
         on_disk = list(_chunk_files(path / p))
-        _check(on_disk == stored[p] and on_disk[0] == n_chunks,
-               f"array '{p}' has {on_disk[0]} chunk files of {on_disk[1]} bytes, the manifest says "
-               f"{stored[p]} ({n_chunks} chunks): truncated or incomplete")
+        require(on_disk == stored[p] and on_disk[0] == n_chunks,
+                f"array '{p}' has {on_disk[0]} chunk files of {on_disk[1]} bytes, the manifest says "
+                f"{stored[p]} ({n_chunks} chunks): truncated or incomplete")
         if verify:
             _verify_crc(path, p)
     small = {n: np.asarray(arrays[n][:]) for n in _SMALL if n in arrays}
     for n, a in small.items():
-        _check(array_sha(a) == entry["sha256"][_ENTRY[n]], f"checksum mismatch in '{n}'")
+        require(array_sha(a) == entry["sha256"][_ENTRY[n]], f"checksum mismatch in '{n}'")
     bmin, bmax, vr = small["bmin"], small["bmax"], entry["value_range"]
-    _check(float(bmin.min()) == float(vr[0]) and float(bmax.max()) == float(vr[1]),
-           f"value range {vr} is not the blocks' range [{bmin.min()}, {bmax.max()}]")
-    _check(not np.any(bmin > bmax), "a block minimum exceeds its maximum")
+    require(float(bmin.min()) == float(vr[0]) and float(bmax.max()) == float(vr[1]),
+            f"value range {vr} is not the blocks' range [{bmin.min()}, {bmax.max()}]")
+    require(not np.any(bmin > bmax), "a block minimum exceeds its maximum")
     bs, nb = entry["block_size"], math.prod(entry["grid"])
     n_levels = int(np.log2(bs)) + 1
     pyr = BlockPyramid(block_size=bs, grid=tuple(entry["grid"]), shape=tuple(entry["shape"]),

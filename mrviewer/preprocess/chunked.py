@@ -38,13 +38,14 @@ import threading
 
 import numpy as np
 
-from .blocking import (BlockPyramid, _level_dtype, block_grid, block_outputs, check_block_size, pad_value_for,
+from .blocking import (BlockPyramid, block_grid, block_outputs, check_block_size, level_dtype, pad_value_for,
                        process_blocks, region_blocks)
 from .lod.statistics import (DEFAULT_BINS, DistortionStats, block_stats_rows, cell_level_for, count_dtype,
                              stats_bins, window_range)
 from .dask_runner import SCHEDULER_ENV, as_dask, chunk_tasks, dask_scheduler, run_chunks
 
-__all__ = ["build_pyramid_chunked", "process_chunk", "ChunkSpec", "ChunkResult", "ChunkCollector", "SCHEDULER_ENV"]
+__all__ = ["build_pyramid_chunked", "process_chunk", "ChunkSpec", "ChunkResult", "ChunkCollector", "SCHEDULER_ENV",
+           "append_band", "block_rows"]
 
 #: Blocks per statistics call inside a chunk (any grouping gives the same rows): a 64^3 chunk's 64 blocks in one call.
 #: On the 256^3 CT phantom (sync scheduler, tracemalloc peak incl. 23 MiB of outputs, VM) 16 blocks: 2.28 s,
@@ -115,14 +116,14 @@ def chunk_block_ids(index, region_shape, spec: ChunkSpec) -> np.ndarray:
     return b.ravel().astype(np.int64)
 
 
-def _rows(ids: np.ndarray, per_block: int) -> np.ndarray:
+def block_rows(ids: np.ndarray, per_block: int) -> np.ndarray:
     """The rows ``id * per_block + r`` (r < per_block) of blocks ``ids``, ascending with ``ids``."""
     return (ids[:, None] * per_block + np.arange(per_block)).ravel()
 
 
 def _row_counts(entry_rows: np.ndarray, ids: np.ndarray, per_block: int) -> np.ndarray:
     """Entries per row of blocks ``ids``, from the sorted rows of the entries."""
-    rows = _rows(ids, per_block)
+    rows = block_rows(ids, per_block)
     return np.bincount(np.searchsorted(rows, entry_rows), minlength=rows.size).astype(np.int32)
 
 
@@ -181,7 +182,7 @@ class _Growable:
         return self.buf
 
 
-def _append_band(target: list, nnz: np.ndarray, r0: int, parts: list) -> None:
+def append_band(target: list, nnz: np.ndarray, r0: int, parts: list) -> None:
     """Append the entries of the band's rows ``r0 .. r0 + nnz.size`` (per-row counts ``nnz``) in row order.
 
     ``parts``: (rows of the part's blocks, their counts, [arrays, one per ``target`` _Growable]).
@@ -235,8 +236,8 @@ class ChunkCollector:
             if self.spec.stats is None:
                 part = (ids,)
             else:
-                self.row_nnz[1 + _rows(ids, self.spec.n_levels)] = res.row_nnz
-                self.cell_nnz[1 + _rows(ids, self.spec.cells_per_block)] = res.cell_nnz
+                self.row_nnz[1 + block_rows(ids, self.spec.n_levels)] = res.row_nnz
+                self.cell_nnz[1 + block_rows(ids, self.spec.cells_per_block)] = res.cell_nnz
                 part = (ids, (res.row_nnz, (res.pair, res.count)), (res.cell_nnz, (res.cell_bin, res.cell_count)))
             self.pending.setdefault(res.index[0], []).append(part)
             band = self.chunk_grid[1] * self.chunk_grid[2]
@@ -273,8 +274,8 @@ class ChunkCollector:
         b0, b1 = self.band_range(self.next_band)
         for target, per, nnz, i in ((self.pairs, self.spec.n_levels, self.row_nnz, 1),
                                     (self.cells, self.spec.cells_per_block, self.cell_nnz, 2)):
-            _append_band(target, nnz[1 + b0 * per:1 + b1 * per], b0 * per,
-                         [(_rows(p[0], per),) + p[i] for p in parts])
+            append_band(target, nnz[1 + b0 * per:1 + b1 * per], b0 * per,
+                        [(block_rows(p[0], per),) + p[i] for p in parts])
 
     def _check_complete(self) -> None:
         if self.next_band != self.chunk_grid[0] or self.pending:
@@ -305,7 +306,7 @@ class ChunkCollector:
     def pyramid_fields(self) -> dict:
         """The :class:`BlockPyramid` fields other than the per-block arrays."""
         spec = self.spec
-        return dict(block_size=spec.block_size, grid=spec.grid, shape=spec.shape, dtype=_level_dtype(self.dtype),
+        return dict(block_size=spec.block_size, grid=spec.grid, shape=spec.shape, dtype=level_dtype(self.dtype),
                     pad_value=float(spec.pad_value), value_range=(spec.vmin, spec.vmax))
 
     def result(self) -> BlockPyramid:

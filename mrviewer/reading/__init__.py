@@ -91,15 +91,15 @@ import numpy as np
 from .. import limits
 from ..errors import InputError, printable
 from ..volume import Volume
-from .arrays import _from_array, _from_imagedata, _is_imagedata, _read_npy
-# _library_logs_captured and _logs_to_notes are also used as mrviewer.reading._... (tests/test_reading.py)
-from .checks import (_check_spacing, _fmt_num, _library_logs_captured, _logs_to_notes, _one_line,
-                     _warnings_to_notes, guess_modality)
-from .dicom import _has_dicm_magic, _read_dicom_dir, _read_dicom_file
-from .metaimage import _read_metaimage
-from .nifti import _read_nifti
-from .nrrd import _read_nrrd
-from .vti import _read_vti
+from .arrays import from_array, from_imagedata, is_imagedata, read_npy
+# library_logs_captured and logs_to_notes are also used from here (tests/test_reading.py: reading.logs_to_notes)
+from .checks import (check_spacing, fmt_num, guess_modality, library_logs_captured, logs_to_notes, one_line,
+                     warnings_to_notes)
+from .dicom import has_dicm_magic, read_dicom_dir, read_dicom_file
+from .metaimage import read_metaimage
+from .nifti import read_nifti
+from .nrrd import read_nrrd
+from .vti import read_vti
 from .zarr_metadata import is_zarr_store  # no zarr import: telling a store from a DICOM folder stays cheap
 
 __all__ = ["read_volume", "describe", "sample_path", "sample_dicom_path", "guess_modality", "SAMPLE_NAME"]
@@ -165,14 +165,14 @@ def read_volume(source, *, series: str | None = None,
         For any bad input, with one line naming the file and the problem.
     """
     if spacing is not None:
-        spacing = _check_spacing(spacing)
+        spacing = check_spacing(spacing)
     if isinstance(source, np.ndarray):
-        return _guarded("numpy array", "numpy array", lambda: _from_array(source, spacing, "numpy array", []))
-    if _is_imagedata(source):
+        return _guarded("numpy array", "numpy array", lambda: from_array(source, spacing, "numpy array", []))
+    if is_imagedata(source):
         import pyvista as pv
         notes = [] if spacing is None else ["spacing argument ignored: pyvista.ImageData has its own spacing"]
         return _guarded("pyvista.ImageData", "pyvista.ImageData",
-                        lambda: _from_imagedata(pv.wrap(source), "pyvista.ImageData", notes))
+                        lambda: from_imagedata(pv.wrap(source), "pyvista.ImageData", notes))
     if not isinstance(source, (str, os.PathLike)):
         raise InputError(f"cannot read a {type(source).__name__}: give a path, a pyvista.ImageData "
                          f"or a numpy array [z, y, x] with spacing")
@@ -192,13 +192,13 @@ def read_volume(source, *, series: str | None = None,
         from .zarr_store import read_zarr
         kind, reader = "Zarr store", lambda: read_zarr(path, spacing=spacing, notes=notes)
     elif path.is_dir():
-        kind, reader = "DICOM folder", lambda: _read_dicom_dir(path, series, notes)
+        kind, reader = "DICOM folder", lambda: read_dicom_dir(path, series, notes)
     else:
         kind, fn = _kind_of_file(path)
-        if fn is not _read_npy and spacing is not None:
+        if fn is not read_npy and spacing is not None:
             notes.append(f"--spacing ignored: {kind} carries its own geometry")
-        if fn is _read_npy:
-            reader = lambda: _read_npy(path, spacing, notes)  # noqa: E731
+        if fn is read_npy:
+            reader = lambda: read_npy(path, spacing, notes)  # noqa: E731
         else:
             reader = lambda: fn(path, notes)  # noqa: E731
     return _guarded(src, kind, reader)
@@ -209,11 +209,11 @@ def _guarded(src: str, kind: str, reader) -> Volume:
     becomes one InputError line."""
     try:
         records: list[logging.LogRecord] = []
-        with warnings.catch_warnings(record=True) as caught, _library_logs_captured(records):
+        with warnings.catch_warnings(record=True) as caught, library_logs_captured(records):
             warnings.simplefilter("always")
             vol = reader()
-        _warnings_to_notes(caught, vol.notes)
-        _logs_to_notes(records, vol.notes)
+        warnings_to_notes(caught, vol.notes)
+        logs_to_notes(records, vol.notes)
         return vol
     except InputError:
         raise
@@ -222,7 +222,7 @@ def _guarded(src: str, kind: str, reader) -> Volume:
     except MemoryError:
         raise InputError(f"{src}: not enough memory to read this {kind}")
     except Exception as e:  # last resort: never let a library exception escape
-        raise InputError(f"{src}: cannot read {kind} ({type(e).__name__}: {_one_line(e)})")
+        raise InputError(f"{src}: cannot read {kind} ({type(e).__name__}: {one_line(e)})")
 
 
 def describe(volume: Volume) -> str:
@@ -240,10 +240,10 @@ def describe(volume: Volume) -> str:
     info = getattr(volume.voxels, "store_info", None)
     if volume.in_memory:
         lo, hi = volume.value_range
-        value_range = f"{_fmt_num(lo)} .. {_fmt_num(hi)}{unit}"
+        value_range = f"{fmt_num(lo)} .. {fmt_num(hi)}{unit}"
     elif info is not None and info.value_range is not None:
         lo, hi = info.value_range
-        value_range = f"{_fmt_num(lo)} .. {_fmt_num(hi)}{unit} (recorded in the store, not read)"
+        value_range = f"{fmt_num(lo)} .. {fmt_num(hi)}{unit} (recorded in the store, not read)"
     else:
         value_range = "not read (lazy)"
     lines = [
@@ -300,16 +300,16 @@ def _is_zarr_path(path: Path) -> bool:
 def _kind_of_file(path: Path):
     name = path.name.lower()
     table = [
-        (".nii.gz", "NIfTI file", _read_nifti), (".nii", "NIfTI file", _read_nifti),
-        (".nrrd", "NRRD file", _read_nrrd), (".nhdr", "NRRD file", _read_nrrd),
-        (".mha", "MetaImage file", _read_metaimage), (".mhd", "MetaImage file", _read_metaimage),
-        (".vti", "VTK image file", _read_vti), (".npy", ".npy file", _read_npy),
-        (".dcm", "DICOM file", _read_dicom_file), (".ima", "DICOM file", _read_dicom_file),
+        (".nii.gz", "NIfTI file", read_nifti), (".nii", "NIfTI file", read_nifti),
+        (".nrrd", "NRRD file", read_nrrd), (".nhdr", "NRRD file", read_nrrd),
+        (".mha", "MetaImage file", read_metaimage), (".mhd", "MetaImage file", read_metaimage),
+        (".vti", "VTK image file", read_vti), (".npy", ".npy file", read_npy),
+        (".dcm", "DICOM file", read_dicom_file), (".ima", "DICOM file", read_dicom_file),
     ]
     for suffix, kind, fn in table:
         if name.endswith(suffix):
             return kind, fn
-    if _has_dicm_magic(path):
-        return "DICOM file", _read_dicom_file
+    if has_dicm_magic(path):
+        return "DICOM file", read_dicom_file
     suffix = "".join(path.suffixes[-2:]) or "(none)"
     raise InputError(f"{path}: unsupported file type '{suffix}'; mrviewer reads {SUPPORTED}")

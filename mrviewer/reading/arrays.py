@@ -16,15 +16,15 @@ import numpy as np
 from .. import limits
 from ..errors import InputError
 from ..volume import Volume
-from .checks import (_check_dims, _check_mappable, _finish, _finish_lazy, _mapped_note, _one_line, _refuse_2d,
-                     mmap_threshold, sampled_min)
+from .checks import (check_dims, check_mappable, finish_lazy_volume, finish_volume, mapped_note, mmap_threshold,
+                     one_line, refuse_2d, sampled_min)
 
 
 # --------------------------------------------------------------------------------------
 # numpy / pyvista
 # --------------------------------------------------------------------------------------
 
-def _is_imagedata(obj) -> bool:
+def is_imagedata(obj) -> bool:
     mod = type(obj).__module__ or ""
     if not (mod.startswith("pyvista") or mod.startswith("vtk")):
         return False
@@ -32,23 +32,23 @@ def _is_imagedata(obj) -> bool:
     return isinstance(obj, vtkImageData)
 
 
-def _from_array(arr: np.ndarray, spacing, src: str, notes: list[str], name_hint: str = "",
-                lazy: bool = False) -> Volume:
+def from_array(arr: np.ndarray, spacing, src: str, notes: list[str], name_hint: str = "",
+               lazy: bool = False) -> Volume:
     if spacing is None:
         raise InputError(f"{src}: has no geometry; give --spacing sx,sy,sz (mm)")
     if arr.ndim != 3:
         raise InputError(f"{src}: {arr.ndim}-D array of shape {arr.shape}; expected 3-D [z, y, x]")
     nz, ny, nx = arr.shape
-    _check_dims(src, (nx, ny, nz), "array has")
+    check_dims(src, (nx, ny, nz), "array has")
     affine = np.diag([spacing[0], spacing[1], spacing[2], 1.0])
     notes = notes + [f"array axes taken as [z, y, x] with spacing {spacing[0]:g} x {spacing[1]:g} x "
                      f"{spacing[2]:g} mm, origin 0, axes along LPS"]
     if lazy:
-        return _finish_lazy(arr, affine, src, notes, name_hint=name_hint, vmin=sampled_min(arr))
-    return _finish(arr, affine, src, notes, name_hint=name_hint)
+        return finish_lazy_volume(arr, affine, src, notes, name_hint=name_hint, vmin=sampled_min(arr))
+    return finish_volume(arr, affine, src, notes, name_hint=name_hint)
 
 
-def _read_npy(path: Path, spacing, notes: list[str]) -> Volume:
+def read_npy(path: Path, spacing, notes: list[str]) -> Volume:
     src = str(path)
     if spacing is None:
         raise InputError(f"{src}: a .npy file has no geometry; give --spacing sx,sy,sz (mm)")
@@ -62,12 +62,12 @@ def _read_npy(path: Path, spacing, notes: list[str]) -> Volume:
         except Exception as e:
             # numpy's header parser names the offending Python object by its address: drop it, so the
             # message is the same on every run.
-            why = re.sub(r"<(\w+(?:\.\w+)*) object at 0x[0-9a-fA-F]+>", r"a \1", _one_line(e))
+            why = re.sub(r"<(\w+(?:\.\w+)*) object at 0x[0-9a-fA-F]+>", r"a \1", one_line(e))
             raise InputError(f"{src}: not a valid .npy file ({why})")
         data_start = fh.tell()
     if len(shape) != 3:
         raise InputError(f"{src}: {len(shape)}-D array of shape {tuple(shape)}; expected 3-D [z, y, x]")
-    _check_dims(src, shape[::-1])
+    check_dims(src, shape[::-1])
     if dtype.hasobject:
         raise InputError(f"{src}: holds Python objects (pickled data); mrviewer reads numeric arrays only")
     need = data_start + int(np.prod(shape)) * dtype.itemsize
@@ -77,21 +77,21 @@ def _read_npy(path: Path, spacing, notes: list[str]) -> Volume:
     nbytes = need - data_start
     if nbytes > mmap_threshold():
         if dtype.kind in "biu" or dtype == np.float32:
-            _check_mappable(src, nbytes)
+            check_mappable(src, nbytes)
             mm = np.load(path, mmap_mode="r", allow_pickle=False)
-            notes.append(_mapped_note(nbytes) + ("; Fortran order: z-slabs are strided reads" if fortran else ""))
-            return _from_array(mm.view(np.uint8) if dtype.kind == "b" else mm, spacing, src, notes, name_hint=src,
-                               lazy=True)
+            notes.append(mapped_note(nbytes) + ("; Fortran order: z-slabs are strided reads" if fortran else ""))
+            return from_array(mm.view(np.uint8) if dtype.kind == "b" else mm, spacing, src, notes, name_hint=src,
+                              lazy=True)
         notes.append(f"not memory-mapped although {limits.fmt_bytes(nbytes)} ({dtype}): read into memory")
     limits.check_memory(src, nbytes, f"shape {tuple(shape)} of {dtype}")
     arr = np.load(path, allow_pickle=False)
-    return _from_array(arr, spacing, src, notes, name_hint=src)
+    return from_array(arr, spacing, src, notes, name_hint=src)
 
 
-def _from_imagedata(img, src: str, notes: list[str]) -> Volume:
+def from_imagedata(img, src: str, notes: list[str]) -> Volume:
     nx, ny, nz = (int(d) for d in img.dimensions)
-    _check_dims(src, (nx, ny, nz), "image has")
-    _refuse_2d(src, (nx, ny, nz))
+    check_dims(src, (nx, ny, nz), "image has")
+    refuse_2d(src, (nx, ny, nz))
     scalars = img.point_data.active_scalars
     if scalars is None and len(img.point_data.keys()) > 0:
         scalars = img.point_data[img.point_data.keys()[0]]
@@ -107,4 +107,4 @@ def _from_imagedata(img, src: str, notes: list[str]) -> Volume:
     affine = np.eye(4)
     affine[:3, :3] = direction @ np.diag(np.asarray(img.spacing, dtype=np.float64))
     affine[:3, 3] = np.asarray(img.origin, dtype=np.float64)
-    return _finish(arr, affine, src, notes, name_hint=src)
+    return finish_volume(arr, affine, src, notes, name_hint=src)

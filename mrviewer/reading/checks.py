@@ -28,7 +28,7 @@ def guess_modality(name: str, vmin: float) -> tuple[str, str, list[str]]:
     if -3100.0 <= vmin < -500.0:
         return "CT", "HU", []
     if "ct" in tokens or "cta" in tokens:
-        return "CT", "", [f"file name says CT but the values (min {_fmt_num(vmin)}) are not HU; unit left blank"]
+        return "CT", "", [f"file name says CT but the values (min {fmt_num(vmin)}) are not HU; unit left blank"]
     mr = {"mr", "mri", "t1", "t2", "t1w", "t2w", "flair", "dwi", "pd", "pdw", "bold", "swi", "adc", "mprage"}
     if tokens & mr:
         return "MR", "", []
@@ -39,11 +39,11 @@ def guess_modality(name: str, vmin: float) -> tuple[str, str, list[str]]:
 # helpers
 # --------------------------------------------------------------------------------------
 
-def _warnings_to_notes(caught, notes: list[str], limit: int = 3) -> None:
+def warnings_to_notes(caught, notes: list[str], limit: int = 3) -> None:
     """Library warnings (pydicom, nibabel, ...) become notes instead of stderr noise."""
     seen: list[str] = []
     for w in caught:
-        msg = f"{w.category.__name__}: {_one_line(w.message)}"
+        msg = f"{w.category.__name__}: {one_line(w.message)}"
         if msg not in seen:
             seen.append(msg)
     for msg in seen[:limit]:
@@ -82,7 +82,7 @@ class _KeepAndStop(logging.Filter):
 
 
 @contextlib.contextmanager
-def _library_logs_captured(records: list):
+def library_logs_captured(records: list):
     """Route the reader libraries' log records into ``records`` instead of stderr.
 
     nibabel logs header problems ("data code 9999 not recognized") through a stderr handler
@@ -111,16 +111,16 @@ def _library_logs_captured(records: list):
             lg.removeFilter(stop)
 
 
-def _logs_to_notes(records, notes: list[str], limit: int = 3) -> None:
+def logs_to_notes(records, notes: list[str], limit: int = 3) -> None:
     """Library log lines of WARNING and above become notes of a volume that was read."""
     seen: list[str] = []
     for r in records:
         if r.levelno < logging.WARNING:
             continue
         try:
-            msg = f"{r.name}: {_one_line(r.getMessage())}"
+            msg = f"{r.name}: {one_line(r.getMessage())}"
         except Exception:  # a library's malformed log call
-            msg = f"{r.name}: {_one_line(r.msg)}"
+            msg = f"{r.name}: {one_line(r.msg)}"
         if msg not in seen:
             seen.append(msg)
     notes.extend(f"reader log: {m[:300]}" for m in seen[:limit])
@@ -128,16 +128,16 @@ def _logs_to_notes(records, notes: list[str], limit: int = 3) -> None:
         notes.append(f"... and {len(seen) - limit} more reader log line(s)")
 
 
-def _one_line(e) -> str:
+def one_line(e) -> str:
     s = str(e).strip()
     return re.sub(r"\s*\n\s*", "; ", s) if s else type(e).__name__
 
 
-def _fmt_num(v: float) -> str:
+def fmt_num(v: float) -> str:
     return str(int(v)) if float(v).is_integer() else f"{v:.4g}"
 
 
-def _check_spacing(spacing) -> tuple[float, float, float]:
+def check_spacing(spacing) -> tuple[float, float, float]:
     try:
         sp = tuple(float(s) for s in spacing)
     except (TypeError, ValueError):
@@ -147,7 +147,7 @@ def _check_spacing(spacing) -> tuple[float, float, float]:
     return sp
 
 
-def _progress(iterable, total: int, desc: str):
+def file_progress(iterable, total: int, desc: str):
     from tqdm import tqdm
     try:
         tty = sys.stderr.isatty()
@@ -157,7 +157,7 @@ def _progress(iterable, total: int, desc: str):
                 disable=not tty, leave=False)
 
 
-def _check_dims(src: str, dims_xyz, what: str = "header declares") -> None:
+def check_dims(src: str, dims_xyz, what: str = "header declares") -> None:
     """Refuse absurd sizes before anything is allocated."""
     dims = [int(d) for d in dims_xyz]
     txt = " x ".join(str(d) for d in dims)
@@ -171,7 +171,7 @@ def _check_dims(src: str, dims_xyz, what: str = "header declares") -> None:
                          f"({MAX_EDGE} per edge, {MAX_VOXELS:.3g} voxels): corrupt header?")
 
 
-def _refuse_2d(src: str, dims_xyz) -> None:
+def refuse_2d(src: str, dims_xyz) -> None:
     dims = [int(d) for d in dims_xyz]
     if len(dims) < 3 or min(dims[:3]) < 2:
         txt = " x ".join(str(d) for d in dims)
@@ -196,14 +196,14 @@ def _spacing_of(affine: np.ndarray) -> tuple[float, float, float]:
     return tuple(float(v) for v in np.linalg.norm(affine[:3, :3], axis=0))
 
 
-def _finish(arr: np.ndarray, affine: np.ndarray, src: str, notes: list[str], *,
-            modality: str | None = None, unit: str | None = None, name_hint: str = "") -> Volume:
+def finish_volume(arr: np.ndarray, affine: np.ndarray, src: str, notes: list[str], *,
+                  modality: str | None = None, unit: str | None = None, name_hint: str = "") -> Volume:
     """Validate voxels [z, y, x] and geometry, settle dtype and modality, build the Volume."""
     arr = np.asarray(arr)
     if arr.ndim != 3:
         raise InputError(f"{src}: {arr.ndim}-D data of shape {arr.shape}; mrviewer reads 3-D scalar volumes")
     nz, ny, nx = arr.shape
-    _refuse_2d(src, (nx, ny, nz))
+    refuse_2d(src, (nx, ny, nz))
     k = arr.dtype.kind
     if k == "b":
         arr = arr.astype(np.uint8)
@@ -266,12 +266,12 @@ def mmap_threshold() -> int:
     return int(value)
 
 
-def _mapped_note(nbytes: int) -> str:
+def mapped_note(nbytes: int) -> str:
     return (f"memory-mapped ({limits.fmt_bytes(nbytes)}, above the {limits.fmt_bytes(mmap_threshold())} threshold "
             f"of MRVIEWER_MMAP_BYTES): voxels read on demand")
 
 
-def _check_mappable(src: str, nbytes: int) -> None:
+def check_mappable(src: str, nbytes: int) -> None:
     """A memory map costs address space, not memory: refuse one beyond what RLIMIT_AS leaves."""
     head = limits.available_memory().get("address-space limit")
     if head is not None and nbytes > head:
@@ -300,10 +300,10 @@ def sampled_min(voxels, n: int = SAMPLE_SLICES) -> float:
     return float(min(np.asarray(voxels[int(k)]).min() for k in ks))
 
 
-def _finish_lazy(voxels, affine, src: str, notes: list[str], *, modality: str | None = None, unit: str | None = None,
-                 name_hint: str = "", value_range: tuple[float, float] | None = None,
-                 vmin: float | None = None) -> Volume:
-    """:func:`_finish` for voxels that are not read (a ``numpy.memmap``, a Zarr array): the same shape,
+def finish_lazy_volume(voxels, affine, src: str, notes: list[str], *, modality: str | None = None,
+                       unit: str | None = None, name_hint: str = "", value_range: tuple[float, float] | None = None,
+                       vmin: float | None = None) -> Volume:
+    """:func:`finish_volume` for voxels that are not read (a ``numpy.memmap``, a Zarr array): the same shape,
     dtype and geometry rules, but no value is looked at. The dtype must already be final (an integer type
     or float32); float voxels are not checked for NaN/inf (a note says so). ``value_range``, when the
     source records one, is kept as the volume's range (no scan); the modality guess uses its minimum, else
@@ -312,8 +312,8 @@ def _finish_lazy(voxels, affine, src: str, notes: list[str], *, modality: str | 
         raise InputError(f"{src}: {len(voxels.shape)}-D data of shape {tuple(voxels.shape)}; "
                          f"mrviewer reads 3-D scalar volumes")
     nz, ny, nx = (int(n) for n in voxels.shape)
-    _check_dims(src, (nx, ny, nz))
-    _refuse_2d(src, (nx, ny, nz))
+    check_dims(src, (nx, ny, nz))
+    refuse_2d(src, (nx, ny, nz))
     dt = np.dtype(voxels.dtype)
     if not (dt.kind in "iu" or dt == np.float32):
         raise InputError(f"{src}: voxel type {dt} cannot be read lazily; mrviewer reads integer or float32 volumes")
@@ -337,7 +337,7 @@ def _finish_lazy(voxels, affine, src: str, notes: list[str], *, modality: str | 
     return vol
 
 
-def _int_result_dtype(lo: float, hi: float, candidates) -> np.dtype | None:
+def int_result_dtype(lo: float, hi: float, candidates) -> np.dtype | None:
     for c in candidates:
         c = np.dtype(c)
         if c.kind in "iu":
@@ -347,14 +347,14 @@ def _int_result_dtype(lo: float, hi: float, candidates) -> np.dtype | None:
     return None
 
 
-def _rescale(raw: np.ndarray, slope: float, inter: float, prefer=()) -> np.ndarray:
+def rescale(raw: np.ndarray, slope: float, inter: float, prefer=()) -> np.ndarray:
     """raw * slope + inter; integer result kept integer when exact, else float32."""
     slope, inter = float(slope), float(inter)
     if slope == 1.0 and inter == 0.0:
         return raw
     if raw.dtype.kind in "iub" and slope.is_integer() and inter.is_integer():
         a, b = float(raw.min()) * slope + inter, float(raw.max()) * slope + inter
-        dt = _int_result_dtype(min(a, b), max(a, b), tuple(prefer) + (raw.dtype, np.int16, np.int32))
+        dt = int_result_dtype(min(a, b), max(a, b), tuple(prefer) + (raw.dtype, np.int16, np.int32))
         if dt is not None:
             if slope == 1.0:
                 out = raw.astype(dt)

@@ -9,8 +9,8 @@ import numpy as np
 from .. import limits
 from ..errors import InputError
 from ..volume import Volume
-from .checks import _check_dims, _finish, _int_result_dtype, _one_line, _progress
-from .dicom_geometry import _resample_slices, _series_axes, _series_grid, _sorted_slices
+from .checks import check_dims, file_progress, finish_volume, int_result_dtype, one_line
+from .dicom_geometry import resample_slices, series_axes, series_grid, sorted_slices
 
 
 # --------------------------------------------------------------------------------------
@@ -20,7 +20,7 @@ from .dicom_geometry import _resample_slices, _series_axes, _series_grid, _sorte
 _FORCE_SUFFIXES = {"", ".dcm", ".dicom", ".dic", ".ima"}
 
 
-def _has_dicm_magic(path: Path) -> bool:
+def has_dicm_magic(path: Path) -> bool:
     try:
         with open(path, "rb") as fh:
             head = fh.read(132)
@@ -34,7 +34,7 @@ def _dcm_header(f: Path):
     import pydicom
     from pydicom.errors import InvalidDicomError
 
-    magic = _has_dicm_magic(f)
+    magic = has_dicm_magic(f)
     forced = not magic and f.suffix.lower() in _FORCE_SUFFIXES  # old files without the preamble
     try:
         with limits.CappedReader(f) as fh:  # a corrupt element length costs no memory
@@ -45,7 +45,7 @@ def _dcm_header(f: Path):
         raise InputError(f"{f}: permission denied; check the file's permissions")
     except Exception as e:
         if magic:
-            raise InputError(f"{f}: corrupt or truncated DICOM header ({type(e).__name__}: {_one_line(e)})")
+            raise InputError(f"{f}: corrupt or truncated DICOM header ({type(e).__name__}: {one_line(e)})")
         return None
     if forced:
         try:  # without the DICM magic, accept only what really looks like DICOM
@@ -104,11 +104,11 @@ def _slice_record(f: Path, ds) -> dict | None:
             "bits": int(ds.get("BitsAllocated", 16) or 16),
         }
     except Exception as e:
-        raise InputError(f"{f}: unreadable DICOM header values ({type(e).__name__}: {_one_line(e)})")
+        raise InputError(f"{f}: unreadable DICOM header values ({type(e).__name__}: {one_line(e)})")
     return rec
 
 
-def _read_dicom_file(path: Path, notes: list[str]) -> Volume:
+def read_dicom_file(path: Path, notes: list[str]) -> Volume:
     src = str(path)
     ds = _dcm_header(path)
     if ds is None:
@@ -123,14 +123,14 @@ def _read_dicom_file(path: Path, notes: list[str]) -> Volume:
                      f"give the folder that holds the whole series")
 
 
-def _read_dicom_dir(path: Path, series: str | None, notes: list[str]) -> Volume:
+def read_dicom_dir(path: Path, series: str | None, notes: list[str]) -> Volume:
     src = str(path)
     files = sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith("."))
     if not files:
         raise InputError(f"{src}: empty directory (no files); expected a DICOM series")
     groups: dict[str, list[dict]] = {}
     n_dicom = 0
-    for f in _progress(files, len(files), "scanning DICOM headers"):
+    for f in file_progress(files, len(files), "scanning DICOM headers"):
         ds = _dcm_header(f)
         if ds is None:
             continue
@@ -168,9 +168,9 @@ def _read_dicom_dir(path: Path, series: str | None, notes: list[str]) -> Volume:
 def _read_dicom_series(src: str, uid: str, recs: list[dict], notes: list[str]) -> Volume:
     first = recs[0]
     _check_series_slices(src, uid, recs)
-    row, col, normal, dr, dc = _series_axes(src, uid, recs, notes)
-    recs, ipp, t, med = _sorted_slices(src, uid, recs, normal, notes)
-    affine, plan = _series_grid(src, uid, recs, ipp, t, med, (row, col, normal, dr, dc), notes)
+    row, col, normal, dr, dc = series_axes(src, uid, recs, notes)
+    recs, ipp, t, med = sorted_slices(src, uid, recs, normal, notes)
+    affine, plan = series_grid(src, uid, recs, ipp, t, med, (row, col, normal, dr, dc), notes)
     _check_series_memory(src, uid, recs, plan)
     raw, lo, hi = _read_slice_pixels(recs, first["rows"], first["cols"])
     vox = _rescale_slices(raw, recs, lo, hi)
@@ -181,8 +181,8 @@ def _read_dicom_series(src: str, uid: str, recs: list[dict], notes: list[str]) -
     if plan is not None:
         nz, ny, nx, step, oy, ox = plan
         fill = float(vox.min())
-        vox = _resample_slices(vox, t, oy, ox, step, nz, ny, nx, fill)
-    return _finish(vox, affine, src, notes, modality=modality, unit=unit)
+        vox = resample_slices(vox, t, oy, ox, step, nz, ny, nx, fill)
+    return finish_volume(vox, affine, src, notes, modality=modality, unit=unit)
 
 
 def _check_series_slices(src: str, uid: str, recs: list[dict]) -> None:
@@ -200,7 +200,7 @@ def _check_series_slices(src: str, uid: str, recs: list[dict]) -> None:
     if len(sizes) > 1:
         txt = ", ".join(f"{c}x{r}" for c, r in sizes)
         raise InputError(f"{src}: series {uid} mixes slice sizes ({txt}); cannot stack them into one volume")
-    _check_dims(src, (first["cols"], first["rows"], len(recs)), f"series {uid} has")
+    check_dims(src, (first["cols"], first["rows"], len(recs)), f"series {uid} has")
     bad = [r["path"].name for r in recs if r["ipp"] is None or r["iop"] is None
            or len(r["ipp"]) != 3 or len(r["iop"]) != 6]
     if bad:
@@ -238,19 +238,19 @@ def _read_slice_pixels(recs: list[dict], rows: int, cols: int):
     raw = None
     lo = np.empty(len(recs))
     hi = np.empty(len(recs))
-    for k, r in enumerate(_progress(recs, len(recs), "reading DICOM slices")):
+    for k, r in enumerate(file_progress(recs, len(recs), "reading DICOM slices")):
         f = r["path"]
         ds = None
         try:
             with limits.CappedReader(f) as fh:  # a corrupt element length costs no memory
-                ds = pydicom.dcmread(fh, force=not _has_dicm_magic(f))
+                ds = pydicom.dcmread(fh, force=not has_dicm_magic(f))
             a = ds.pixel_array
         except MemoryError:
             raise
         except Exception as e:
             hint = _decoder_hint(ds)
             raise InputError(f"{f}: cannot decode the pixel data (truncated or corrupt?) "
-                             f"({type(e).__name__}: {_one_line(e)}){hint}")
+                             f"({type(e).__name__}: {one_line(e)}){hint}")
         if a.shape != (rows, cols):
             raise InputError(f"{f}: pixel data of shape {a.shape}, the header says {rows}x{cols}")
         if raw is None:
@@ -282,7 +282,7 @@ def _rescale_slices(raw: np.ndarray, recs: list[dict], lo, hi) -> np.ndarray:
         all(float(i).is_integer() for i in inters)
     out_lo = float((np.minimum(lo * slopes, hi * slopes) + inters).min())
     out_hi = float((np.maximum(lo * slopes, hi * slopes) + inters).max())
-    dt = _int_result_dtype(out_lo, out_hi, (np.int16, raw.dtype, np.int32)) if exact else None
+    dt = int_result_dtype(out_lo, out_hi, (np.int16, raw.dtype, np.int32)) if exact else None
     identity = bool(np.all(slopes == 1.0) and np.all(inters == 0.0))
     if dt is None:
         dt = np.dtype(np.float32)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from .checks import _check_dims
+from .checks import check_dims
 
 
 #: A gap along the slice normal this many times the typical gap is no run of missing slices:
@@ -16,7 +16,7 @@ _OUTLIER_GAP = 10.0
 _MAX_SPAN_MM = 3000.0
 
 
-def _series_axes(src: str, uid: str, recs: list[dict], notes: list[str]):
+def series_axes(src: str, uid: str, recs: list[dict], notes: list[str]):
     """(row, column, normal) unit vectors and the (row, column) pixel spacing of a series."""
     first = recs[0]
     ps = first["ps"]
@@ -38,7 +38,7 @@ def _series_axes(src: str, uid: str, recs: list[dict], notes: list[str]):
     return row, col, normal, dr, dc
 
 
-def _sorted_slices(src: str, uid: str, recs: list[dict], normal, notes: list[str]):
+def sorted_slices(src: str, uid: str, recs: list[dict], normal, notes: list[str]):
     """Slices sorted along the normal, a single misplaced end slice dropped: (recs, ipp, t, median gap)."""
     ipp = np.array([r["ipp"] for r in recs])
     t = ipp @ normal
@@ -88,7 +88,7 @@ def _misplaced_slice(src: str, uid: str, recs: list[dict], t: np.ndarray, notes:
                      f"holds separate stacks; give a folder with one contiguous stack")
 
 
-def _series_grid(src: str, uid: str, recs, ipp, t, med, axes, notes: list[str]):
+def series_grid(src: str, uid: str, recs, ipp, t, med, axes, notes: list[str]):
     """(affine, resampling plan or None): a regular untilted series is used as it is; else the
     plan (nz, ny, nx, step, row offsets, column offsets) of a regular orthogonal grid."""
     row, col, normal, dr, dc = axes
@@ -117,7 +117,7 @@ def _series_grid(src: str, uid: str, recs, ipp, t, med, axes, notes: list[str]):
     nx = cols + int(np.ceil((umax - umin) / dc - 0.01))
     ny = rows + int(np.ceil((vmax - vmin) / dr - 0.01))
     nz = int(np.floor((t[-1] - t[0]) / step + 1e-3)) + 1
-    _check_dims(src, (nx, ny, nz), "resampling would give")
+    check_dims(src, (nx, ny, nz), "resampling would give")
     if tilted:
         stack_dir = ipp[-1] - ipp[0]
         cosang = abs(float(stack_dir @ normal)) / float(np.linalg.norm(stack_dir))
@@ -186,7 +186,7 @@ def _shift_slice(img: np.ndarray, oy: float, ox: float, ny: int, nx: int):
     return out, vy, vx
 
 
-def _resample_slices(vox, t, oy, ox, step, nz, ny, nx, fill) -> np.ndarray:
+def resample_slices(vox, t, oy, ox, step, nz, ny, nx, fill) -> np.ndarray:
     """Regular slices at t[0] + k*step: linear along the normal between neighbouring slices,
     each slice shifted in-plane by (oy, ox) pixels."""
     out = np.empty((nz, ny, nx), dtype=vox.dtype)

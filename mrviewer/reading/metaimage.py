@@ -10,7 +10,7 @@ import numpy as np
 from .. import limits
 from ..errors import InputError
 from ..volume import Volume
-from .checks import _check_dims, _finish, _refuse_2d
+from .checks import check_dims, finish_volume, refuse_2d
 
 
 # --------------------------------------------------------------------------------------
@@ -105,7 +105,7 @@ def _met_compressed(fh, dsrc: str, fields: dict, have: int, nbytes: int, what: s
     return limits.inflate_exact(fh, dsrc, nbytes, what, max_in=csize)[0]
 
 
-def _read_metaimage(path: Path, notes: list[str]) -> Volume:
+def read_metaimage(path: Path, notes: list[str]) -> Volume:
     src = str(path)
     fields, header_end = _parse_metaimage_header(path)
     if fields.get("OBJECTTYPE", "Image").strip().lower() != "image":
@@ -121,9 +121,9 @@ def _read_metaimage(path: Path, notes: list[str]) -> Volume:
     if len(dims) != ndims:
         raise InputError(f"{src}: MetaImage DimSize '{fields.get('DIMSIZE', '')}' does not match NDims {ndims}")
     channels = _met_int(src, fields, "ElementNumberOfChannels", 1)
-    _check_dims(src, dims + ([channels] if channels != 1 else []))
+    check_dims(src, dims + ([channels] if channels != 1 else []))
     if ndims < 3:
-        _refuse_2d(src, dims)
+        refuse_2d(src, dims)
     if ndims > 3:
         if any(d > 1 for d in dims[3:]):
             raise InputError(f"{src}: {ndims}-D MetaImage; mrviewer reads 3-D scalar volumes")
@@ -198,4 +198,4 @@ def _read_metaimage(path: Path, notes: list[str]) -> Volume:
     affine[:3, 3] = origin
     mod = fields.get("MODALITY", "").strip().upper()
     modality = {"MET_MOD_CT": "CT", "MET_MOD_MR": "MR"}.get(mod)
-    return _finish(arr, affine, src, notes, modality=modality, name_hint=src)
+    return finish_volume(arr, affine, src, notes, modality=modality, name_hint=src)

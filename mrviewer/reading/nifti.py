@@ -17,8 +17,8 @@ import numpy as np
 from .. import limits
 from ..errors import InputError
 from ..volume import Volume
-from .checks import (_check_dims, _check_mappable, _finish, _finish_lazy, _mapped_note, _one_line, _refuse_2d,
-                     _rescale, mmap_threshold, sampled_min)
+from .checks import (check_dims, check_mappable, finish_lazy_volume, finish_volume, mapped_note, mmap_threshold,
+                     one_line, refuse_2d, rescale, sampled_min)
 
 
 _LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -28,23 +28,23 @@ _LPS_FROM_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 # NIfTI
 # --------------------------------------------------------------------------------------
 
-def _read_nifti(path: Path, notes: list[str]) -> Volume:
+def read_nifti(path: Path, notes: list[str]) -> Volume:
     import nibabel as nib
 
     src = str(path)
     try:
         img = nib.load(src)
     except Exception as e:
-        raise InputError(f"{src}: not a readable NIfTI file ({type(e).__name__}: {_one_line(e)})")
+        raise InputError(f"{src}: not a readable NIfTI file ({type(e).__name__}: {one_line(e)})")
     if not isinstance(img, (nib.Nifti1Image, nib.Nifti2Image)):
         raise InputError(f"{src}: nibabel reads it as {type(img).__name__}, not NIfTI")
     hdr = img.header
     shape = tuple(int(s) for s in hdr.get_data_shape())
     if len(shape) < 3:
-        _check_dims(src, shape)
-        _refuse_2d(src, shape)
-    _check_dims(src, shape)
-    _refuse_2d(src, shape[:3])
+        check_dims(src, shape)
+        refuse_2d(src, shape)
+    check_dims(src, shape)
+    refuse_2d(src, shape[:3])
     extra = shape[3:]
     if int(np.prod(extra, dtype=np.int64)) > 1:
         if len([e for e in extra if e > 1]) > 1 or hdr.get_intent()[0] not in ("none", "time series"):
@@ -70,14 +70,14 @@ def _read_nifti(path: Path, notes: list[str]) -> Volume:
         why = f"scl_slope {slope:g} / scl_inter {inter:g} to apply" if (slope, inter) != (1.0, 0.0) else f"{dtype}"
         notes.append(f"not memory-mapped although {limits.fmt_bytes(nbytes)} ({why}): read into memory")
     raw = _nifti_first_volume(path, src, offset, shape, dtype, copies=1 + 2 * max(out_item / dtype.itemsize, 1))
-    data = _rescale(raw, slope, inter)
+    data = rescale(raw, slope, inter)
     del raw
     if slope != 1.0 or inter != 0.0:
         notes.append(f"applied scl_slope {slope:g}, scl_inter {inter:g} -> {data.dtype}")
     _orientation_note(hdr, notes)
     arr = np.ascontiguousarray(data.transpose(2, 1, 0))  # nibabel [x, y, z] -> [z, y, x]
     del data
-    return _finish(arr, affine, src, notes, name_hint=src)
+    return finish_volume(arr, affine, src, notes, name_hint=src)
 
 
 def _orientation_note(hdr, notes: list[str]) -> None:
@@ -92,12 +92,12 @@ def _mapped_nifti(path: Path, src: str, offset: int, shape, dtype, affine, hdr, 
     what = f"dim {' x '.join(str(d) for d in shape)} of {dtype.name} at vox_offset {offset}"
     limits.check_fits_file(src, total, path.stat().st_size, f"the header ({what})")
     n3 = int(np.prod(shape[:3], dtype=np.int64))
-    _check_mappable(src, n3 * dtype.itemsize)
+    check_mappable(src, n3 * dtype.itemsize)
     mm = np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=tuple(shape[:3]), order="F")
-    notes.append(_mapped_note(n3 * dtype.itemsize))
+    notes.append(mapped_note(n3 * dtype.itemsize))
     _orientation_note(hdr, notes)
     arr = mm.transpose(2, 1, 0)
-    return _finish_lazy(arr, affine, src, notes, name_hint=src, vmin=sampled_min(arr))
+    return finish_lazy_volume(arr, affine, src, notes, name_hint=src, vmin=sampled_min(arr))
 
 
 def _nifti_first_volume(path: Path, src: str, offset: int, shape, dtype, copies: float) -> np.ndarray:

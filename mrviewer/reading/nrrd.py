@@ -11,7 +11,7 @@ import numpy as np
 from .. import limits
 from ..errors import InputError
 from ..volume import Volume
-from .checks import _check_dims, _finish, _one_line, _refuse_2d
+from .checks import check_dims, finish_volume, one_line, refuse_2d
 
 
 # --------------------------------------------------------------------------------------
@@ -48,7 +48,7 @@ def _nrrd_header(path: Path, src: str) -> tuple[dict, int]:
     try:
         hdr = nrrd.read_header(io.BytesIO(head))
     except Exception as e:
-        raise InputError(f"{src}: not a readable NRRD header ({type(e).__name__}: {_one_line(e)}){cut}")
+        raise InputError(f"{src}: not a readable NRRD header ({type(e).__name__}: {one_line(e)}){cut}")
     if not m and "datafile" not in hdr and "data file" not in hdr:
         raise InputError(f"{src}: truncated: the NRRD header ends without the blank line before its data")
     return hdr, len(head)
@@ -136,13 +136,13 @@ def _check_nrrd_vectors(src: str, hdr: dict, dirs: np.ndarray, sizes: list[int])
                          f"3-D point")
 
 
-def _read_nrrd(path: Path, notes: list[str]) -> Volume:
+def read_nrrd(path: Path, notes: list[str]) -> Volume:
     src = str(path)
     hdr, data_start = _nrrd_header(path, src)
     sizes = [int(s) for s in np.atleast_1d(hdr.get("sizes", []))]
     if not sizes:
         raise InputError(f"{src}: NRRD header without 'sizes'")
-    _check_dims(src, sizes)
+    check_dims(src, sizes)
     dirs = hdr.get("space directions")
     if dirs is not None:
         dirs = np.asarray(dirs, dtype=np.float64)
@@ -156,7 +156,7 @@ def _read_nrrd(path: Path, notes: list[str]) -> Volume:
         raise InputError(f"{src}: {len(other)} non-spatial axis/axes of size {[sizes[i] for i in other]} "
                          f"(vector/multi-component data); mrviewer reads scalar volumes")
     if len(spatial) < 3:
-        _refuse_2d(src, [sizes[i] for i in spatial])
+        refuse_2d(src, [sizes[i] for i in spatial])
     if len(spatial) > 3:
         raise InputError(f"{src}: {len(spatial)}-D NRRD; mrviewer reads 3-D scalar volumes")
     try:
@@ -164,7 +164,7 @@ def _read_nrrd(path: Path, notes: list[str]) -> Volume:
     except (InputError, MemoryError):
         raise
     except Exception as e:
-        raise InputError(f"{src}: truncated or corrupt NRRD data ({type(e).__name__}: {_one_line(e)})")
+        raise InputError(f"{src}: truncated or corrupt NRRD data ({type(e).__name__}: {one_line(e)})")
     # C order: data axes are the header axes reversed; drop size-1 non-spatial axes.
     keep = [len(sizes) - 1 - i for i in spatial]
     drop = tuple(a for a in range(data.ndim) if a not in keep)
@@ -189,4 +189,4 @@ def _read_nrrd(path: Path, notes: list[str]) -> Volume:
         sp = np.where(np.isfinite(sp), sp, 1.0)
         affine[:3, :3] = np.diag(np.abs(sp[spatial]))
         notes.append("NRRD without space directions: orientation unknown, axes taken as LPS")
-    return _finish(data, affine, src, notes, name_hint=src)
+    return finish_volume(data, affine, src, notes, name_hint=src)

@@ -11,8 +11,8 @@ import numpy as np
 from .. import limits
 from ..errors import InputError
 from ..volume import Volume
-from .arrays import _from_imagedata
-from .checks import _check_dims
+from .arrays import from_imagedata
+from .checks import check_dims
 
 
 # --- VTK XML header, checked before VTK reads the file ------------------------------
@@ -254,8 +254,8 @@ def _check_vti_header(path: Path, src: str) -> list[int]:
         if image is None:
             raise InputError(f"{src}: not a VTK XML ImageData file (no <ImageData> tag)")
         whole = _vti_extent(src, "ImageData", image, "WholeExtent")
-        _check_dims(src, [whole[1] - whole[0] + 1, whole[3] - whole[2] + 1, whole[5] - whole[4] + 1],
-                    "ImageData WholeExtent declares")
+        check_dims(src, [whole[1] - whole[0] + 1, whole[3] - whole[2] + 1, whole[5] - whole[4] + 1],
+                   "ImageData WholeExtent declares")
         if appended is None and not any(n == "VTKFile" and a is None for n, a, *_ in tags):
             raise InputError(f"{src}: truncated: the file ends before </VTKFile>")
         arrays = _vti_arrays(src, tags, whole, size)
@@ -269,7 +269,7 @@ def _check_vti_header(path: Path, src: str) -> list[int]:
     return whole
 
 
-def _read_vti(path: Path, notes: list[str]) -> Volume:
+def read_vti(path: Path, notes: list[str]) -> Volume:
     src = str(path)
     ext = _check_vti_header(path, src)
     import pyvista as pv
@@ -289,4 +289,4 @@ def _read_vti(path: Path, notes: list[str]) -> Volume:
     if out is None or tuple(out.GetDimensions()) != want or out.GetPointData().GetNumberOfArrays() == 0:
         raise InputError(f"{src}: VTK could not read the image data (truncated or corrupt file?)")
     img = pv.wrap(out)
-    return _from_imagedata(img, src, notes)
+    return from_imagedata(img, src, notes)

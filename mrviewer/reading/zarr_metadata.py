@@ -54,14 +54,14 @@ def _load_json(file: Path) -> dict:
 
 
 @dataclass(frozen=True)
-class _Node:
+class ZarrNode:
     zarr_format: int
     kind: str            # "group" or "array"
     attrs: dict
     attrs_file: Path     # where the attributes live (for messages)
 
 
-def _node(folder: Path, src: str) -> _Node:
+def read_node(folder: Path, src: str) -> ZarrNode:
     """Format, kind and attributes of the Zarr node at ``folder``, from its metadata files alone."""
     if (folder / V3_FILE).is_file():
         doc = _load_json(folder / V3_FILE)
@@ -85,51 +85,51 @@ def _node(folder: Path, src: str) -> _Node:
                          f"or an incomplete copy of one")
     if not isinstance(attrs, dict):
         raise InputError(f"{where}: attributes are a JSON {type(attrs).__name__}, not an object")
-    return _Node(fmt, kind, attrs, where)
+    return ZarrNode(fmt, kind, attrs, where)
 
 
-def _bad(where, what: str) -> InputError:
+def bad_metadata(where, what: str) -> InputError:
     return InputError(f"{where}: {what}; fix the metadata or write the store again")
 
 
-def _numbers(values, n: int, where, what: str) -> np.ndarray:
+def finite_numbers(values, n: int, where, what: str) -> np.ndarray:
     ok = isinstance(values, list) and len(values) == n and all(
         isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
     arr = np.array(values, dtype=np.float64) if ok else None
     if arr is None or not np.isfinite(arr).all():
-        raise _bad(where, f"{what} is {json.dumps(values)[:80]}, not a list of {n} finite numbers")
+        raise bad_metadata(where, f"{what} is {json.dumps(values)[:80]}, not a list of {n} finite numbers")
     return arr
 
 
-def _compose(transforms, ndim: int, where, what: str, required: bool) -> tuple[np.ndarray, np.ndarray]:
+def compose_transforms(transforms, ndim: int, where, what: str, required: bool) -> tuple[np.ndarray, np.ndarray]:
     """(S, T) of world = S * index + T from a ``coordinateTransformations`` list (NGFF 0.4/0.5)."""
     s, t = np.ones(ndim), np.zeros(ndim)
     if transforms is None and not required:
         return s, t
     if not isinstance(transforms, list) or not all(isinstance(x, dict) for x in transforms) or (
             required and not any(x.get("type") == "scale" for x in transforms)):
-        raise _bad(where, f"{what} coordinateTransformations must be a list with a 'scale' (NGFF 0.4)")
+        raise bad_metadata(where, f"{what} coordinateTransformations must be a list with a 'scale' (NGFF 0.4)")
     for x in transforms:
         kind = x.get("type")
         if "path" in x:
-            raise _bad(where, f"{what} {kind} is stored in a file ('path'), which mrviewer does not read")
+            raise bad_metadata(where, f"{what} {kind} is stored in a file ('path'), which mrviewer does not read")
         if kind == "scale":
-            k = _numbers(x.get("scale"), ndim, where, f"{what} scale")
+            k = finite_numbers(x.get("scale"), ndim, where, f"{what} scale")
             s, t = s * k, t * k
         elif kind == "translation":
-            t = t + _numbers(x.get("translation"), ndim, where, f"{what} translation")
+            t = t + finite_numbers(x.get("translation"), ndim, where, f"{what} translation")
         elif kind != "identity":
-            raise _bad(where, f"{what} transformation type {kind!r} (NGFF 0.4/0.5 allow scale and translation)")
+            raise bad_metadata(where, f"{what} transformation type {kind!r} (NGFF 0.4/0.5 allow scale and translation)")
     return s, t
 
 
-def _axes(axes, ndim: int, where) -> list[tuple[str, str, str | None]]:
+def checked_axes(axes, ndim: int, where) -> list[tuple[str, str, str | None]]:
     """(name, type, unit) per array axis; three space axes last, other axes before them."""
     if not isinstance(axes, list) or len(axes) != ndim or not all(
             isinstance(a, dict) and isinstance(a.get("name"), str) and isinstance(a.get("type", ""), (str, type(None)))
             for a in axes):
-        raise _bad(where, f"multiscale axes must be a list of {ndim} objects with a 'name' and a 'type' (one per "
-                          f"array axis)")
+        raise bad_metadata(where, f"multiscale axes must be a list of {ndim} objects with a 'name' and a 'type' "
+                                  f"(one per array axis)")
     guess = {"x": "space", "y": "space", "z": "space", "t": "time", "c": "channel"}
     out = [(a["name"], a.get("type") or guess.get(a["name"].lower(), ""), a.get("unit")) for a in axes]
     kinds = [k for _, k, _ in out]
@@ -139,7 +139,7 @@ def _axes(axes, ndim: int, where) -> list[tuple[str, str, str | None]]:
     return out
 
 
-def _multiscale(attrs: dict, where) -> tuple[dict | None, str | None, int]:
+def first_multiscale(attrs: dict, where) -> tuple[dict | None, str | None, int]:
     """(first multiscale, NGFF version, number of multiscales) of a group's attributes; (None, None, 0)
     when there are none."""
     ome = attrs.get("ome")
@@ -151,20 +151,20 @@ def _multiscale(attrs: dict, where) -> tuple[dict | None, str | None, int]:
     else:
         return None, None, 0
     if not isinstance(ms, list) or not ms or not isinstance(ms[0], dict):
-        raise _bad(where, "'multiscales' is not a non-empty list of objects (OME-NGFF)")
+        raise bad_metadata(where, "'multiscales' is not a non-empty list of objects (OME-NGFF)")
     if version not in NGFF_VERSIONS:
         raise InputError(f"{where}: OME-NGFF version {version!r}; mrviewer reads {' and '.join(NGFF_VERSIONS)}: "
                          f"convert the store to one of them (e.g. ome-zarr, bioformats2raw)")
     return ms[0], version, len(ms)
 
 
-def _mrviewer_attrs(attrs: dict, where, notes: list[str]) -> dict:
+def mrviewer_attrs(attrs: dict, where, notes: list[str]) -> dict:
     """mrviewer's own attributes (``affine``, ``modality``, ``unit``, ``source``, ``value_range``), checked."""
     m = attrs.get("mrviewer")
     if m is None:
         return {}
     if not isinstance(m, dict):
-        raise _bad(where, "attribute 'mrviewer' is not an object")
+        raise bad_metadata(where, "attribute 'mrviewer' is not an object")
     if m.get("version") != 1:
         notes.append(f"mrviewer attributes of version {m.get('version')!r} not known (1 is): ignored")
         return {}
@@ -172,29 +172,29 @@ def _mrviewer_attrs(attrs: dict, where, notes: list[str]) -> dict:
     if "affine" in m:
         rows = m["affine"]
         if not isinstance(rows, list) or len(rows) != 4:
-            raise _bad(where, "mrviewer.affine is not a 4x4 list of numbers")
-        out["affine"] = np.stack([_numbers(r, 4, where, "a row of mrviewer.affine") for r in rows])
+            raise bad_metadata(where, "mrviewer.affine is not a 4x4 list of numbers")
+        out["affine"] = np.stack([finite_numbers(r, 4, where, "a row of mrviewer.affine") for r in rows])
     for key in ("modality", "unit", "source"):
         if key in m:
             if not isinstance(m[key], str) or len(m[key]) > 1024:
-                raise _bad(where, f"mrviewer.{key} is not a string")
+                raise bad_metadata(where, f"mrviewer.{key} is not a string")
             out[key] = m[key]
     if "value_range" in m:
-        lo, hi = _numbers(m["value_range"], 2, where, "mrviewer.value_range")
+        lo, hi = finite_numbers(m["value_range"], 2, where, "mrviewer.value_range")
         if lo > hi:
-            raise _bad(where, f"mrviewer.value_range [{lo:g}, {hi:g}] has min > max")
+            raise bad_metadata(where, f"mrviewer.value_range [{lo:g}, {hi:g}] has min > max")
         out["value_range"] = (float(lo), float(hi))
     return out
 
 
-def _check_spacing_range(where, sp_mm) -> None:
+def check_spacing_range(where, sp_mm) -> None:
     lo, hi = limits.SPACING_RANGE_MM
     if not all(lo <= float(v) <= hi for v in sp_mm):   # NaN fails too
         txt = " x ".join(f"{float(v):.4g}" for v in sp_mm)
-        raise _bad(where, f"voxel spacing {txt} mm (scale times unit) is outside {lo:g} .. {hi:g} mm")
+        raise bad_metadata(where, f"voxel spacing {txt} mm (scale times unit) is outside {lo:g} .. {hi:g} mm")
 
 
-def _mm_factors(axes, where, notes: list[str]) -> np.ndarray:
+def mm_factors(axes, where, notes: list[str]) -> np.ndarray:
     """Millimetres per unit of each space axis (no unit: mm, noted)."""
     units = [u for _, _, u in axes[-3:]]
     bad = [u for u in units if u is not None and (not isinstance(u, str) or u.lower() not in MM_PER_UNIT)]
@@ -206,7 +206,7 @@ def _mm_factors(axes, where, notes: list[str]) -> np.ndarray:
     return np.array([1.0 if u is None else MM_PER_UNIT[u.lower()] for u in units])
 
 
-def _ngff_affine(names, sp_mm, origin_mm, notes: list[str]) -> np.ndarray:
+def ngff_affine(names, sp_mm, origin_mm, notes: list[str]) -> np.ndarray:
     """Voxel index (x, y, z, 1) -> LPS mm from NGFF's world = S * index + T, the axes named x, y, z
     taken as LPS x, y, z (array axis j of the three space axes is voxel axis 2 - j)."""
     lower = [n.lower() for n in names]
@@ -222,10 +222,10 @@ def _ngff_affine(names, sp_mm, origin_mm, notes: list[str]) -> np.ndarray:
     return aff
 
 
-def _is_image(folder: Path) -> bool:
+def is_ngff_image(folder: Path) -> bool:
     """Whether ``folder`` holds OME-NGFF multiscale metadata (damaged metadata: False)."""
     try:
-        attrs = _node(folder, str(folder)).attrs if is_zarr_store(folder) else {}
+        attrs = read_node(folder, str(folder)).attrs if is_zarr_store(folder) else {}
     except InputError:
         return False
     return "multiscales" in attrs or "multiscales" in (attrs.get("ome") if isinstance(attrs.get("ome"), dict) else {})

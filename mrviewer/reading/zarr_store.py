@@ -42,10 +42,10 @@ import zarr
 from .. import limits
 from ..errors import InputError
 from ..volume import Volume
-from .checks import _check_dims, _finish_lazy, _one_line, _refuse_2d
-from .zarr_metadata import (V2_FILES, V3_FILE, _axes, _bad, _check_spacing_range, _compose, _is_image,
-                            _mm_factors, _mrviewer_attrs, _multiscale, _ngff_affine, _Node, _node, _numbers,
-                            is_zarr_store)
+from .checks import check_dims, finish_lazy_volume, one_line, refuse_2d
+from .zarr_metadata import (V2_FILES, V3_FILE, ZarrNode, bad_metadata, check_spacing_range, checked_axes,
+                            compose_transforms, finite_numbers, first_multiscale, is_ngff_image, is_zarr_store,
+                            mm_factors, mrviewer_attrs, ngff_affine, read_node)
 
 __all__ = ["read_zarr", "is_zarr_store", "read_block", "store_disk_usage", "StoreArray", "StoreView", "StoreInfo",
            "V2_FILES", "V3_FILE"]
@@ -104,7 +104,7 @@ def _region(selection, shape) -> str:
 
 def _read_error(where: str, selection, shape, exc: Exception) -> InputError:
     return InputError(f"{where}: cannot read voxels {_region(selection, shape)} ({type(exc).__name__}: "
-                      f"{_one_line(exc)}): a chunk is corrupt, truncated or unreadable; restore the store's "
+                      f"{one_line(exc)}): a chunk is corrupt, truncated or unreadable; restore the store's "
                       f"chunk files or write the store again")
 
 
@@ -199,7 +199,7 @@ def _codec_words(arr) -> str:
 
 
 def _open_array(folder: Path, src: str, fmt: int) -> zarr.Array:
-    node = _node(folder, src)
+    node = read_node(folder, src)
     if node.kind != "array" or node.zarr_format != fmt:
         raise InputError(f"{src}: {folder} is a Zarr format {node.zarr_format} {node.kind}, not an array of "
                          f"format {fmt}; the store is damaged or not an OME-Zarr image")
@@ -207,7 +207,7 @@ def _open_array(folder: Path, src: str, fmt: int) -> zarr.Array:
         return zarr.open_array(str(folder), mode="r", zarr_format=fmt)
     except Exception as e:
         raise InputError(f"{src}: zarr {zarr.__version__} cannot open the array {folder} ({type(e).__name__}: "
-                         f"{_one_line(e)}); its metadata is damaged or uses a codec or feature zarr does not know")
+                         f"{one_line(e)}); its metadata is damaged or uses a codec or feature zarr does not know")
 
 
 def _check_shape(arr, names, src: str) -> int:
@@ -218,8 +218,8 @@ def _check_shape(arr, names, src: str) -> int:
             raise InputError(f"{src}: axis '{names[k]}' has {shape[k]} entries; mrviewer reads one scalar volume "
                              f"(one time point and channel): write that one out as its own image")
     nz, ny, nx = shape[lead:]
-    _check_dims(src, (nx, ny, nz), "the array's metadata declares")
-    _refuse_2d(src, (nx, ny, nz))
+    check_dims(src, (nx, ny, nz), "the array's metadata declares")
+    refuse_2d(src, (nx, ny, nz))
     chunk = tuple(int(c) for c in arr.chunks)
     if min(chunk) < 1:
         raise InputError(f"{src}: chunk shape {chunk} has an edge of 0; the array's metadata is damaged")
@@ -261,10 +261,10 @@ def read_zarr(path, *, spacing=None, notes: list[str] | None = None) -> Volume:
     notes = [] if notes is None else notes
     if not path.is_dir():
         raise InputError(f"{src}: not a folder; a Zarr store is a folder (unzip a zipped store first)")
-    node = _node(path, src)
+    node = read_node(path, src)
     if node.kind == "array":
         return _plain_array(path, src, node, spacing, notes)
-    ms, version, count = _multiscale(node.attrs, node.attrs_file)
+    ms, version, count = first_multiscale(node.attrs, node.attrs_file)
     if ms is None:
         if "bioformats2raw.layout" in node.attrs and is_zarr_store(path / "0"):
             notes.append("bioformats2raw layout: read its image '0'")
@@ -279,36 +279,36 @@ def read_zarr(path, *, spacing=None, notes: list[str] | None = None) -> Volume:
     return _image(path, src, node, ms, version, notes)
 
 
-def _image(path: Path, src: str, node: _Node, ms: dict, version: str, notes: list[str]) -> Volume:
+def _image(path: Path, src: str, node: ZarrNode, ms: dict, version: str, notes: list[str]) -> Volume:
     where = node.attrs_file
     datasets = ms.get("datasets")
     if not isinstance(datasets, list) or not datasets or not all(isinstance(d, dict) for d in datasets):
-        raise _bad(where, "multiscale 'datasets' is not a non-empty list of objects")
+        raise bad_metadata(where, "multiscale 'datasets' is not a non-empty list of objects")
     apath = datasets[0].get("path")
     if not isinstance(apath, str) or not apath.strip("/") or apath.startswith("/") or ".." in apath.split("/"):
-        raise _bad(where, f"dataset path {apath!r} is not a relative path inside the store")
+        raise bad_metadata(where, f"dataset path {apath!r} is not a relative path inside the store")
     if not (path / apath).is_dir():
         raise InputError(f"{src}: level 0 '{apath}' named by the multiscale metadata is missing ({path / apath} "
                          f"does not exist); the store is incomplete: copy it again or write it again")
     arr = _open_array(path / apath, src, node.zarr_format)
-    axes = _axes(ms.get("axes"), arr.ndim, where)
+    axes = checked_axes(ms.get("axes"), arr.ndim, where)
     names = [n for n, _, _ in axes]
     lead = _check_shape(arr, names, src)
-    s, t = _compose(datasets[0].get("coordinateTransformations"), arr.ndim, where, "dataset 0", required=True)
-    s2, t2 = _compose(ms.get("coordinateTransformations"), arr.ndim, where, "multiscale", required=False)
+    s, t = compose_transforms(datasets[0].get("coordinateTransformations"), arr.ndim, where, "dataset 0", required=True)
+    s2, t2 = compose_transforms(ms.get("coordinateTransformations"), arr.ndim, where, "multiscale", required=False)
     s, t = s * s2, t * s2 + t2
-    mm = _mm_factors(axes, where, notes)
+    mm = mm_factors(axes, where, notes)
     sp_mm, origin_mm = s[-3:] * mm, t[-3:] * mm
-    _check_spacing_range(where, sp_mm)
-    mrv = _mrviewer_attrs(node.attrs, where, notes)
+    check_spacing_range(where, sp_mm)
+    mrv = mrviewer_attrs(node.attrs, where, notes)
     if "affine" in mrv:
         affine = mrv["affine"]
         norms = np.linalg.norm(affine[:3, :3], axis=0)
-        _check_spacing_range(where, norms)
+        check_spacing_range(where, norms)
         if not np.allclose(np.sort(norms), np.sort(sp_mm), rtol=1e-4):
             notes.append("mrviewer.affine's spacing differs from the NGFF scale of level 0: used the affine")
     else:
-        affine = _ngff_affine(names[-3:], sp_mm, origin_mm, notes)
+        affine = ngff_affine(names[-3:], sp_mm, origin_mm, notes)
         notes.append("orientation assumed: no mrviewer affine, the NGFF axes x, y, z taken as patient LPS "
                      "(+x left, +y posterior, +z superior)")
     if "source" in mrv:
@@ -317,18 +317,18 @@ def _image(path: Path, src: str, node: _Node, ms: dict, version: str, notes: lis
                      chunks=tuple(int(c) for c in arr.chunks[lead:]), nchunks=int(arr.nchunks),
                      codecs=_codec_words(arr), value_range=mrv.get("value_range"))
     voxels = _voxels(arr, lead, src, info, notes)
-    return _finish_lazy(voxels, affine, src, notes, modality=mrv.get("modality"), unit=mrv.get("unit"),
-                        name_hint=src, value_range=mrv.get("value_range"))
+    return finish_lazy_volume(voxels, affine, src, notes, modality=mrv.get("modality"), unit=mrv.get("unit"),
+                              name_hint=src, value_range=mrv.get("value_range"))
 
 
-def _plain_array(path: Path, src: str, node: _Node, spacing, notes: list[str]) -> Volume:
+def _plain_array(path: Path, src: str, node: ZarrNode, spacing, notes: list[str]) -> Volume:
     arr = _open_array(path, src, node.zarr_format)
     if arr.ndim != 3:
         raise InputError(f"{src}: a {arr.ndim}-D Zarr array of shape {tuple(arr.shape)}; mrviewer reads 3-D "
                          f"arrays [z, y, x] (an OME-Zarr image of more axes: open the image's group)")
     _check_shape(arr, ["z", "y", "x"], src)
     if "spacing" in node.attrs:
-        sp = _numbers(node.attrs["spacing"], 3, node.attrs_file, "attribute 'spacing' [sx, sy, sz]")
+        sp = finite_numbers(node.attrs["spacing"], 3, node.attrs_file, "attribute 'spacing' [sx, sy, sz]")
         if spacing is not None:
             notes.append("--spacing ignored: the array's 'spacing' attribute gives it")
     elif spacing is not None:
@@ -336,14 +336,14 @@ def _plain_array(path: Path, src: str, node: _Node, spacing, notes: list[str]) -
     else:
         sp = np.ones(3)
         notes.append("no 'spacing' attribute: spacing taken as 1 x 1 x 1 mm (give --spacing sx,sy,sz)")
-    _check_spacing_range(node.attrs_file, sp)
-    if _is_image(path.parent):
+    check_spacing_range(node.attrs_file, sp)
+    if is_ngff_image(path.parent):
         notes.append(f"this array is a level of the OME-Zarr image {path.parent}: open that folder for its geometry")
     notes.append("array axes taken as [z, y, x], origin 0, axes along LPS")
     info = StoreInfo(path=src, array="", zarr_format=node.zarr_format, ngff=None, levels=1,
                      chunks=tuple(int(c) for c in arr.chunks), nchunks=int(arr.nchunks),
                      codecs=_codec_words(arr), value_range=None)
-    return _finish_lazy(_voxels(arr, 0, src, info, notes), np.diag([*sp, 1.0]), src, notes, name_hint=src)
+    return finish_lazy_volume(_voxels(arr, 0, src, info, notes), np.diag([*sp, 1.0]), src, notes, name_hint=src)
 
 
 def store_disk_usage(path, max_files: int = 200_000) -> tuple[int, int, bool]:

@@ -8,7 +8,9 @@ histograms (:func:`bin_index`); :mod:`mrviewer.transfer.presets` the preset libr
 :mod:`mrviewer.transfer.relative` the presets relative to the volume's intensities (MR: ``x = 0`` at
 the Otsu threshold, ``x = 1`` at the foreground's 99.5th percentile; :func:`resolve_for`,
 ``load_preset(name, volume=vol)``).
-Every public name of these is re-exported here: ``from mrviewer.transfer import X`` works.
+Every public name of these is re-exported here: ``from mrviewer.transfer import X`` works. Behind the
+model, :mod:`mrviewer.transfer.points` holds the piecewise-linear evaluation and the checks of control
+points and JSON numbers (not re-exported).
 """
 from __future__ import annotations
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ._points import _as_float, _check_points, _check_points_5, _interp_right, _num, _value_range
+from .points import as_float, check_points, checked_range, interp_right, json_number
 
 __all__ = [
     "TransferFunction",
@@ -122,8 +122,8 @@ class TransferFunction:
     def __post_init__(self) -> None:
         if self.values not in VALUE_AXES:
             raise ValueError(f"TF '{self.name}' values '{self.values}' must be one of {', '.join(VALUE_AXES)}")
-        self.color = _check_points(self.color, 4, f"TF '{self.name}' color")
-        self.opacity = _check_points(self.opacity, 2, f"TF '{self.name}' opacity")
+        self.color = check_points(self.color, 4, f"TF '{self.name}' color")
+        self.opacity = check_points(self.opacity, 2, f"TF '{self.name}' opacity")
         self.color.setflags(write=False)
         self.opacity.setflags(write=False)
         for k in ("ambient", "diffuse", "specular", "specular_power", "unit_distance_mm"):
@@ -139,7 +139,7 @@ class TransferFunction:
     @classmethod
     def from_points(cls, name: str, points, **kwargs) -> "TransferFunction":
         """From rows ``(value, r, g, b, opacity)`` (the design card's format); kwargs as the class."""
-        p = _check_points_5(points, f"TF '{name}' points")
+        p = check_points(points, 5, f"TF '{name}' points")
         return cls(name=name, color=p[:, :4], opacity=p[:, [0, 4]], **kwargs)
 
     def __eq__(self, other) -> bool:
@@ -223,14 +223,14 @@ class TransferFunction:
         x = np.asarray(values, dtype=np.float64)
         out = np.empty(x.shape + (4,), dtype=np.float32)
         for c in range(3):
-            out[..., c] = _interp_right(x, self.color[:, 0], self.color[:, c + 1])
-        out[..., 3] = _interp_right(x, self.opacity[:, 0], self.opacity[:, 1])
+            out[..., c] = interp_right(x, self.color[:, 0], self.color[:, c + 1])
+        out[..., 3] = interp_right(x, self.opacity[:, 0], self.opacity[:, 1])
         return out
 
     def opacity_at(self, values) -> np.ndarray:
         """Opacity only (float64), same semantics as :meth:`evaluate`."""
         x = np.asarray(values, dtype=np.float64)
-        return _interp_right(x, self.opacity[:, 0], self.opacity[:, 1])
+        return interp_right(x, self.opacity[:, 0], self.opacity[:, 1])
 
     def lut(self, vmin: float, vmax: float, size: int = 4096, step_mm: float | None = None) -> np.ndarray:
         """Baked RGBA table, shape (size, 4) float32, sampled at texel centres over [vmin, vmax].
@@ -258,7 +258,7 @@ class TransferFunction:
         size = int(size)
         if size < 1:
             raise ValueError("size must be >= 1")
-        vmin, vmax = _value_range(vmin, vmax)
+        vmin, vmax = checked_range(vmin, vmax)
         x = vmin + (np.arange(size, dtype=np.float64) + 0.5) / size * (vmax - vmin)
         table = self.evaluate(x)
         if step_mm is not None:
@@ -372,7 +372,7 @@ class TransferFunction:
         nbins = int(nbins)
         if nbins < 1:
             raise ValueError("nbins must be >= 1")
-        vmin, vmax = _value_range(vmin, vmax)
+        vmin, vmax = checked_range(vmin, vmax)
         if vmax == vmin:  # bin_index puts everything in bin 0
             res = np.zeros(nbins, dtype=bool)
             res[0] = bool(self._intervals) if extend_ends else bool(self.visible(vmin, vmin))
@@ -403,11 +403,11 @@ class TransferFunction:
         if self.values != "absolute":
             d["values"] = self.values
         if np.array_equal(self.color[:, 0], self.opacity[:, 0]):
-            d["points"] = [[_num(v) for v in row] for row in
+            d["points"] = [[json_number(v) for v in row] for row in
                            np.column_stack([self.color, self.opacity[:, 1]]).tolist()]
         else:
-            d["color"] = [[_num(v) for v in row] for row in self.color.tolist()]
-            d["opacity"] = [[_num(v) for v in row] for row in self.opacity.tolist()]
+            d["color"] = [[json_number(v) for v in row] for row in self.color.tolist()]
+            d["opacity"] = [[json_number(v) for v in row] for row in self.opacity.tolist()]
         return d
 
     @classmethod
@@ -422,7 +422,7 @@ class TransferFunction:
         if "points" in d:
             if "color" in d or "opacity" in d:
                 raise ValueError("give either 'points' or 'color' + 'opacity', not both")
-            p = _check_points_5(d["points"], "'points'")
+            p = check_points(d["points"], 5, "'points'")
             color, opacity = p[:, :4], p[:, [0, 4]]
         else:
             missing = [k for k in ("color", "opacity") if k not in d]
@@ -430,8 +430,8 @@ class TransferFunction:
                 raise ValueError("missing key 'points' (or 'color' and 'opacity')")
             if missing:
                 raise ValueError(f"missing key '{missing[0]}'")
-            color = _check_points(d["color"], 4, "'color'")
-            opacity = _check_points(d["opacity"], 2, "'opacity'")
+            color = check_points(d["color"], 4, "'color'")
+            opacity = check_points(d["opacity"], 2, "'opacity'")
         shading = d.get("shading", {})
         if not isinstance(shading, dict):
             raise ValueError("'shading' must be an object")
@@ -440,13 +440,13 @@ class TransferFunction:
             raise ValueError(f"unknown key(s) in 'shading': {', '.join(sorted(unknown))}")
         for k in ("ambient", "diffuse", "specular", "specular_power"):
             if k in shading:
-                kw[k] = _as_float(shading[k], f"shading.{k}")
+                kw[k] = as_float(shading[k], f"shading.{k}")
         if "shade" in shading:
             if not isinstance(shading["shade"], (bool, int)):
                 raise ValueError("shading.shade must be true or false")
             kw["shade"] = bool(shading["shade"])
         if "unit_distance_mm" in d:
-            kw["unit_distance_mm"] = _as_float(d["unit_distance_mm"], "unit_distance_mm")
+            kw["unit_distance_mm"] = as_float(d["unit_distance_mm"], "unit_distance_mm")
         for k in ("modality", "source", "description", "values"):
             if k in d:
                 if not isinstance(d[k], str):

@@ -52,8 +52,8 @@ import numpy as np
 from ..blocking import BlockPyramid, gather_level0
 from ..row_reads import csr_row_sums, take_rows
 from ...transfer import correct_opacity
-from .statistics import (DistortionStats, _bin_edges, _bins, _check_reconstruction, _inside_mask,
-                         _integer_values, reconstruct_level, bin_average)
+from .statistics import (DistortionStats, bin_average, bin_edges, check_reconstruction, inside_mask, integer_values,
+                         reconstruct_level, value_bins)
 
 __all__ = ["premultiplied_rgba", "exact_distortion", "distortion_table", "binning_error", "bin_means"]
 
@@ -117,7 +117,7 @@ def exact_distortion(voxels: np.ndarray, pyramid: BlockPyramid, tf, reconstructi
     -------
     ndarray (n_blocks, n_levels) float64, ``D[:, 0] = 0``.
     """
-    _check_reconstruction(reconstruction)
+    check_reconstruction(reconstruction)
     bs, nl = pyramid.block_size, pyramid.n_levels
     D = np.zeros((pyramid.n_blocks, nl), dtype=np.float64)
     ids = np.flatnonzero(tf.visible(pyramid.bmin, pyramid.bmax)) if skip_invisible else np.arange(pyramid.n_blocks)
@@ -135,7 +135,7 @@ def exact_distortion(voxels: np.ndarray, pyramid: BlockPyramid, tf, reconstructi
     for c0 in range(0, ids.size, chunk_blocks):
         cid = ids[c0:c0 + chunk_blocks]
         v0 = gather_level0(voxels, cid, bs, pyramid.pad_value)
-        inside = _inside_mask(cid, voxels.shape, bs)
+        inside = inside_mask(cid, voxels.shape, bs)
         q0 = q(v0)
         for level in range(1, nl):
             vl = reconstruct_level(take_rows(pyramid.levels[level], cid), bs, level, reconstruction)
@@ -163,15 +163,15 @@ def binning_error(stats: DistortionStats, tf, step_mm: float | None = None, samp
     Sampled at ``samples`` points per bin including both edges (and every integer of an integer
     volume's bins), which for a piecewise-linear TF is the supremum up to the sampling step.
     """
-    e = _bin_edges(stats)
+    e = bin_edges(stats)
     qbar = bin_means(stats, tf, step_mm)
     t = np.linspace(0.0, 1.0, samples)
     x = e[:-1, None] + t[None, :] * (e[1:] - e[:-1])[:, None]
     eps = float(np.sqrt(((premultiplied_rgba(tf, x, step_mm) - qbar[:, None, :]) ** 2).sum(-1)).max())
     vmin, vmax = stats.value_range
-    v = _integer_values(stats)
+    v = integer_values(stats)
     if v is not None and vmax > vmin:
-        d = premultiplied_rgba(tf, v, step_mm) - qbar[_bins(v, vmin, vmax, stats.n_bins)]
+        d = premultiplied_rgba(tf, v, step_mm) - qbar[value_bins(v, vmin, vmax, stats.n_bins)]
         eps = max(eps, float(np.sqrt((d ** 2).sum(-1)).max()))
     return eps
 

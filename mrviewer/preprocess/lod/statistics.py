@@ -44,7 +44,8 @@ from ..row_reads import csr_row_sums
 
 __all__ = ["DistortionStats", "RECONSTRUCTIONS", "DEFAULT_BINS", "MAX_BINS", "CELL_LEVEL", "CT_WINDOW",
            "distortion_stats", "default_value_range", "count_dtype", "cell_level_for", "upsample_matrix",
-           "bin_average", "cell_mean", "reconstruct_level", "block_stats_rows", "stats_bins", "window_range"]
+           "bin_average", "cell_mean", "reconstruct_level", "block_stats_rows", "stats_bins", "window_range",
+           "value_bins", "bin_edges", "integer_values", "inside_mask", "check_reconstruction"]
 
 #: The value reconstructions v_l the statistics can be built for.
 RECONSTRUCTIONS = ("nearest", "trilinear")
@@ -92,13 +93,13 @@ def reconstruct_level(samples: np.ndarray, block_size: int, level: int, reconstr
     return a.reshape(k, block_size, block_size, block_size)
 
 
-def _check_reconstruction(reconstruction: str) -> str:
+def check_reconstruction(reconstruction: str) -> str:
     if reconstruction not in RECONSTRUCTIONS:
         raise ValueError(f"reconstruction must be one of {RECONSTRUCTIONS}, got {reconstruction!r}")
     return reconstruction
 
 
-def _inside_mask(block_ids: np.ndarray, shape, block_size: int) -> np.ndarray | None:
+def inside_mask(block_ids: np.ndarray, shape, block_size: int) -> np.ndarray | None:
     """(k, bs, bs, bs) bool: level-0 voxels inside the volume; None when all are."""
     bs = block_size
     grid = block_grid(shape, bs)
@@ -204,7 +205,7 @@ def count_dtype(block_size: int) -> np.dtype:
     return np.dtype(np.uint16 if block_size ** 3 < 1 << 16 else np.uint32)
 
 
-def _bins(values: np.ndarray, vmin: float, vmax: float, k: int) -> np.ndarray:
+def value_bins(values: np.ndarray, vmin: float, vmax: float, k: int) -> np.ndarray:
     """Bin of each value among ``k`` equal bins over [vmin, vmax] (int32), as bin_index maps them.
 
     Integer values with an integral range: exact ``(v - vmin) * k // (vmax - vmin)``; others in
@@ -267,8 +268,8 @@ def block_stats_rows(v0: np.ndarray, levels: dict, ids: np.ndarray, shape, block
     nl = int(np.log2(bs)) + 1
     n = ids.size
     nvox = bs ** 3
-    b0 = _bins(v0, vmin, vmax, k)
-    inside = _inside_mask(ids, shape, bs)
+    b0 = value_bins(v0, vmin, vmax, k)
+    inside = inside_mask(ids, shape, bs)
     keep_inside = None if inside is None else inside.reshape(n, nvox)
     # One key per (voxel, level >= 1) whose folded pair is off the diagonal: (block, level) major, then
     # the pair code i * k + j (i < j; the cost is symmetric and 0 on the diagonal). Sorted, the keys
@@ -282,7 +283,7 @@ def block_stats_rows(v0: np.ndarray, levels: dict, ids: np.ndarray, shape, block
     keys = []
     for level in range(1, nl):
         vl = reconstruct_level(levels[level], bs, level, reconstruction).reshape(n, nvox)
-        bl = _bins(vl, vmin, vmax, k)
+        bl = value_bins(vl, vmin, vmax, k)
         i = np.minimum(b0, bl)
         j = np.maximum(b0, bl)
         keep = i != j
@@ -323,7 +324,7 @@ def _cell_rows(b0: np.ndarray, ids: np.ndarray, block_size: int, k: int):
 
 def stats_bins(n_bins: int, reconstruction: str, data_range, value_range=None):
     """Checked parameters of :func:`distortion_stats`: (k, (vmin, vmax) of the bins, data_range as floats)."""
-    _check_reconstruction(reconstruction)
+    check_reconstruction(reconstruction)
     k = int(n_bins)
     if not 2 <= k <= MAX_BINS:
         raise ValueError(f"n_bins must be in 2..{MAX_BINS}, got {n_bins}")
@@ -397,7 +398,7 @@ def distortion_stats(voxels: np.ndarray, pyramid: BlockPyramid, n_bins: int = DE
                            cell_level=cl, cell_indptr=cell_indptr, cell_bin=cell_bin, cell_count=cell_count)
 
 
-def _bin_edges(stats: DistortionStats) -> np.ndarray:
+def bin_edges(stats: DistortionStats) -> np.ndarray:
     """Bin edges over ``value_range``, the end bins extended to the data range (what they hold)."""
     vmin, vmax = stats.value_range
     e = vmin + np.arange(stats.n_bins + 1) * ((vmax - vmin) / stats.n_bins)
@@ -405,7 +406,7 @@ def _bin_edges(stats: DistortionStats) -> np.ndarray:
     return e
 
 
-def _integer_values(stats: DistortionStats):
+def integer_values(stats: DistortionStats):
     """Every integer of an integer volume's range (None for float data or a huge range)."""
     lo, hi = stats.data_range
     if stats.integer and float(lo).is_integer() and hi - lo < 1 << 22:
@@ -424,16 +425,16 @@ def bin_average(stats: DistortionStats, fn, samples: int = 32) -> np.ndarray:
     k = stats.n_bins
     if vmax <= vmin:
         return np.repeat(fn(np.array([vmin], dtype=np.float64)), k, axis=0)
-    v = _integer_values(stats)
+    v = integer_values(stats)
     if v is not None:
-        b = _bins(v, vmin, vmax, k)
+        b = value_bins(v, vmin, vmax, k)
         q = fn(v.astype(np.float64))
         n = np.bincount(b, minlength=k).astype(np.float64)
         s = np.stack([np.bincount(b, weights=q[:, c], minlength=k) for c in range(q.shape[1])], axis=1)
-        e = _bin_edges(stats)
+        e = bin_edges(stats)
         mid = fn(0.5 * (e[:-1] + e[1:]))
         return np.where(n[:, None] > 0, s / np.maximum(n, 1)[:, None], mid)   # empty bins: never used
-    e = _bin_edges(stats)
+    e = bin_edges(stats)
     t = (np.arange(samples) + 0.5) / samples
     x = e[:-1, None] + t[None, :] * (e[1:] - e[:-1])[:, None]
     return fn(x.ravel()).reshape(k, samples, -1).mean(axis=1)

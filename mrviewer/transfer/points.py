@@ -3,11 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["checked_range", "interp_right", "check_points", "json_number", "as_float"]
+
 
 # --------------------------------------------------------------------------------------------
 # piecewise-linear helpers
 # --------------------------------------------------------------------------------------------
-def _value_range(vmin, vmax) -> tuple[float, float]:
+def checked_range(vmin, vmax) -> tuple[float, float]:
     """(vmin, vmax) as floats; ValueError when vmax < vmin."""
     vmin, vmax = float(vmin), float(vmax)
     if vmax < vmin:
@@ -15,7 +17,7 @@ def _value_range(vmin, vmax) -> tuple[float, float]:
     return vmin, vmax
 
 
-def _interp_right(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+def interp_right(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
     """Piecewise-linear interpolation, clamped at the ends, right-continuous at repeated ``xp``."""
     n = xp.shape[0]
     if n == 1:
@@ -37,7 +39,7 @@ def _interp_right(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
     return res
 
 
-def _check_points(arr, ncols: int, what: str) -> np.ndarray:
+def check_points(arr, ncols: int, what: str) -> np.ndarray:
     try:
         a = np.array(arr, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -65,17 +67,12 @@ def _check_points(arr, ncols: int, what: str) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # JSON values and 5-column point tables (TransferFunction.from_points / the presets/ JSON format)
 # --------------------------------------------------------------------------------------------
-def _num(v: float):
+def json_number(v: float):
     """Integral floats as ints in JSON (readability); others unchanged (repr round-trips exactly)."""
     return int(v) if float(v).is_integer() and abs(v) < 2**53 else v
 
 
-def _as_float(v, what: str) -> float:
+def as_float(v, what: str) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError(f"{what} must be a number")
     return float(v)
-
-
-def _check_points_5(points, what: str) -> np.ndarray:
-    p = _check_points(points, 5, what)
-    return p
