@@ -1,4 +1,4 @@
-"""Every mode of mrviewer as a type, defined once: sampling, blend, backend, LOD strategy.
+"""Every mode of mrviewer as a type, defined once: sampling, blend, backend, II corners, LOD strategy.
 
 A leaf module (it imports nothing of mrviewer), like napari's ``StringEnum`` modes: each mode is
 a :class:`StringEnum`, a ``str`` that compares equal to its value (``SamplingMode.II == "ii"``),
@@ -13,6 +13,7 @@ from here, and each type answers what the code keeps asking about it:
   whether it is a projection;
 * :class:`Backend` -- ``auto``, the GLSL 3.3 ``fragment`` pass or the GLSL 4.3 ``compute``
   shader: the GL version a backend needs and its label;
+* :class:`IICorners` -- the II shader's corner evaluation, sparse (CPUs) or dense (GPUs);
 * :class:`LodStrategy` -- ``thesis``, ``tf`` and ``view`` (:mod:`mrviewer.preprocess.lod.strategy`):
   whether a strategy needs the LOD statistics or a camera, and :meth:`LodStrategy.default`, the one
   place the default strategy is decided.
@@ -185,3 +186,24 @@ class LodStrategy(StringEnum):
     def resolve(cls, strategy, has_camera: bool) -> "LodStrategy":
         """``strategy`` parsed, or :meth:`default` when it is None."""
         return cls.default(has_camera) if strategy is None else cls.parse(strategy)
+
+
+class IICorners(StringEnum):
+    """How the II shader evaluates a corner shell's eight blocks: ``sparse`` fetches only the
+    corners with non-zero weight (best on SIMD CPUs: llvmpipe), ``dense`` all eight without
+    branches (best on SIMT GPUs); ``auto`` picks by the GL renderer."""
+
+    AUTO = "auto"
+    SPARSE = "sparse"
+    DENSE = "dense"
+
+    @classmethod
+    def noun(cls) -> str:
+        return "ii_corners"
+
+    @property
+    def defines(self) -> tuple[str, ...]:
+        """The GLSL preprocessor switches of this variant."""
+        if self is IICorners.AUTO:
+            raise ValueError("'auto' stands for sparse or dense: choose it first (render.raycast.RayCaster)")
+        return ("II_DENSE",) if self is IICorners.DENSE else ()

@@ -321,8 +321,7 @@ class ChunkCollector:
 
 
 def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, scheduler=None, progress: bool = True,
-                          modality: str = "OT", n_bins: int = DEFAULT_BINS, reconstruction: str = "trilinear",
-                          value_range=None, chunk_blocks: int = 4, collector=None):
+                          modality: str = "OT", value_range=None, chunk_blocks: int = 4, collector=None):
     """:func:`~mrviewer.preprocess.blocking.build_pyramid` (+ the LOD statistics) per chunk on a Dask array.
 
     Parameters
@@ -333,8 +332,8 @@ def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, s
         Block edge in voxels (power of two, default 16).
     stats : bool
         Also build ``distortion_stats`` as :func:`~mrviewer.preprocess.pipeline.add_distortion_stats`
-        does (``n_bins`` bins over :func:`~mrviewer.preprocess.lod.statistics.window_range` of
-        ``modality``, ``reconstruction``).
+        does (:data:`~mrviewer.preprocess.lod.statistics.DEFAULT_BINS` bins over
+        :func:`~mrviewer.preprocess.lod.statistics.window_range` of ``modality``, trilinear reconstruction).
     scheduler : None, str or dask.distributed.Client
         See :func:`mrviewer.preprocess.dask_runner.dask_scheduler` (default ``$MRVIEWER_DASK_SCHEDULER``,
         else the threaded scheduler).
@@ -380,8 +379,8 @@ def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, s
             vmin, vmax = float(value_range[0]), float(value_range[1])
         st = None
         if stats:
-            k, (lo, hi), _ = stats_bins(n_bins, reconstruction, (vmin, vmax), window_range((vmin, vmax), modality))
-            st = (k, lo, hi, reconstruction)
+            k, (lo, hi), _ = stats_bins(DEFAULT_BINS, "trilinear", (vmin, vmax), window_range((vmin, vmax), modality))
+            st = (k, lo, hi, "trilinear")
         spec = ChunkSpec(block_size=bs, grid=grid, shape=shape, chunk_blocks=cb, vmin=vmin, vmax=vmax,
                          pad_value=pad_value_for(dtype, vmin), stats=st)
         sink = (ChunkCollector if collector is None else collector)(spec, dtype, chunk_grid)

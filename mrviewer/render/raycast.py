@@ -15,10 +15,8 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import InputError
-from ..modes import Backend, SamplingMode
+from ..modes import Backend, IICorners, SamplingMode
 from .shaders import compose, raycast_sources, with_defines
-
-II_CORNERS = {"sparse": (), "dense": ("II_DENSE",)}
 
 
 def is_software_gl(ctx) -> bool:
@@ -28,12 +26,12 @@ def is_software_gl(ctx) -> bool:
 
 
 def choose_backend(ctx, backend: Backend = Backend.AUTO) -> Backend:
-    """The backend ``"auto"`` stands for on ``ctx``: ``"compute"`` or ``"fragment"``.
+    """The backend ``auto`` stands for on ``ctx``: compute or fragment (:class:`mrviewer.modes.Backend`).
 
     The GLSL 4.3 compute shader where the GL has compute shaders and runs on a GPU (13-30x the
     fragment pass on an H100, docs/benchmarks.md); the GLSL 3.3 fragment pass on Mesa's CPU
     rasterizers, where it is the faster of the two (llvmpipe, docs/benchmarks.md), and on GL
-    below 4.3. An explicit ``"fragment"`` or ``"compute"`` is checked and returned as it is.
+    below 4.3. An explicit fragment or compute is checked and returned as it is.
     """
     backend = Backend.parse(backend)
     if backend is Backend.COMPUTE and ctx.version_code < backend.version_code:
@@ -90,16 +88,14 @@ def _mat(m: np.ndarray) -> bytes:
 class RayCaster:
     """GL programs (one per sampling mode, compiled on first use) and the render target."""
 
-    def __init__(self, ctx, backend: Backend = Backend.AUTO, ii_corners: str = "auto"):
-        """``backend``: ``"auto"`` (default; :func:`choose_backend`), ``"fragment"`` or ``"compute"``;
-        :attr:`backend` holds the one in use. ``ii_corners``: ``"sparse"`` fetches only the II
-        corners with non-zero weight (best on SIMD CPUs: llvmpipe), ``"dense"`` all eight without
-        branches (best on SIMT GPUs); ``"auto"`` picks by the GL renderer."""
+    def __init__(self, ctx, backend: Backend = Backend.AUTO, ii_corners: IICorners = IICorners.AUTO):
+        """``backend``: :class:`mrviewer.modes.Backend`, ``auto`` by default (:func:`choose_backend`);
+        :attr:`backend` holds the one in use. ``ii_corners``: :class:`mrviewer.modes.IICorners`;
+        ``auto`` takes ``sparse`` on software GL, ``dense`` on a GPU."""
         backend = choose_backend(ctx, backend)
-        if ii_corners == "auto":
-            ii_corners = "sparse" if is_software_gl(ctx) else "dense"
-        if ii_corners not in II_CORNERS:
-            raise ValueError(f"ii_corners must be 'auto' or one of {', '.join(II_CORNERS)}")
+        ii_corners = IICorners.parse(ii_corners)
+        if ii_corners is IICorners.AUTO:
+            ii_corners = IICorners.SPARSE if is_software_gl(ctx) else IICorners.DENSE
         self.ii_corners = ii_corners
         self.ctx = ctx
         self.backend = backend
@@ -110,7 +106,7 @@ class RayCaster:
         self.last_seconds = float("nan")
 
     def _flags(self) -> tuple:
-        return II_CORNERS[self.ii_corners]
+        return self.ii_corners.defines
 
     def program(self, mode: SamplingMode):
         mode = SamplingMode.parse(mode)

@@ -22,7 +22,7 @@ side), each with an extinction ``sigma`` per mm (a step of ``dt`` mm has opacity
 are used (:func:`block_extinction`), which lose thin bone. Each ray accumulates its optical
 depth front to back; each block gets the largest ``T^2`` with which any ray *enters* it (the
 transmittance is non-increasing along a ray, so the first sample of a ray in a block is that ray's
-largest). Rays stop when ``T^2`` falls below ``t2_min``; blocks no ray reaches get 0 (outside the
+largest). Rays stop when ``T^2`` falls below :data:`T2_MIN`; blocks no ray reaches get 0 (outside the
 view or hidden); the allocation adds a floor (:func:`floor_weights`).
 
 Why the largest entry ``T^2`` and not a sum of compositing weights ``T alpha``: the distortion
@@ -163,10 +163,15 @@ def coarse_rays(model: np.ndarray, camera: Camera, size, rays=64):
     return make_rays(model, camera, w, h, grid=(gw, gh))
 
 
+#: Steps the visibility march takes per vectorized batch (:func:`block_weights`).
+MARCH_BATCH = 32
+#: A ray stops once ``T^2 < T2_MIN`` (the blocks behind it keep 0 unless another ray sees them).
+T2_MIN = 1e-6
+
+
 def block_weights(pyramid: BlockPyramid, tf, camera: Camera, model: np.ndarray, size=(512, 512), *,
-                  rays=96, level: int = 3, step: float = 1.0, t2_min: float = 1e-6,
-                  reduce: str = "max", extinction: np.ndarray | None = None,
-                  chunk: int = 32) -> np.ndarray:
+                  rays=96, level: int = 3, step: float = 1.0,
+                  reduce: str = "max", extinction: np.ndarray | None = None) -> np.ndarray:
     """View-dependent block weights ``W = T^2`` in [0, 1], (n_blocks,) float64.
 
     Parameters
@@ -191,8 +196,6 @@ def block_weights(pyramid: BlockPyramid, tf, camera: Camera, model: np.ndarray, 
     step : float
         Ray step in cells of the smallest spacing (``dt = step * 2^level * min(spacing)`` mm);
         each sample's opacity is corrected to ``dt`` (eq. 3.1).
-    t2_min : float
-        A ray stops once ``T^2 < t2_min`` (the blocks behind it keep 0 unless another ray sees them).
     reduce : "max" | "sum"
         ``max``: the largest ``T^2`` with which any ray enters the block (default; see the module
         notes). ``sum``: ``sum T^2 a`` over the block's samples of every ray (``a`` the step's
@@ -200,9 +203,6 @@ def block_weights(pyramid: BlockPyramid, tf, camera: Camera, model: np.ndarray, 
     extinction : ndarray, optional
         :func:`block_extinction` of this pyramid, TF and level, when the caller keeps it (it
         depends on the TF only, not on the view).
-    chunk : int
-        Steps marched per vectorized batch (rays that stopped are dropped between batches).
-
     Returns
     -------
     W : ndarray (n_blocks,) float64
@@ -210,7 +210,8 @@ def block_weights(pyramid: BlockPyramid, tf, camera: Camera, model: np.ndarray, 
 
     Notes
     -----
-    Vectorized over (active rays x ``chunk`` steps); the only Python loop is over batches of steps.
+    Vectorized over (active rays x :data:`MARCH_BATCH` steps: rays that stopped are dropped between
+    batches); the only Python loop is over batches of steps.
     The block of a sample is ``floor(v / block_size)`` of its voxel coordinate ``v = p * dims``
     (voxel centres at ``i + 0.5``), as the ray caster's index lookup.
     """
@@ -228,7 +229,7 @@ def block_weights(pyramid: BlockPyramid, tf, camera: Camera, model: np.ndarray, 
     dt = float(step) * f * float(spacing_of(model, pyramid).min())
     if not dt > 0:
         raise ValueError("step must be > 0")
-    tau_stop = -0.5 * np.log(t2_min)
+    tau_stop = -0.5 * np.log(T2_MIN)
 
     o_tex, d_tex, _ = coarse_rays(model, camera, size, rays)
     t0, t1 = intersect_unit_box(o_tex, d_tex)
@@ -245,6 +246,7 @@ def block_weights(pyramid: BlockPyramid, tf, camera: Camera, model: np.ndarray, 
     cmax = np.array([nbx * s - 1, nby * s - 1, nbz * s - 1], dtype=np.int32)
     shift = int(np.log2(s))
     s3 = s ** 3
+    chunk = MARCH_BATCH
     ks = np.arange(chunk, dtype=np.float32)
     dt32 = np.float32(dt)
     total = np.zeros(pyramid.n_blocks) if reduce == "sum" else None
