@@ -475,6 +475,7 @@ def test_draw_into_framebuffer_matches_render(gl_ctx, sample, backend):
     """RayCaster.draw (the window path) gives render()'s image, also when refined in scissored strips
     and placed at an offset viewport; the compute backend casts into its image and copies it over."""
     from mrviewer.camera import Camera
+    from mrviewer.preprocess.request import PreprocessRequest
     from mrviewer.render.volume_object import MultiResolutionObject
     from mrviewer.render.raycast import RayCaster
     from mrviewer.transfer import load_preset
@@ -483,7 +484,8 @@ def test_draw_into_framebuffer_matches_render(gl_ctx, sample, backend):
     w, h = 72, 56
     W, H, x0, y0 = 100, 90, 17, 23                            # a bigger framebuffer, the image at (x0, y0)
     clear = (0.25, 0.5, 0.75, 0.125)
-    with MultiResolutionObject(gl_ctx, sample, load_preset("skin"), budget_mb=2, progress=False) as obj, \
+    with MultiResolutionObject.of(gl_ctx, sample, load_preset("skin"), PreprocessRequest(progress=False),
+                                  budget_mb=2) as obj, \
             RayCaster(gl_ctx, backend=backend) as rc:
         assert rc.backend == backend
         cam, cam2 = Camera(azimuth=30, elevation=10), Camera(azimuth=-100, elevation=40)
@@ -554,15 +556,17 @@ def test_draw_into_framebuffer_matches_render(gl_ctx, sample, backend):
 def test_incremental_repack_matches_full_repack(gl_ctx, sample):
     """Only changed blocks are written, yet every block's texels and the images equal a full pack's."""
     from mrviewer.camera import Camera
+    from mrviewer.preprocess.request import PreprocessRequest
     from mrviewer.render.volume_object import MultiResolutionObject
     from mrviewer.render.raycast import RayCaster
     from mrviewer.transfer import load_preset
     from mrviewer.preprocess.packing import index_levels
     seen_incremental = 0
     for budget in (32.0, 1.0):
-        inc = MultiResolutionObject(gl_ctx, sample, load_preset("CT-Bone"), budget_mb=budget, progress=False,
-                                    incremental=True)
-        full = MultiResolutionObject(gl_ctx, sample, load_preset("CT-Bone"), budget_mb=budget, progress=False)
+        inc = MultiResolutionObject.of(gl_ctx, sample, load_preset("CT-Bone"),
+                                       PreprocessRequest(progress=False, incremental=True), budget_mb=budget)
+        full = MultiResolutionObject.of(gl_ctx, sample, load_preset("CT-Bone"),
+                                        PreprocessRequest(progress=False, incremental=False), budget_mb=budget)
         rc = RayCaster(gl_ctx)
         try:
             for name in ("skin", "CT-AAA", "CT-Bone", "bone", "skin"):

@@ -18,26 +18,39 @@ Every input goes through the handlers the window calls (``on_mouse_press_event``
 ``--script FILE`` option (JSON list of actions, see :class:`Script`) drives the same handlers,
 for tests and demos.
 
-The modules:
+The viewer starts from one :class:`ViewerOptions` (:mod:`~mrviewer.viewer.options`), which
+``mrviewer view`` builds once, after checking the display (:func:`check_display`) and loading the
+``--script`` (:meth:`Script.load`), before it reads the volume. The modes are
+:mod:`mrviewer.modes`'s types (:class:`~mrviewer.modes.SamplingMode`, cycled by "m";
+:class:`~mrviewer.modes.Blend`, cycled by "b"; :class:`~mrviewer.modes.Backend`).
 
-* :mod:`~mrviewer.viewer.app`: :class:`Viewer` (state, actions, input handlers, the frame loop,
-  screenshots) and :func:`run_viewer`;
-* :mod:`~mrviewer.viewer.refinement`: the cached image and its refinement, re-packing, re-LOD;
+The modules, and what each owns:
+
+* :mod:`~mrviewer.viewer.options`: :class:`ViewerOptions`, the start-up settings (immutable);
+* :mod:`~mrviewer.viewer.app`: :class:`Viewer` (the state the user changes: mode, step, shading,
+  budget, camera, TF; its actions, the frame loop, screenshots) and :func:`run_viewer`;
+* :mod:`~mrviewer.viewer.input`: the window's event handlers and the key bindings (a mixin of the Viewer);
+* :mod:`~mrviewer.viewer.refinement`: the cached image and its refinement (``Refiner``), re-packing,
+  re-LOD and the versions the cached images are keyed on (``Repacker``);
+* :mod:`~mrviewer.viewer.scene`: the blend mode, crop box, jitter and the TF's ctrl-drag;
 * :mod:`~mrviewer.viewer.panel`: the side panel and its layout helpers;
+* :mod:`~mrviewer.viewer.tf_editor`: the TF editor's model (control points) and canvas;
+* :mod:`~mrviewer.viewer.mpr_panes`: the MPR slices, their cursor, window and textures;
+* :mod:`~mrviewer.viewer.orientation_overlay`: the L/R, A/P, S/I labels;
 * :mod:`~mrviewer.viewer.script`: :class:`Script`, the ``--script`` actions;
-* :mod:`~mrviewer.viewer.window`: opening the window, imgui's input, the image pass, X11 details;
+* :mod:`~mrviewer.viewer.window`: the display check, opening the window, imgui's input, the image
+  pass, X11 details;
 * :mod:`~mrviewer.viewer.screenshots`: where screenshots go and their pixels;
-* :mod:`~mrviewer.viewer.controls`: orbit and zoom speeds, budget range, the key help (the modes,
-  cycled in their order by "m", are :data:`mrviewer.render.shaders.MODES`).
+* :mod:`~mrviewer.viewer.controls`: orbit and zoom speeds, budget range, the key help.
 """
 from .app import Viewer, run_viewer
-from ..render.shaders import MODES
 from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, KEY_HELP, ZOOM_PER_CLICK
+from .options import ViewerOptions
 from .panel import imgui_overflow
 from .refinement import FAST_REPACK_S
 from .script import Script
 from .window import NO_DISPLAY, check_display, open_window, window_gl_versions
 
-__all__ = ["BUDGET_MAX_MB", "BUDGET_MIN_MB", "DEG_PER_PX", "FAST_REPACK_S", "KEY_HELP", "MODES", "NO_DISPLAY",
-           "ZOOM_PER_CLICK", "Script", "Viewer", "check_display", "imgui_overflow", "open_window", "run_viewer",
-           "window_gl_versions"]
+__all__ = ["BUDGET_MAX_MB", "BUDGET_MIN_MB", "DEG_PER_PX", "FAST_REPACK_S", "KEY_HELP", "NO_DISPLAY",
+           "ZOOM_PER_CLICK", "Script", "Viewer", "ViewerOptions", "check_display", "imgui_overflow", "open_window",
+           "run_viewer", "window_gl_versions"]

@@ -1,7 +1,17 @@
-"""The viewer's application: :class:`Viewer` (its state, the actions that keys, panel and script
-call, the frame loop, screenshots; the window's input handlers are :mod:`.input`'s mixin), composed of the
-:class:`~mrviewer.viewer.panel.Panel` and the :class:`~mrviewer.viewer.refinement.Refiner` and
-:class:`~mrviewer.viewer.refinement.Repacker`; and :func:`run_viewer`, ``mrviewer view``."""
+"""The viewer's application: :class:`Viewer` and :func:`run_viewer`, ``mrviewer view``.
+
+The :class:`Viewer` owns what the user changes while it runs -- the sampling mode, step, shading,
+budget, camera and TF -- and the actions that keys, panel and script call to change them, the frame
+loop and the screenshots (the window's input handlers are :mod:`.input`'s mixin). It starts from a
+:class:`~mrviewer.viewer.options.ViewerOptions` and is composed of pieces that own the rest: the
+:class:`~mrviewer.render.volume_object.MultiResolutionObject` (the LOD state and its textures), the
+:class:`~mrviewer.viewer.refinement.Repacker` (re-packs, re-LOD and the versions the cached images are
+keyed on), the :class:`~mrviewer.viewer.refinement.Refiner` (the image on screen), the
+:class:`~mrviewer.viewer.scene.SceneControls` (blend mode, crop, jitter), the
+:class:`~mrviewer.viewer.panel.Panel`, the MPR panes and the orientation labels. A piece that changes
+another's state calls that piece's method instead of writing its attributes (one stand-in is
+left, for the render object: the window previewed during a projection's ctrl-drag,
+:func:`mrviewer.viewer.scene._preview_projection`)."""
 from __future__ import annotations
 
 import collections
@@ -11,7 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..errors import InputError, printable
-from ..render.shaders import MODES
+from ..modes import SamplingMode
 from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, ZOOM_PER_CLICK
 from .input import InputHandlers
 from .mpr_panes import MprPanes
@@ -19,49 +29,50 @@ from .orientation_overlay import OrientationOverlay
 from .panel import Panel, editor_range
 from .refinement import Refiner, Repacker, render_settings
 from .scene import SceneControls
-from .script import Script
+from .options import ViewerOptions
 from .screenshots import screenshot_path, texture_image, window_image, write_screenshot
-from .window import Blit, check_display, gui_renderer, open_window, sync_display, window_gl_versions, window_id
+from .window import Blit, gui_renderer, open_window, sync_display, window_gl_versions, window_id
 
 
 class Viewer(InputHandlers):
-    """State, input handlers, actions and the frame loop of ``mrviewer view``."""
+    """State, input handlers, actions and the frame loop of ``mrviewer view``.
 
-    def __init__(self, wnd, volume, tf, *, mode="ii", budget_mb=32.0, block_size=16, use_cache=True,
-                 step=0.5, shading=True, background=(0.10, 0.10, 0.12, 1.0), camera=None,
-                 interaction_lod=True, screenshot_dir=".", script: Script | None = None, backend="auto",
-                 lod: str | None = None, projection=None, crop=None, jitter: bool = True):
-        """``backend``: the ray caster's, ``"auto"`` (:func:`mrviewer.render.raycast.choose_backend`: compute
-        on a GPU with GL 4.3, fragment on llvmpipe or GL < 4.3), ``"fragment"`` or ``"compute"``.
-        ``lod``: the LOD strategy (:mod:`mrviewer.preprocess.lod.strategy`), default ``view``: the levels are
-        chosen for the camera, and chosen again (an incremental re-pack) each time the view settles."""
+    ``options`` (:class:`~mrviewer.viewer.options.ViewerOptions`) are the start; from then on the
+    viewer owns the mode, step, shading, budget, camera and TF it draws with, the
+    :class:`~mrviewer.render.volume_object.MultiResolutionObject` its LOD state and textures, the
+    :class:`~mrviewer.viewer.refinement.Repacker` the re-packs and the versions the cached images
+    are keyed on, the :class:`~mrviewer.viewer.scene.SceneControls` the blend mode, crop and jitter.
+    """
+
+    def __init__(self, wnd, volume, tf, options: ViewerOptions | None = None):
         from imgui_bundle import imgui
-        from ..camera import Camera
+        from ..preprocess.lod.strategy import View
+        from ..preprocess.request import PreprocessRequest
         from ..render.volume_object import MultiResolutionObject
         from ..render.raycast import RayCaster, choose_backend
         from .tf_editor import Histogram, TFCanvas, TFEditModel
         from ..transfer import list_presets
 
-        if mode not in MODES:
-            raise InputError(f"unknown mode '{mode}'; use nb, ii or full")
+        o = options or ViewerOptions()
+        self.options = o
         self.wnd = wnd
         self.ctx = wnd.ctx
         try:
-            self.backend = choose_backend(self.ctx, backend)
+            self.backend = choose_backend(self.ctx, o.backend)
         except ValueError as exc:
-            raise InputError(f"--backend {backend}: {exc}") from None
+            raise InputError(f"--backend {o.backend}: {exc}") from None
         self.volume = volume
-        self.script = script
-        self.screenshot_dir = Path(screenshot_dir)
-        self.mode = mode
-        self.step = float(step)
-        self.shading = bool(shading)
-        self.background = tuple(float(c) for c in background)
-        self.interaction_lod = bool(interaction_lod)
+        self.script = o.script
+        self.screenshot_dir = o.screenshot_dir
+        self.mode = o.mode
+        self.step = o.step
+        self.shading = bool(o.shading)
+        self.background = o.background
+        self.interaction_lod = bool(o.interaction_lod)
         self.settle_s = 0.2
         self.show_panel = True
-        self.home = camera or Camera()
-        self.camera = Camera(self.home.azimuth, self.home.elevation, self.home.zoom, tuple(self.home.pan))
+        self.home = o.camera
+        self.camera = replace(self.home)
         self.quit_requested = False
 
         wnd.exit_key = None                       # Esc goes through on_key_event (clean exit)
@@ -70,18 +81,20 @@ class Viewer(InputHandlers):
         self.gui = gui_renderer(wnd)
         self.io = imgui.get_io()
         self.mpr = MprPanes(self.ctx, volume, self.gui)   # the MPR slices beside the 3-D view (key x)
+        self.mpr.set_window_from(*o.mpr_window)
 
-        self.budget = float(budget_mb)
+        self.budget = o.budget_mb
         self.tf = tf
-        self.obj = MultiResolutionObject(self.ctx, volume, tf, replace(self.camera), budget_mb=self.budget,
-                                         block_size=block_size, use_cache=use_cache, incremental=True,
-                                         lod=lod or "view", lod_size=self.area_px(), projection=projection,
-                                         crop=crop)
+        # the LOD strategy is the request's: None is LodStrategy.default, ``view`` for this camera
+        request = PreprocessRequest(strategy=o.lod, view=View.of(replace(self.camera), volume, self.area_px()),
+                                    projection=o.projection, crop=o.crop, block_size=o.block_size,
+                                    use_cache=o.use_cache, incremental=True)
+        self.obj = MultiResolutionObject.of(self.ctx, volume, tf, request, budget_mb=self.budget)
         # re-packing and re-LOD; the levels were chosen for this view
         self.repacker = Repacker(self.obj, tf, self.budget, self._view_key())
         self.rc = RayCaster(self.ctx, backend=self.backend)
         # blend mode, crop box, jitter, the TF's ctrl-drag (keys b, c, j)
-        self.scene = SceneControls(self, blend=self.obj.projection.blend, crop=crop, jitter=jitter)
+        self.scene = SceneControls(self, blend=self.obj.projection.blend, crop=o.crop, jitter=o.jitter)
         self._blitter = Blit(self.ctx)
 
         self.presets = [name for name, _, _ in list_presets()]
@@ -154,7 +167,7 @@ class Viewer(InputHandlers):
     def set_preset(self, name: str) -> None:
         tf = self._load_tf(name)
         self.editor.reset(tf)
-        self.canvas.lo, self.canvas.hi = self._display_range(tf)
+        self.canvas.set_range(*self._display_range(tf))
         self.apply_tf(tf, final=True)
         self.status(f"preset {tf.name}")
 
@@ -162,14 +175,15 @@ class Viewer(InputHandlers):
         i = self.preset_index()
         self.set_preset(self.presets[(i + d) % len(self.presets)] if i >= 0 else self.presets[0])
 
-    def set_mode(self, mode: str) -> None:
-        if mode not in MODES:
-            raise InputError(f"unknown mode '{mode}'; use nb, ii or full")
-        self.mode = mode
-        self.status(f"mode {mode}")
+    def set_mode(self, mode: SamplingMode | str) -> None:
+        try:
+            self.mode = SamplingMode.parse(mode)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+        self.status(f"mode {self.mode}")
 
     def cycle_mode(self) -> None:
-        self.set_mode(MODES[(MODES.index(self.mode) + 1) % len(MODES)])
+        self.set_mode(self.mode.next())
 
     def set_budget(self, mb: float) -> None:
         mb = float(min(max(mb, BUDGET_MIN_MB), BUDGET_MAX_MB))
@@ -186,6 +200,11 @@ class Viewer(InputHandlers):
 
     def set_step(self, step: float) -> None:
         self.step = float(min(max(step, 0.05), 8.0))
+
+    def set_interaction_lod(self, on: bool) -> None:
+        """Cheap frames while the user interacts (on), or every frame refined (off)."""
+        self.interaction_lod = bool(on)
+        self.status("interaction LOD " + ("on" if self.interaction_lod else "off"))
 
     def reset_view(self) -> None:
         h = self.home
@@ -233,7 +252,7 @@ class Viewer(InputHandlers):
         """Use ``tf``: final changes re-pack (after one frame showing it); drags preview."""
         self.tf = tf
         if self.editor.tf is not tf:
-            self.editor.tf = tf
+            self.editor.show(tf)
         if final:
             self.repacker.schedule("transfer function")
             return
@@ -354,7 +373,7 @@ class Viewer(InputHandlers):
 
     def backend_label(self) -> str:
         """The ray caster's backend and its GLSL: ``compute (GLSL 4.3)`` or ``fragment (GLSL 3.3)``."""
-        return f"{self.rc.backend} (GLSL {'4.3' if self.rc.backend == 'compute' else '3.3'})"
+        return self.rc.backend.label
 
     def canvas_tolerances(self):
         w = max(100.0, self.panel_width() - 20.0)
@@ -397,7 +416,7 @@ class Viewer(InputHandlers):
         self.frame_ms = 0.9 * self.frame_ms + 0.1 * (time.perf_counter() - t0) * 1000 if self.frames else \
             (time.perf_counter() - t0) * 1000
         self.wnd.swap_buffers()          # also dispatches the window's events to the handlers
-        self.refiner.swaps_since_shown += 1
+        self.refiner.swapped()
         self.frames += 1
 
     def run(self) -> None:
@@ -426,29 +445,21 @@ class Viewer(InputHandlers):
             imgui.destroy_context()
 
 
-def run_viewer(volume, tf, args) -> int:
-    """``mrviewer view``: open the window, run until quit, release everything. Returns 0."""
-    from ..camera import Camera
-    script = Script.load(args.script) if getattr(args, "script", None) else None
-    backend = getattr(args, "backend", "auto")
-    if backend not in ("auto", "fragment", "compute"):
-        raise InputError(f"--backend {backend}: use auto, fragment or compute")
-    check_display()
+def run_viewer(volume, tf, options: ViewerOptions | None = None) -> int:
+    """``mrviewer view``: open the window, run until quit, release everything. Returns 0.
+
+    The caller has checked the display (:func:`~mrviewer.viewer.window.check_display`) and loaded the
+    script (:meth:`Script.load`) into ``options``: :func:`mrviewer.cli.commands.cmd_view` does, before
+    reading the volume."""
+    o = options or ViewerOptions()
     title = f"mrviewer: {Path(volume.source).name if volume.source else 'volume'}"
-    wnd = open_window(args.size, title, window_gl_versions(backend))
+    wnd = open_window(o.size, title, window_gl_versions(o.backend))
     try:
-        viewer = Viewer(wnd, volume, tf, mode=args.mode, budget_mb=args.budget, block_size=args.block,
-                        use_cache=not args.no_cache, step=args.step, shading=not args.no_shading,
-                        background=args.background,
-                        camera=Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom),
-                        interaction_lod=not args.no_interaction_lod, screenshot_dir=args.screenshot_dir,
-                        script=script, backend=backend, lod=args.lod, projection=getattr(args, "projection", None),
-                        crop=getattr(args, "crop_box", None), jitter=not getattr(args, "no_jitter", False))
-        viewer.mpr.set_window_from(getattr(args, "window", None), getattr(args, "level", None))
+        viewer = Viewer(wnd, volume, tf, o)
         for note in volume.notes + viewer.obj.report.warnings + ([viewer.mpr.note] if viewer.mpr.note else []):
             print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
         viewer.run()
-        if script is not None:
+        if o.script is not None:
             print(f"mrviewer: script: closed after {viewer.frames} frames; GL resources released", flush=True)
     finally:
         wnd.close()

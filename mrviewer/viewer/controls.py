@@ -1,6 +1,9 @@
 """The viewer's controls: orbit and zoom speeds, the texture budget's range and the key help the
-panel shows (the bindings are :meth:`Viewer.on_unicode_char_entered
-<mrviewer.viewer.app.Viewer.on_unicode_char_entered>` and ``on_key_event``)."""
+panel shows (its modes are :mod:`mrviewer.modes`'s, in their cycling order; the bindings are
+:meth:`Viewer.on_unicode_char_entered <mrviewer.viewer.app.Viewer.on_unicode_char_entered>` and
+``on_key_event``, :mod:`mrviewer.viewer.input`)."""
+
+from ..modes import Blend, SamplingMode
 
 DEG_PER_PX = 0.4          # orbit speed
 ZOOM_PER_CLICK = 1.12     # wheel
@@ -11,11 +14,11 @@ KEY_HELP = [
     ("right/middle drag, shift+left", "pan"),
     ("wheel", "zoom"),
     ("arrows", "rotate by 5 degrees"),
-    ("1 / 2 / 3, m", "mode nb / ii / full, cycle"),
+    ("1 / 2 / 3, m", f"mode {' / '.join(SamplingMode.choices())}, cycle"),
     ("p / P, PgDn / PgUp", "next / previous preset"),
     ("+ / -", "texture budget x2 / /2 (re-pack)"),
     ("l", "shading on/off"),
-    ("b", "blend mode: composite, MIP, MinIP, average"),
+    ("b", f"blend mode: {', '.join(Blend.choices())}"),
     ("ctrl+left drag", "TF shift (horizontal) / scale (vertical); window/level for projections"),
     ("c / j", "reset the crop box / jitter on/off"),
     ("i", "interaction LOD on/off"),

@@ -1,8 +1,11 @@
 """The viewer's input: the window's event handlers (mouse, keys, typed characters, resize, close)
 and the key bindings, as a mixin of :class:`~mrviewer.viewer.app.Viewer`, whose actions they call.
-The script (:mod:`mrviewer.viewer.script`) drives the same handlers."""
+The script (:mod:`mrviewer.viewer.script`) drives the same handlers. The mixin owns no state of
+its own beyond the drag in progress (``_drag``, the Viewer's); it changes the other pieces through
+their methods."""
 from __future__ import annotations
 
+from ..modes import SamplingMode
 from .controls import DEG_PER_PX
 
 
@@ -78,7 +81,8 @@ class InputHandlers:
         if self.io.want_text_input:
             return
         actions = {
-            "1": lambda: self.set_mode("nb"), "2": lambda: self.set_mode("ii"), "3": lambda: self.set_mode("full"),
+            "1": lambda: self.set_mode(SamplingMode.NB), "2": lambda: self.set_mode(SamplingMode.II),
+            "3": lambda: self.set_mode(SamplingMode.FULL),
             "m": self.cycle_mode, "p": lambda: self.next_preset(1), "P": lambda: self.next_preset(-1),
             "+": lambda: self.change_budget(2.0), "=": lambda: self.change_budget(2.0),
             "-": lambda: self.change_budget(0.5), "_": lambda: self.change_budget(0.5),
@@ -95,16 +99,15 @@ class InputHandlers:
 
     def set_mpr(self, on: bool) -> None:
         """Show or hide the MPR slices (the 3-D view narrows or widens by their column)."""
-        self.mpr.shown = bool(on)
+        self.mpr.show(on)
         self.status("MPR slices " + ("on" if on else "off"))
 
     def _toggle_lod(self):
-        self.interaction_lod = not self.interaction_lod
-        self.status("interaction LOD " + ("on" if self.interaction_lod else "off"))
+        self.set_interaction_lod(not self.interaction_lod)
 
     def show_key_help(self, on: bool = True) -> None:
         """Open (or close) the panel's Keys section on the next frame."""
-        self.panel.keys_open = bool(on)
+        self.panel.open_keys(on)
 
     def _toggle_panel(self):
         self.show_panel = not self.show_panel

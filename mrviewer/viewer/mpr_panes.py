@@ -77,6 +77,10 @@ class MprState:
         self.mouse = (0.0, 0.0)
         self._drag = None                # ("cursor", plane) or ("window", x0, y0, window0)
 
+    def show(self, on: bool) -> None:
+        """Show (True) or hide the slices' column."""
+        self.shown = bool(on)
+
     # -- the cursor and the slices ---------------------------------------------------------------
     def cursor_voxel(self) -> np.ndarray:
         return self.axes.voxel(self.indices)

@@ -5,6 +5,7 @@ or two letters each, see that module), drawn each frame with Dear ImGui's foregr
 centred on each edge of the render area (window coordinates: the area is the window's left part,
 the panel on its right), white with a dark outline so they read over any background. Key ``o``
 and the panel's "labels (o)" checkbox toggle them; they are on by default.
+:class:`OrientationOverlay` owns only that switch; the labels are computed from the viewer's state.
 """
 from __future__ import annotations
 

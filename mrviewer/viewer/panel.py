@@ -1,7 +1,8 @@
 """The viewer's side panel (Dear ImGui), one method per section: volume and timing, transfer
 function, TF editor, sampling, texture budget, view; a one-line HUD when the panel is hidden.
 Also the layout helpers that keep every line inside the panel's width, the measure of it, and
-the TF editor's default value range."""
+the TF editor's default value range. The :class:`Panel` shows the viewer's state and calls its
+actions; it owns only its layout: the Keys section's open request and the width measure."""
 from __future__ import annotations
 
 import time
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..render.shaders import MODES
+from ..modes import SamplingMode
 from .controls import KEY_HELP
 
 
@@ -103,6 +104,10 @@ class Panel:
         self._fit_frame = None
         self.fit = None                    # this frame's panel layout against its width (see _fit_check)
         self.fit_worst = None              # the frame whose panel reached furthest past its width
+
+    def open_keys(self, on: bool = True) -> None:
+        """Open (or close) the Keys section on the next frame."""
+        self.keys_open = bool(on)
 
     def _fit_check(self, section: str) -> None:
         """Note how far the items drawn so far reach past the content region's right edge."""
@@ -212,10 +217,10 @@ class Panel:
         if imgui.collapsing_header("TF editor", imgui.TreeNodeFlags_.default_open):
             e = v.editor
             if imgui.radio_button("opacity points", e.target == "opacity"):
-                e.target, e.selected = "opacity", None
+                e.set_target("opacity")
             flow(toggle_w("colour points"))
             if imgui.radio_button("colour points", e.target == "color"):
-                e.target, e.selected = "color", None
+                e.set_target("color")
             avail = imgui.get_content_region_avail().x
             v.canvas.draw(max(100.0, avail), 130.0)
             room_for_label("range")
@@ -223,7 +228,7 @@ class Panel:
             changed, a, b = imgui.drag_float_range2("range", v.canvas.lo, v.canvas.hi,
                                                     max(1.0, (hi - lo) / 500), lo, hi, "%.0f", "%.0f")
             if changed and b > a:
-                v.canvas.lo, v.canvas.hi = a, b
+                v.canvas.set_range(a, b)
             if e.selected is not None:
                 pts = e.points()
                 if e.selected < len(pts):
@@ -244,11 +249,11 @@ class Panel:
         from imgui_bundle import imgui
         v = self.v
         imgui.separator_text("Sampling")
-        radio_row(MODES, v.mode, v.set_mode)
+        radio_row(SamplingMode.choices(), v.mode, v.set_mode)
         flow(toggle_w("interaction LOD"))
         changed, lod = imgui.checkbox("interaction LOD", v.interaction_lod)
         if changed:
-            v.interaction_lod = lod
+            v.set_interaction_lod(lod)
         room_for_label("step")
         changed, step = imgui.slider_float("step", v.step, 0.1, 2.0, "%.2f vox")
         if changed:

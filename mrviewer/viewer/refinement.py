@@ -2,6 +2,15 @@
 interaction-LOD refinement (:class:`Refiner`), and re-packing and re-LOD of the atlas
 (:class:`Repacker`).
 
+The :class:`Refiner` owns the colour targets, the image on screen and its key, the refinement in
+progress and the swaps since it was shown (:meth:`Refiner.swapped`). The :class:`Repacker` owns
+the re-pack schedule, the TF and budget packed, the view the levels were chosen for, and the
+versions of the atlas and the TF table the cached images are keyed on, with the last re-pack's
+time; other pieces tell it what changed (:meth:`Repacker.applied`, :meth:`Repacker.previewed`)
+and never write them. The LOD state itself is the render object's
+(:class:`mrviewer.preprocess.lod_state.LodState`, ``obj.state``): a re-pack is one change of it,
+uploaded by ``obj.apply``.
+
 Rendering policy (interaction LOD, as the thesis proposes):
 
 * the ray-cast image is cached; the window redraws only the image and the panel until
@@ -15,7 +24,7 @@ Rendering policy (interaction LOD, as the thesis proposes):
   shown when complete.
 
 Re-packing (TF or budget changes: LOD selection + packing with the cached pyramid + atlas
-upload) is incremental (``MultiResolutionObject(incremental=True)``, :func:`mrviewer.preprocess.packing.repack`):
+upload) is incremental (``PreprocessRequest(incremental=True)``, :func:`mrviewer.preprocess.packing.repack`):
 only the blocks whose visibility or level changed are packed and written into the atlas
 texture; a full re-pack when the atlas's free cells do not suffice. It runs synchronously on
 the main thread, after one frame that shows "re-packing...".
@@ -29,16 +38,19 @@ import math
 import time
 from dataclasses import replace
 
+from ..modes import LodStrategy, SamplingMode
+
 FAST_REPACK_S = 0.06      # re-pack on every TF drag move when the last re-pack was faster than this
 
 
-def render_settings(mode: str, step: float, shading: bool, background, lo: bool, jitter: bool = True):
+def render_settings(mode: SamplingMode, step: float, shading: bool, background, lo: bool, jitter: bool = True):
     """The ray caster's settings of a frame: ``mode`` at ``step``, or for a cheap interaction frame
-    (``lo``) ``nb`` (``full`` stays ``full``) at twice the step."""
+    (``lo``) the mode's :attr:`~mrviewer.modes.SamplingMode.interaction` mode at twice the step."""
     from ..render.raycast import RenderSettings
+    mode = SamplingMode.parse(mode)
     if lo:
-        mode = "full" if mode == "full" else "nb"
-        return RenderSettings(mode=mode, step=step * 2.0, shading=shading, background=background, jitter=jitter)
+        return RenderSettings(mode=mode.interaction, step=step * 2.0, shading=shading, background=background,
+                              jitter=jitter)
     return RenderSettings(mode=mode, step=step, shading=shading, background=background, jitter=jitter)
 
 
@@ -137,6 +149,10 @@ class Refiner:
             self.refined_info = f"{s.mode} {aw}x{ah} step {s.step:g}: {r.seconds * 1000:.0f} ms in {r.strips} strip(s)"
             self.refine = None
 
+    def swapped(self) -> None:
+        """The window swapped its buffers (the image shown has been on screen one more frame)."""
+        self.swaps_since_shown += 1
+
     def update(self, camera, area, keys, settings, interaction_lod: bool, interacting) -> None:
         """One frame's rendering towards ``keys`` (the cheap and the refined image's key):
         ``settings(lo)`` gives the render settings, ``interacting()`` whether the user interacts."""
@@ -163,7 +179,10 @@ class Refiner:
 class Repacker:
     """Re-packing of the viewer's :class:`~mrviewer.render.volume_object.MultiResolutionObject` on TF and budget
     changes (scheduled: run a frame later), on TF drags, and re-LOD on a settled view; and the
-    versions of the atlas and the TF table that the cached images are keyed on."""
+    versions of the atlas and the TF table that the cached images are keyed on.
+
+    It owns those versions and :attr:`last_repack`: a change made elsewhere (the blend mode, the
+    crop box, :mod:`mrviewer.viewer.scene`) is told to it through :meth:`applied` or :meth:`previewed`."""
 
     def __init__(self, obj, tf, budget, lod_key):
         self.obj = obj
@@ -176,22 +195,36 @@ class Repacker:
         self.job_announced = False
         self.last_repack = None            # (what, seconds)
 
+    # -- what changed: the one place the versions move --------------------------------------------
+    def applied(self, what: str, seconds: float) -> None:
+        """A change of the LOD state was uploaded (``what``, in ``seconds``): the atlas, the index
+        and the TF table or the blend uniforms may all have moved."""
+        self.last_repack = (what, seconds)
+        self.pack_version += 1
+        self.tf_version += 1
+
+    def previewed(self) -> None:
+        """Only what the shader reads besides the atlas moved (a TF table or a window previewed
+        while dragging): the images are out of date, the packed blocks are not."""
+        self.tf_version += 1
+
+    def relodded(self, view_key, seconds: float) -> None:
+        """The ``view`` LOD was chosen again for ``view_key`` (in ``seconds``) and uploaded."""
+        self.last_relod = seconds
+        self.lod_key = view_key
+        self.pack_version += 1
+
+    # -- re-packs -------------------------------------------------------------------------------
     def schedule(self, what: str) -> None:
         self.job = what
         self.job_announced = False
 
     def repack_now(self, what: str, tf, budget) -> None:
+        """Re-pack for ``tf`` and ``budget`` (one change of the LOD state) and upload it."""
         t0 = time.perf_counter()
-        if self.packed[0] is not tf:
-            self.obj.budget_mb = budget
-            self.obj.set_transfer_function(tf)
-        elif self.packed[1] != budget:
-            self.obj.set_budget(budget)
+        self.obj.apply(self.obj.state.change(tf=tf, budget_mb=budget))
         self.packed = (tf, budget)
-        dt = time.perf_counter() - t0
-        self.last_repack = (what, dt)
-        self.pack_version += 1
-        self.tf_version += 1
+        self.applied(what, time.perf_counter() - t0)
 
     def run_job(self, tf, budget) -> str | None:
         """The scheduled re-pack, for ``tf`` and ``budget``: what it re-packed, None when none ran."""
@@ -210,16 +243,14 @@ class Repacker:
             self.repack_now("transfer function (drag)", tf, budget)
         else:
             self.obj.preview_transfer_function(tf)
-            self.tf_version += 1
+            self.previewed()
 
     def relod_if_view_moved(self, camera, area, view_key, interacting: bool) -> bool:
         """On a settled view that differs from the one the ``view`` LOD was chosen for: choose the
         levels for this view and re-pack incrementally (only changed blocks are uploaded)."""
-        if self.obj.lod != "view" or interacting or view_key == self.lod_key:
+        if self.obj.lod != LodStrategy.VIEW or interacting or view_key == self.lod_key:
             return False
         t0 = time.perf_counter()
         self.obj.set_view(replace(camera), area)
-        self.last_relod = time.perf_counter() - t0
-        self.lod_key = view_key
-        self.pack_version += 1
+        self.relodded(view_key, time.perf_counter() - t0)
         return True

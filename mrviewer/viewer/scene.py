@@ -1,5 +1,10 @@
 """The viewer's clinical controls of the 3-D view: blend mode, crop box, jitter and the live TF shift.
 
+:class:`SceneControls` owns the blend mode picked, the crop sliders' positions, the jitter switch
+and the state of a ctrl-drag; what they change in the LOD state goes through the render object's
+setters, and the repacker is told (:meth:`mrviewer.viewer.refinement.Repacker.applied`), which owns
+the versions the cached images are keyed on.
+
 * **Blend mode** (key ``b`` cycles, or the panel's radio buttons): compositing, MIP, MinIP or the
   average (:mod:`mrviewer.projection`); a projection is grey through the volume's default window.
   The LOD is chosen again for the mode (:meth:`MultiResolutionObject.set_projection`).
@@ -19,7 +24,8 @@ from dataclasses import replace
 import numpy as np
 
 from ..crop import CropBox
-from ..projection import BLENDS, Projection
+from ..modes import Blend
+from ..projection import Projection
 
 #: Share of the TF editor's value range (the voxels' 0.1 to 99.9 percentiles) one pixel of horizontal
 #: ctrl-drag shifts the TF by.
@@ -32,7 +38,7 @@ AXES = ("R-L", "A-P", "I-S")
 class SceneControls:
     """Blend mode, crop box, jitter and the TF drag of a :class:`mrviewer.viewer.app.Viewer`."""
 
-    def __init__(self, viewer, *, blend: str = "composite", crop: CropBox | None = None, jitter: bool = True):
+    def __init__(self, viewer, *, blend: Blend = Blend.COMPOSITE, crop: CropBox | None = None, jitter: bool = True):
         self.v = viewer
         self.jitter = bool(jitter)
         self.crop_lo = [0.0, 0.0, 0.0]
@@ -44,30 +50,27 @@ class SceneControls:
             span = hi - lo
             self.crop_lo = [float(v) for v in np.clip((np.array(crop.lo) - lo) / span, 0, 1)]
             self.crop_hi = [float(v) for v in np.clip((np.array(crop.hi) - lo) / span, 0, 1)]
-        self.blend = blend
+        self.blend = Blend.parse(blend)
 
     # -- changes that re-pack --------------------------------------------------------------------
     def _changed(self, what: str, seconds: float) -> None:
-        r = self.v.repacker
-        r.last_repack = (what, seconds)
-        r.pack_version += 1
-        r.tf_version += 1
+        """A change of the LOD state was uploaded: the repacker moves its versions (it owns them)."""
+        self.v.repacker.applied(what, seconds)
         self.v.touch()
         self.v.status(f"{what} ({seconds * 1000:.0f} ms)")
 
-    def set_blend(self, blend: str) -> None:
+    def set_blend(self, blend: Blend | str) -> None:
         import time
-        if blend not in BLENDS:
-            raise ValueError(f"unknown blend mode {blend!r}; use one of {', '.join(BLENDS)}")
+        blend = Blend.parse(blend)
         t0 = time.perf_counter()
         self.blend = blend
-        self.v.obj.set_projection(Projection(blend) if blend != "composite" else None)
+        self.v.obj.set_projection(Projection(blend) if blend.is_projection else None)
         self._changed(f"blend {blend}" + (f", {self.v.obj.projection.window.describe()}"
                                           if self.v.obj.projection.is_projection else ""),
                       time.perf_counter() - t0)
 
     def cycle_blend(self) -> None:
-        self.set_blend(BLENDS[(BLENDS.index(self.blend) + 1) % len(BLENDS)])
+        self.set_blend(self.blend.next())
 
     def crop_box(self) -> CropBox | None:
         """The sliders' box, None when it is the whole volume."""
@@ -118,8 +121,8 @@ class SceneControls:
         shift, scale = self._shift_scale()
         obj = self.v.obj
         if obj.projection.is_projection:
-            obj.projection = replace(obj.projection, window=window.shifted(shift, scale))
-            self.v.repacker.tf_version += 1
+            _preview_projection(obj, replace(obj.projection, window=window.shifted(shift, scale)))
+            self.v.repacker.previewed()
             self.v.touch()
         else:
             self.v.apply_tf(base.shifted(shift, scale), final=False)
@@ -146,7 +149,7 @@ class SceneControls:
         from imgui_bundle import imgui
         from .panel import radio_row, room_for_label
         imgui.separator_text("Blend, crop")
-        radio_row(BLENDS, self.blend, self.set_blend)
+        radio_row(Blend.choices(), self.blend, self.set_blend)
         pr = self.v.obj.projection
         if pr.is_projection:
             imgui.text(f"window {pr.window.describe()} (ctrl+drag)")
@@ -170,7 +173,18 @@ class SceneControls:
             self.reset_crop()
 
     def state(self) -> dict:
-        return {"blend": self.blend, "jitter": self.jitter, "crop": [self.crop_lo, self.crop_hi],
+        return {"blend": self.blend.value, "jitter": self.jitter, "crop": [self.crop_lo, self.crop_hi],
                 "crop_box": None if self.v.obj.crop is None else [list(self.v.obj.crop.lo), list(self.v.obj.crop.hi)],
                 "window": None if not self.v.obj.projection.is_projection else
                 [self.v.obj.projection.window.level, self.v.obj.projection.window.width]}
+
+
+def _preview_projection(obj, projection: Projection) -> None:
+    """Draw ``obj`` with ``projection``'s window at once, no re-LOD: only the blend uniforms
+    (:meth:`~mrviewer.render.volume_object.VolumeRenderObject.blend_uniforms`) read it. The shown
+    change is swapped for a copy with that projection, at the same version, so the next change of
+    the LOD state (the drag's release, :meth:`SceneControls.end_tf_drag`) replaces it as usual.
+
+    The render object has a preview for the TF table (``preview_transfer_function``) but none for
+    the window yet; this stands in for one there."""
+    obj.change = replace(obj.change, projection=projection)

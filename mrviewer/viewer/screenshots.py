@@ -1,5 +1,6 @@
 """The viewer's screenshots: where they are written (``--screenshot-dir``), the pixels read back
-from a colour texture or the window's back buffer, and the PNG written."""
+from a colour texture or the window's back buffer, and the PNG written. Functions only: no state
+(the :class:`~mrviewer.viewer.app.Viewer` owns the screenshot folder and the pending window shot)."""
 from __future__ import annotations
 
 import time

@@ -1,5 +1,7 @@
 """Scripted input for ``mrviewer view --script FILE``: timed actions (JSON) that drive the viewer
-through the same handlers and actions as the window's input, for tests and demos."""
+through the same handlers and actions as the window's input, for tests and demos.
+:class:`Script` owns the checked actions and its place in them; ``mrviewer view`` loads it once
+(:meth:`Script.load`, before reading the volume) and passes it in the viewer's options."""
 from __future__ import annotations
 
 import json
@@ -177,7 +179,7 @@ class Script:
         yield from ()
 
     def _do_interaction_lod(self, v, arg):
-        v.interaction_lod = bool(arg)
+        v.set_interaction_lod(bool(arg))
         yield from ()
 
     def _do_reset(self, v, arg):
@@ -195,7 +197,7 @@ class Script:
         yield
 
     def _do_tf_target(self, v, arg):
-        v.editor.target = "color" if str(arg).startswith("colo") else "opacity"
+        v.editor.set_target("color" if str(arg).startswith("colo") else "opacity")
         yield from ()
 
     def _do_tf_drag(self, v, arg):

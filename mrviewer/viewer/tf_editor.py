@@ -9,12 +9,17 @@ Two parts:
   False while a point is dragged and True when the gesture ends (mouse release, a removal,
   a colour edit). The viewer previews non-final changes and re-packs on final ones. The
   mouse handlers of the imgui canvas and the viewer's ``--script`` both call these methods.
-* :func:`draw_tf_editor` -- the imgui canvas: the volume's histogram (log scale, grey bars),
+* :class:`TFCanvas` -- the imgui canvas: the volume's histogram (log scale, grey bars),
   the TF colour times opacity filled under the opacity curve, the curve and its points, and a
   colour strip with the colour points below.
 
 :class:`Histogram` holds the volume's value histogram once (fine bins over the full value
 range, from at most ~8 M voxels) and re-bins it for the editor's display range.
+
+What each owns: the model the TF being edited, the target (opacity or colour points), the
+selection and the gesture (:meth:`TFEditModel.reset` for a preset, :meth:`TFEditModel.show` for
+a TF the editing goes on from, :meth:`TFEditModel.set_target`); the canvas its display range
+(:meth:`TFCanvas.set_range`) and its cached columns. The viewer owns the TF it draws with.
 """
 from __future__ import annotations
 
@@ -95,6 +100,17 @@ class TFEditModel:
         self.selected = None
         self.dragging = False
         self._gesture_changed = False
+
+    def show(self, tf) -> None:
+        """A TF from outside that the editing goes on from (the TF's ctrl-drag shift): the
+        selection and any gesture stay."""
+        self.tf = tf
+
+    def set_target(self, target: str) -> None:
+        """Edit the ``"opacity"`` or the ``"color"`` points (the selection is dropped)."""
+        if target not in ("opacity", "color"):
+            raise ValueError(f"unknown TF editor target {target!r}; use opacity or color")
+        self.target, self.selected = target, None
 
     def points(self) -> np.ndarray:
         """(k, 2) ``(value, y)`` of the editable points: y = opacity, or 0 for colour points."""
@@ -212,6 +228,10 @@ class TFCanvas:
         self._mouse_gesture = False
         self._bars = None
         self._cols = None
+
+    def set_range(self, lo: float, hi: float) -> None:
+        """Show the values ``lo`` .. ``hi``."""
+        self.lo, self.hi = float(lo), float(hi)
 
     # value <-> x
     def _v2x(self, v, x0, w):

@@ -1,12 +1,15 @@
 """The viewer's window: the display check, the GL versions to ask for, opening a moderngl-window
 (pyglet) window, the imgui renderer that feeds the window's input to Dear ImGui, the pass that
-puts the ray-cast image into the window, and the X11 details (window id, XSync)."""
+puts the ray-cast image into the window, and the X11 details (window id, XSync). Functions and
+the :class:`Blit` pass (which owns its program); ``mrviewer view`` checks the display once, before
+reading the volume (:func:`check_display`)."""
 from __future__ import annotations
 
 import os
 import sys
 
 from ..errors import GLUnavailableError, InputError
+from ..modes import Backend
 
 NO_DISPLAY = ("no display: `mrviewer view` opens a window and needs a desktop session (DISPLAY and "
               "WAYLAND_DISPLAY are unset); render images headless with `mrviewer snapshot [PATH] -o OUT.png`")
@@ -19,10 +22,14 @@ def check_display() -> None:
         raise InputError(NO_DISPLAY)
 
 
-def window_gl_versions(backend: str = "auto") -> tuple:
-    """The GL versions to ask the window for, in order: 4.3 where the backend may be compute
-    (``auto`` falls back to 3.3, ``compute`` needs 4.3), 3.3 for ``fragment``."""
-    return {"auto": ((4, 3), (3, 3)), "compute": ((4, 3),), "fragment": ((3, 3),)}[backend]
+def window_gl_versions(backend: Backend | str = Backend.AUTO) -> tuple:
+    """The GL versions to ask the window for, in order (:attr:`mrviewer.modes.Backend.gl_versions`):
+    4.3 where the backend may be compute (``auto`` falls back to 3.3, ``compute`` needs 4.3), 3.3
+    for ``fragment``."""
+    try:
+        return Backend.parse(backend).gl_versions
+    except ValueError as exc:
+        raise InputError(f"--backend {backend}: {exc}") from None
 
 
 def open_window(size, title: str, gl_versions=((3, 3),)):
