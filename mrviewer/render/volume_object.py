@@ -214,6 +214,15 @@ class VolumeRenderObject:
         """
         self._upload_tf(tf)
 
+    def preview_projection(self, projection: Projection) -> None:
+        """Draw with ``projection``'s window at once, no re-LOD: only the blend uniforms read it.
+
+        The shown change is replaced by a copy with that projection at the same version, so the
+        state's next change (the viewer's drag release) replaces it as usual; block visibility and
+        the levels stay those of the last applied change meanwhile (as for
+        :meth:`preview_transfer_function`)."""
+        self.change = replace(self.change, projection=projection)
+
     # -- drawing ------------------------------------------------------------------------------
     def sampler_textures(self, mode: SamplingMode) -> dict:
         if SamplingMode.parse(mode).multiresolution:

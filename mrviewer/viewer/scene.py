@@ -121,7 +121,7 @@ class SceneControls:
         shift, scale = self._shift_scale()
         obj = self.v.obj
         if obj.projection.is_projection:
-            _preview_projection(obj, replace(obj.projection, window=window.shifted(shift, scale)))
+            obj.preview_projection(replace(obj.projection, window=window.shifted(shift, scale)))
             self.v.repacker.previewed()
             self.v.touch()
         else:
@@ -177,14 +177,3 @@ class SceneControls:
                 "crop_box": None if self.v.obj.crop is None else [list(self.v.obj.crop.lo), list(self.v.obj.crop.hi)],
                 "window": None if not self.v.obj.projection.is_projection else
                 [self.v.obj.projection.window.level, self.v.obj.projection.window.width]}
-
-
-def _preview_projection(obj, projection: Projection) -> None:
-    """Draw ``obj`` with ``projection``'s window at once, no re-LOD: only the blend uniforms
-    (:meth:`~mrviewer.render.volume_object.VolumeRenderObject.blend_uniforms`) read it. The shown
-    change is swapped for a copy with that projection, at the same version, so the next change of
-    the LOD state (the drag's release, :meth:`SceneControls.end_tf_drag`) replaces it as usual.
-
-    The render object has a preview for the TF table (``preview_transfer_function``) but none for
-    the window yet; this stands in for one there."""
-    obj.change = replace(obj.change, projection=projection)
