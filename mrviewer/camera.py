@@ -1,5 +1,9 @@
 """Orbit camera and the volume's geometry (conventions in docs/architecture.md).
 
+Owns :class:`Camera`, the orbit's parameters (azimuth, elevation, zoom, pan, field of view) in a plain
+dataclass that its holder changes (the viewer's, the snapshot's, the turntable's), and the matrices:
+:func:`model_matrix` (texture -> patient LPS mm), :func:`look_at`, :func:`perspective`.
+
 World space is patient space, LPS millimetres (+x left, +y posterior, +z superior). The
 rendered box is the volume's voxel grid placed by its affine: texture coordinate p in
 [0,1]^3 maps to voxel index ``p * dims - 0.5`` and on to world by the affine, so anisotropic

@@ -1,5 +1,7 @@
 """The colour bar: a legend of the transfer function (or grey-scale window) for a snapshot.
 
+Owns the legend's drawing and layout (:class:`Legend`, the pixel boxes); functions only, no state.
+
 The legend (:func:`legend`) is a strip of two plots over one value axis in the volume's unit
 (HU for CT), drawn with matplotlib's Agg backend (no display):
 

@@ -1,5 +1,8 @@
 """Write any readable volume as an OME-Zarr multiscale image, chunk by chunk (``mrviewer convert``).
 
+Owns the OME-Zarr layout mrviewer writes (:class:`Layout`) and the conversion's streaming and atomic write;
+mrviewer's reader of such stores is :mod:`mrviewer.reading.zarr_store`.
+
 The layout (issue 16's conventions: OME-NGFF 0.4, Zarr format 2):
 
 * one group; datasets ``"0"``, ``"1"``, ... with ``chunk``-voxel chunks on every axis (a multiple of

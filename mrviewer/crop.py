@@ -1,5 +1,8 @@
 """The crop box: a box in patient space (LPS mm) outside which nothing is rendered.
 
+Owns :class:`CropBox` (an immutable value; the LOD state holds the one in use,
+:class:`~mrviewer.preprocess.request.PreprocessRequest`'s ``crop``), its parsing and its block mask.
+
 A :class:`CropBox` is an axis-aligned box in patient coordinates, ``lo <= r <= hi`` (LPS mm:
 +x left, +y posterior, +z superior). It can be given in millimetres or as fractions of the
 volume's patient bounding box (:meth:`CropBox.from_fractions`: 0 is the right, anterior and

@@ -1,4 +1,8 @@
-"""Errors that the command line turns into one clear line on stderr and exit code 2."""
+"""Errors that the command line turns into one clear line on stderr and exit code 2.
+
+Owns the error types (:class:`InputError`, :class:`GLUnavailableError`) and the rule that a message is one
+printable line (:func:`printable`); a leaf, it imports nothing of mrviewer.
+"""
 from __future__ import annotations
 
 #: Longest message kept whole; longer ones keep their head and tail around an ellipsis.

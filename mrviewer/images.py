@@ -1,5 +1,7 @@
 """Writing rendered images through OpenImageIO: ``.png`` 8-bit RGBA, ``.exr`` float RGBA, ``.tif``.
 
+Owns the image files: the output-path checks, the atomic write and :func:`read_image`; no state.
+
 Writes go to a temporary file beside the target and are renamed into place, so a failed
 write leaves nothing half-written.
 """

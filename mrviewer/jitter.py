@@ -1,5 +1,7 @@
 """Ray-start jitter: a deterministic per-pixel offset of the sample lattice.
 
+Owns the Python side of the jitter hash (the GLSL side is ``glsl/jitter.glsl``); a leaf, no state.
+
 Samples on the lattice ``t = t_near + k dt`` of every ray start at the box's entry face; on a
 smooth surface the sample depth then varies slowly from pixel to pixel and the step quantizes it
 into concentric "wood-grain" rings (Scharsach 2005; Engel et al. 2006, Real-Time Volume Graphics,

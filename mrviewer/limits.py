@@ -1,6 +1,10 @@
 """Checks that keep a bad header from costing memory: sizes against the file and against the
 memory this process may still use, regular files only, and bounded decompression.
 
+Owns the memory and size checks every reader runs, the bounded decompression (:class:`CappedReader`,
+:func:`inflate_exact`) and :data:`SPACING_RANGE_MM`; a leaf below the readers and the CLI (it imports only
+:mod:`mrviewer.errors`).
+
 Every reader runs these *before* it allocates what a header declares: a 132-byte ``.nii.gz``
 that declares 1024^3 voxels, a ``CompressedDataSize`` of 100 GB or ``/dev/zero`` named
 ``.nrrd`` must end as one :class:`~mrviewer.errors.InputError` line, never as a

@@ -1,5 +1,7 @@
 """Image comparison metrics: PSNR and CIELUV colour difference (Delta E*uv).
 
+Owns the image metrics the quality tests and benchmarks report; a leaf, no state.
+
 Images are float RGB(A) in [0, 1], sRGB-encoded (what the ray caster writes to PNG). CIELUV
 follows CIE 15 with the D65 white point; Delta E*uv is the Euclidean distance in L*u*v*
 (about 1 is a just-noticeable difference, 6 a clearly visible one).

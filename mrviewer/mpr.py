@@ -1,5 +1,8 @@
 """Multiplanar reformatting (MPR): axial, coronal and sagittal slices of the full-resolution volume.
 
+Owns the slice geometry (:class:`PatientAxes`, :class:`SliceGeometry`: immutable values) and the slice
+images; no GL and no state (the viewer's panes, :mod:`mrviewer.viewer.mpr_panes`, hold the cursor).
+
 The slices come from :attr:`Volume.voxels` itself (never from the LOD atlas, which is for 3-D).
 The planes are *patient* planes: each voxel axis is matched to the patient axis (LPS: +x left,
 +y posterior, +z superior) its affine column points along (:func:`patient_axes`), so whatever

@@ -1,5 +1,8 @@
 """Orientation labels: which patient direction each edge of the image points to.
 
+Owns the edge labels (:class:`EdgeLabels`, a value computed from the camera) and their drawing into an
+image; no state.
+
 World space is patient space, LPS millimetres (:mod:`mrviewer.camera`): +x is the patient's
 left (L, its opposite R), +y posterior (P / A), +z superior (S / I). The camera's view matrix
 (:meth:`mrviewer.camera.Camera.matrices`) has the screen's right vector ``r`` and up vector ``u``

@@ -1,5 +1,9 @@
 """Blend modes: compositing and the three projections (MIP, MinIP, average).
 
+Owns :class:`Projection` (the blend mode with its window and colours: an immutable value, held by the LOD
+state's request) and the projections' classification; the blend modes themselves are
+:class:`mrviewer.modes.Blend`.
+
 ``composite``
     Front-to-back emission-absorption compositing through the TF (thesis eq. 2.5-2.6).
 ``mip``

@@ -1,6 +1,9 @@
 """The pixel rays of an orbit camera through the volume box in texture space, shared by the reference ray
 caster (:mod:`mrviewer.reference`) and the LOD's visibility march (:mod:`mrviewer.preprocess.lod.visibility`).
 
+Owns the ray set-up both share (:func:`make_rays`, :func:`intersect_unit_box`); a leaf above
+:mod:`mrviewer.camera`, no state.
+
 One ray per pixel centre, NDC ``x = (i + 0.5) / W * 2 - 1`` (and ``y`` likewise from the bottom row), from the
 near plane (NDC z = -1) toward the far plane (z = +1), with the camera matrices of :mod:`mrviewer.camera`; in
 texture space a ray is ``p(t) = o_tex + t * d_tex``, ``t`` in millimetres along the normalized world (patient

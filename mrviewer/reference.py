@@ -1,5 +1,8 @@
 """A small, independent numpy ray caster: the ground truth for the GL ``full`` mode.
 
+Owns the reference render (:func:`render_reference`) and the per-block contributions the LOD benchmarks
+compare with; test ground truth, so nothing in reading or preprocess imports it.
+
 No GL, no textures, no lookup table: everything in float64 from the definitions.
 
 * Camera and geometry from :mod:`mrviewer.camera` (``model_matrix``, ``Camera.matrices``), the rays

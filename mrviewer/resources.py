@@ -1,5 +1,7 @@
 """Locate the package's data folders (``glsl/`` and ``presets/``).
 
+Owns where the data folders are; no state.
+
 In a wheel they are installed as ``mrviewer/glsl`` and ``mrviewer/presets`` (see the
 ``package-dir`` mapping in pyproject.toml); in a source checkout or an editable install
 they are the top-level ``glsl/`` and ``presets/`` folders beside ``mrviewer/``.

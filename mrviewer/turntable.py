@@ -1,5 +1,8 @@
 """Turntable: N frames around the volume, written as an ``.mp4`` or as a folder of PNGs.
 
+Owns the frames' cameras, their rendering loop and the video / PNG writing with its :class:`TurntableStats`;
+the render object and ray caster are the caller's.
+
 Frame ``k`` of ``N`` looks from azimuth ``a0 + 360° k / N`` (``a0`` the start camera's), with the
 start camera's elevation, zoom and pan, so frame 0 is the start view and frame N would repeat
 it. Every frame is rendered with the interaction-free full-quality path

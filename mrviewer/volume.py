@@ -1,5 +1,8 @@
 """The Volume dataclass: voxels plus the geometry and units they are measured in.
 
+Owns :class:`Volume` (voxels, spacing, affine, modality, unit, notes: written by the readers, read by every
+later stage) and the slab helpers; a leaf.
+
 Conventions (docs/architecture.md):
 
 * ``voxels`` is indexed ``[z, y, x]`` (slice, row, column): a numpy array in memory, or an

@@ -1,5 +1,7 @@
 """Window/level: the grey-scale mapping of the slice views and the projection blend modes.
 
+Owns :class:`Window` (an immutable value) and the default window; no state.
+
 A window of centre ``level`` and ``width`` maps a value ``v`` to the grey ``g`` in [0, 1],
 
     g = clip((v - (level - width / 2)) / width, 0, 1),

@@ -1,5 +1,8 @@
 """Command line: ``mrviewer info | presets | preprocess | snapshot | view | cache``.
 
+Owns the parser (:func:`build_parser`: the sub-commands and their options) and :func:`main`, the one place
+where an error becomes the one-line message and the exit status.
+
 Every user error (:class:`mrviewer.errors.InputError`) ends as one line on stderr,
 ``mrviewer: error: ...``, and exit status 2, without a traceback.
 

@@ -1,4 +1,8 @@
-"""The command line's argument types and shared option groups (one-line argparse errors)."""
+"""The command line's argument types and shared option groups (one-line argparse errors).
+
+Owns the argument types (budget, block size, size, colour, slice, frames...) and the option groups the
+sub-commands share; their choices are :mod:`mrviewer.modes`'s. No state.
+"""
 from __future__ import annotations
 
 import argparse

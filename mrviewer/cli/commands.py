@@ -1,4 +1,8 @@
-"""``mrviewer info | presets | preprocess | view | cache``."""
+"""``mrviewer info | presets | preprocess | view | cache``.
+
+Owns those sub-commands' runs: what each prints and its exit status (``snapshot`` is :mod:`.snapshot`'s,
+``convert`` :mod:`.convert`'s). ``view`` builds the viewer's options once here.
+"""
 from __future__ import annotations
 
 import sys

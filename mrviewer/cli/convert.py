@@ -1,4 +1,7 @@
-"""``mrviewer convert PATH OUT.zarr``: any readable volume as an OME-Zarr multiscale image (:mod:`mrviewer.convert`)."""
+"""``mrviewer convert PATH OUT.zarr``: any readable volume as an OME-Zarr multiscale image (:mod:`mrviewer.convert`).
+
+Owns the sub-command's options and its report; the conversion itself is :mod:`mrviewer.convert`'s.
+"""
 from __future__ import annotations
 
 import argparse

@@ -1,5 +1,11 @@
 """What the options make of a volume: the reading, the TF (``--preset``, ``--tf-shift/--tf-scale``),
-the blend mode with its window and the crop box."""
+the blend mode with its window and the crop box.
+
+Owns the translation of parsed options into the library's values -- the Volume, the TF, the
+:class:`~mrviewer.projection.Projection`, the :class:`~mrviewer.crop.CropBox` and the
+:class:`~mrviewer.preprocess.request.PreprocessRequest` (:func:`request_of`) -- built the same way for every
+sub-command. No state.
+"""
 from __future__ import annotations
 
 import sys

@@ -1,4 +1,8 @@
-"""``mrviewer snapshot``: one render (or an MPR slice, or a turntable) headless, to an image file."""
+"""``mrviewer snapshot``: one render (or an MPR slice, or a turntable) headless, to an image file.
+
+Owns the snapshot's run: the context, ray caster and render object it creates and releases, the decorations
+(labels, legend), the output checks and the backend's one-line description.
+"""
 from __future__ import annotations
 
 import sys

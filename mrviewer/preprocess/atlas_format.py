@@ -1,5 +1,7 @@
 """The atlas and index format: the leaf module that packing and LOD selection share.
 
+Owns the index entry's bit layout and the atlas's dimensions; no state.
+
 The atlas is a grid of ``block_size^3``-texel slots (:func:`atlas_dims` chooses its size);
 the index has one ``uint16`` RGBA texel per block: the atlas origin (x, y, z) in texels and a
 fourth word whose low byte is the level (:data:`INDEX_INVISIBLE` for invisible blocks), whose

@@ -1,5 +1,8 @@
 """Flat multi-resolution blocking: 16^3 blocks, a per-block resolution pyramid, block meta-data.
 
+Owns :class:`BlockPyramid` (the TF-independent result: levels >= 1, block min/max/mean, binary histograms
+and, once built, the LOD statistics) and the block order and grid every other module uses.
+
 The volume is cut into a flat grid of cubic blocks of ``block_size`` voxels per edge (16 by
 default, any power of two >= 2). Every block gets its own resolution pyramid by 2x2x2
 averaging, independently of its neighbours (flat blocking, no global octree): level ``l``

@@ -1,5 +1,8 @@
 """The brick stores in the cache: when a volume goes to one, finding, opening or building it.
 
+Owns the decision (:func:`brick_store_bytes`, 1 GiB by default) and the cache policy of a brick store: a
+hit, a rebuild, a store for this run only in $TMPDIR.
+
 The store's format, writer and reader are :mod:`mrviewer.preprocess.brick_store`; the cache's view of the
 stores (its info, eviction and clearing) is :mod:`mrviewer.preprocess.cache_folder`'s scan.
 """

@@ -1,5 +1,8 @@
 """The Zarr brick store: the TF-independent pre-processing of a large volume on disk (issue 16, point 3).
 
+Owns the brick store's on-disk format, its writer (:class:`BrickCollector`, :func:`build_brick_store`) and
+its checked reader (:func:`open_brick_store`).
+
 The cache entry of a volume larger than :func:`mrviewer.preprocess.brick_cache.brick_store_bytes` (the ``.npz`` entry of
 :mod:`mrviewer.preprocess.cache` would be read whole): one Zarr format 3 group, ``<key[:32]>.zarr`` in the
 cache's ``bricks`` folder.

@@ -1,5 +1,9 @@
 """Fingerprint cache of the TF-independent pre-processing (thesis section 5.2).
 
+Owns the ``.npz`` cache: the fingerprint key, saving, loading, the size limit and LRU eviction, ``info`` and
+``clear`` (the folder's names and scan are :mod:`.cache_folder`'s, an entry's contents
+:mod:`.cache_entry`'s).
+
 The block pyramid (levels >= 1) and the block meta-data are written once per volume and
 loaded on later runs; LOD selection and packing depend on the TF and are recomputed.
 

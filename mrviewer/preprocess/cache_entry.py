@@ -1,5 +1,8 @@
 """One entry of the fingerprint cache (:mod:`mrviewer.preprocess.cache`): what it holds and how it is checked.
 
+Owns an entry's contents and the manifest's rules (:data:`MANIFEST_FIELDS`, :func:`validate_manifest`,
+:class:`BadEntry`), which the brick stores' manifests follow too.
+
 An entry is an uncompressed ``.npz`` of the pyramid's arrays (:func:`entry_arrays`) and a JSON
 manifest (:func:`manifest_digest` seals it). :func:`read_entry` turns an opened entry back into a
 :class:`~mrviewer.preprocess.blocking.BlockPyramid` only when the bytes *and* the manifest are right (the

@@ -1,6 +1,8 @@
 """The pre-processing cache's folder: where it is, what its files are named, the one scan of it and the
 removal of an entry, and the error of a write that failed.
 
+Owns the cache folder's location, file-name patterns, scan and removals, and :class:`CacheWriteError`.
+
 What both kinds of entry share: the ``.npz`` entries of :mod:`mrviewer.preprocess.cache` (``<key[:32]>.npz``,
 temporary files ``.tmp-*.npz``) and the Zarr brick stores of :mod:`mrviewer.preprocess.brick_store`
 (``bricks/<key[:32]>.zarr``, temporary folders ``bricks/.tmp-*.zarr``). The cache's info, eviction and

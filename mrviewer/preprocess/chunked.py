@@ -1,5 +1,8 @@
 """The TF-independent pre-processing of a volume per chunk on a Dask array (out of core).
 
+Owns the per-chunk build (:func:`build_pyramid_chunked`) and the in-memory collector of its results
+(:class:`ChunkCollector`); the Dask plumbing is :mod:`.dask_runner`'s.
+
 :func:`build_pyramid_chunked` gives the same :class:`~mrviewer.preprocess.blocking.BlockPyramid`
 as :func:`~mrviewer.preprocess.blocking.build_pyramid` followed by
 :func:`~mrviewer.preprocess.pipeline.add_distortion_stats`, bit for bit, for a volume that does not

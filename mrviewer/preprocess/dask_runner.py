@@ -1,5 +1,8 @@
 """Dask plumbing of the out-of-core pre-processing: the volume as a Dask array, the scheduler, per-chunk runs.
 
+Owns the Dask side (the array, the scheduler, per-chunk runs and their progress); it knows nothing of
+blocks.
+
 * :func:`as_dask`: a [z, y, x] source (numpy array, ``numpy.memmap``, ``zarr.Array``, dask array, any
   array-like) as a ``dask.array`` with chunks of a given edge (``from_zarr`` then ``rechunk`` for Zarr,
   whose own chunks may be small and unaligned; ``from_array`` otherwise).

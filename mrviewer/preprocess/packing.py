@@ -1,5 +1,8 @@
 """Packing: the chosen blocks, at their levels, into one 3-D atlas texture plus an index.
 
+Owns :class:`Atlas` (the atlas texels, the index and the block means, on the CPU) and the packing
+(:func:`pack`, incremental :func:`repack`); the format it writes is :mod:`.atlas_format`'s.
+
 Adaptive texture maps (Kraus & Ertl 2002), as in Towfeek (2007) section 3.4. The atlas
 is a grid of *slots* of ``block_size^3`` texels. Blocks are placed largest first, one after
 the other; a block of edge ``s`` takes the next free cell of a slot subdivided into

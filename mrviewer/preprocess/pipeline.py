@@ -1,5 +1,9 @@
 """The pre-processing pipeline end to end: Volume + TF + budget -> pyramid, LOD, atlas.
 
+Owns :class:`Preprocessed` (pyramid, atlas, LOD report, timings, cache status), the run end to end
+(:func:`preprocess`) and the re-pack policy after a change (:func:`update`); the state between changes is
+:class:`mrviewer.preprocess.lod_state.LodState`'s.
+
 Thesis Table 5.1 timings are measured here: ``metadata`` (blocking, pyramid, block
 statistics, histograms, or the cache load), ``pack`` (LOD selection and packing).
 

@@ -1,5 +1,7 @@
 """What one pre-processing run needs, besides the volume, the TF and the budget: the request.
 
+Owns :class:`PreprocessRequest` and :class:`LevelChoice`, immutable values changed by ``replace``.
+
 :class:`PreprocessRequest` gathers what used to ride along as 11 to 17 loose arguments from the
 CLI to the upload: the LOD strategy (resolved once, :meth:`PreprocessRequest.resolved`), the
 view, the blend mode, the region (the crop box), the block size, the levels (the thesis's LOD,

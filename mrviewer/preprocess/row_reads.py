@@ -1,5 +1,7 @@
 """Bounded reads of the pyramid's big arrays, which may live on disk (issue 16, point 4).
 
+Owns the read bound (:data:`MAX_READ_ENTRIES`) and the bounded reads; no state.
+
 A pyramid opened from a brick store keeps its large per-block arrays -- the levels
 (n_blocks, s, s, s), the binary histograms (n_blocks, 128) and the distortion statistics' CSR
 entries (``pair``, ``count``, ``cell_bin``, ``cell_count``) -- as array-likes read by slicing

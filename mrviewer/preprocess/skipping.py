@@ -1,5 +1,7 @@
 """Empty-space skipping: which invisible blocks a ray may jump over whole.
 
+Owns the skip-whole rule and its flag (:func:`skippable_blocks`, :data:`INDEX_SKIP_WHOLE`); no state.
+
 Every sampling mode skips the *interior* of an invisible block (the block shrunk by half a
 voxel): no sample there can have a non-zero opacity. Its half-voxel face shell is another
 matter: there ``full`` interpolates the neighbours' voxels and II blends the neighbours' NB

@@ -1,5 +1,7 @@
 """The texel encoding of the atlas and of the single-resolution volume texture.
 
+Owns :class:`TexelEncoding` (an immutable value, fixed per volume by the LOD state).
+
 Integer data is stored as ``v - vmin`` in 16-bit (8-bit for uint8) normalized texels when the
 range fits, otherwise rescaled; :func:`value_scale` turns a fetched texel into the normalized
 value ``u = (v - vmin) / (vmax - vmin)`` that indexes the TF table. Pure functions over numpy

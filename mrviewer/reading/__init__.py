@@ -1,5 +1,9 @@
 """Read CT/MR volumes into a :class:`mrviewer.volume.Volume`.
 
+The package owns turning a source into a :class:`~mrviewer.volume.Volume` (:func:`read_volume`,
+:func:`describe`, the sample paths); it holds no state and never imports :mod:`mrviewer.cli`,
+:mod:`mrviewer.render`, :mod:`mrviewer.viewer` or :mod:`mrviewer.reference` (tests/test_layering.py).
+
 Supported sources (:func:`read_volume`):
 
 * a DICOM folder (pydicom): one series, sorted by position along the slice normal,

@@ -1,6 +1,8 @@
 """``.npy`` files (numpy's own header reader, checked before ``np.load``), numpy arrays ``[z, y, x]``
 and ``pyvista.ImageData`` (pyvista / VTK) as volumes; world space taken as LPS.
 
+Owns those three sources' reading into a Volume; no state.
+
 A ``.npy`` file of more than :func:`.checks.mmap_threshold` bytes of an integer, bool (seen as uint8)
 or float32 type is memory-mapped (``np.load(mmap_mode="r")``), not read (but for the few z-slices of the
 modality guess, :func:`.checks.sampled_min`); other types are read as before.

@@ -1,5 +1,7 @@
 """Checks and helpers that every reader of :mod:`mrviewer.reading` shares (no format, no reader library).
 
+Owns the checks and notes every format's reader shares; no state.
+
 Sizes and spacings refused before anything is allocated, the final
 :class:`~mrviewer.volume.Volume` (dtype, geometry, modality guess), exact integer rescaling,
 library warnings and log lines (nibabel, pydicom, pynrrd, VTK, ...) kept as notes, never on

@@ -1,5 +1,8 @@
 """DICOM folders and files (pydicom): header scan, series choice, stacking the slices, per-slice
-rescale to the modality unit. The slice geometry (sorting, resampling) is in :mod:`.dicom_geometry`."""
+rescale to the modality unit. The slice geometry (sorting, resampling) is in :mod:`.dicom_geometry`.
+
+Owns DICOM's reading (:func:`read_dicom_dir`, :func:`read_dicom_file`); no state.
+"""
 from __future__ import annotations
 
 from pathlib import Path

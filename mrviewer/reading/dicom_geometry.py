@@ -1,5 +1,8 @@
 """DICOM slice geometry (numpy): slices sorted along the slice normal, a misplaced end slice dropped,
-the regular orthogonal grid, and the resampling of gantry tilt, missing slices and uneven gaps onto it."""
+the regular orthogonal grid, and the resampling of gantry tilt, missing slices and uneven gaps onto it.
+
+Owns the series' geometry and its resampling; no state.
+"""
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,8 @@
 """MetaImage ``.mha`` / ``.mhd`` (ITK MetaIO), read by a hand-written header parser (no library) so
-that sizes are checked before anything is allocated."""
+that sizes are checked before anything is allocated.
+
+Owns MetaImage's header parser and reading (:func:`read_metaimage`); no state.
+"""
 from __future__ import annotations
 
 import os

@@ -1,6 +1,8 @@
 """NIfTI ``.nii`` / ``.nii.gz`` (nibabel for the header and affine; the voxels read here, sizes
 checked first), RAS turned into LPS.
 
+Owns NIfTI's reading (:func:`read_nifti`); no state.
+
 An uncompressed ``.nii`` whose first volume holds more than :func:`.checks.mmap_threshold` bytes is
 memory-mapped (``numpy.memmap``, nothing read) when its stored values are the values: no scl_slope /
 scl_inter to apply (slope 1 and intercept 0, or unset) and an integer or float32 type; the modality is

@@ -1,5 +1,8 @@
 """NRRD ``.nrrd`` / ``.nhdr`` (pynrrd for the header and ASCII data; raw and compressed data read
-here, sizes checked first), with detached data files."""
+here, sizes checked first), with detached data files.
+
+Owns NRRD's reading (:func:`read_nrrd`); no state.
+"""
 from __future__ import annotations
 
 import os

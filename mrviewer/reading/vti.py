@@ -1,5 +1,8 @@
 """VTK XML ImageData ``.vti``: the XML header is checked here (sizes, types, block headers), then
-VTK (``vtkXMLImageDataReader``, wrapped by pyvista) reads the file."""
+VTK (``vtkXMLImageDataReader``, wrapped by pyvista) reads the file.
+
+Owns the ``.vti`` header check and reading (:func:`read_vti`); no state.
+"""
 from __future__ import annotations
 
 import os

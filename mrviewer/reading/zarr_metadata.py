@@ -1,5 +1,7 @@
 """Zarr and OME-NGFF metadata: the JSON documents of a store read and checked, before zarr opens anything.
 
+Owns the metadata's parsing and checks (:class:`ZarrNode`, :func:`read_node`, ...); no state.
+
 Pure JSON and numpy (no zarr import): which files make a folder a Zarr node (format 2 ``.zgroup`` /
 ``.zarray`` / ``.zattrs``, format 3 ``zarr.json``), the OME-NGFF 0.4/0.5 ``multiscales`` (axes,
 datasets, ``coordinateTransformations`` composed as world = S * index + T), mrviewer's own attributes,

@@ -1,5 +1,8 @@
 """Zarr stores as lazy volumes (zarr 3): OME-Zarr multiscale images and plain 3-D Zarr arrays.
 
+Owns the lazy voxels of a store (:class:`StoreArray`, :class:`StoreView`, whose reads raise one InputError)
+and :func:`read_zarr`; the metadata is :mod:`.zarr_metadata`'s.
+
 What is read (:func:`read_zarr`)
 --------------------------------
 * An **OME-NGFF multiscale image** group: version 0.4 (Zarr format 2, ``.zattrs["multiscales"]``) or

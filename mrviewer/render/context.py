@@ -1,4 +1,8 @@
-"""OpenGL contexts: EGL headless through moderngl (Mesa llvmpipe on CPUs, the vendor's driver on GPUs)."""
+"""OpenGL contexts: EGL headless through moderngl (Mesa llvmpipe on CPUs, the vendor's driver on GPUs).
+
+Owns creating a context (:func:`create_context`, asking for GL 4.3 then 3.3) and describing it
+(:func:`gl_info`); the caller owns and releases the context.
+"""
 from __future__ import annotations
 
 from ..errors import GLUnavailableError

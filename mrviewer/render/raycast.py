@@ -1,5 +1,9 @@
 """The RayCaster: the GL program that draws a VolumeRenderObject or a MultiResolutionObject.
 
+The :class:`RayCaster` owns its programs (one per sampling mode), their vertex arrays and its render target,
+and releases them; :class:`RenderSettings` is the per-render value (mode, step, shading, blend,
+background...). It draws any render object and holds none.
+
 One full-screen pass of the GLSL 3.3 fragment shader (``backend='fragment'``, the thesis's
 design), or the same GLSL as a 4.3 compute shader (``backend='compute'``, much faster on
 datacenter GPUs, which shade fragments on a small part of the chip). ``render`` returns an

@@ -1,5 +1,7 @@
 """Shader composition: a tiny ``#include`` step over the files in ``glsl/``.
 
+Owns the include step and the sources of a ray-cast program (:func:`raycast_sources`); no state.
+
 ``#include "file.glsl"`` is replaced by the file's text, recursively, in place. Each file is
 inlined at most once (include guards are implicit): a repeated include becomes a one-line
 marker comment, so a file may name every file it uses whatever the includer already pulled in.

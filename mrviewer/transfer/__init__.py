@@ -1,5 +1,8 @@
 """Transfer functions (TFs): control points over the value axis, baked lookup tables, visibility.
 
+The package owns the TF as a value: a :class:`TransferFunction`'s points are read-only and a change makes a
+new one; whoever draws holds the one in use (the LOD state, the viewer).
+
 :mod:`mrviewer.transfer.model` holds the :class:`TransferFunction` model (evaluation, LUT baking,
 eq. 3.1's :func:`correct_opacity`, exact opacity > 0 intervals, block visibility, the TF's binary
 histogram); :mod:`mrviewer.transfer.bins` the value-to-bin mapping it shares with the block

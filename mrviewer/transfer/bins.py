@@ -1,5 +1,8 @@
 """The bin mapping shared by the TF's opaque bins and the block histograms
-(:meth:`mrviewer.transfer.model.TransferFunction.opaque_bins`, :mod:`mrviewer.preprocess.blocking`)."""
+(:meth:`mrviewer.transfer.model.TransferFunction.opaque_bins`, :mod:`mrviewer.preprocess.blocking`).
+
+Owns :func:`bin_index`, the one definition of a value's bin; no state.
+"""
 from __future__ import annotations
 
 import math

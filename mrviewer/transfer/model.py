@@ -1,5 +1,8 @@
 """The :class:`TransferFunction` model: control points, evaluation, baked LUTs, visibility, eq. 3.1.
 
+Owns :class:`TransferFunction` (a value: read-only points, new ones by ``dataclasses.replace`` or
+:meth:`~TransferFunction.shifted`) and :func:`correct_opacity`.
+
 A :class:`TransferFunction` maps a scalar value (HU for CT, the scanner's unit for MR) to colour
 and opacity by piecewise-linear interpolation between control points, colour and opacity each
 with their own points (as VTK and 3D Slicer do), clamped to the end points beyond the ends.

@@ -1,4 +1,7 @@
-"""Piecewise-linear evaluation and control-point / number validation behind :mod:`mrviewer.transfer.model`."""
+"""Piecewise-linear evaluation and control-point / number validation behind :mod:`mrviewer.transfer.model`.
+
+Owns the control-point and JSON-number checks and :func:`interp_right`; no state.
+"""
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,7 @@
 """The preset library: mrviewer's JSON presets in ``presets/`` and 3D Slicer's XML presets.
 
+Owns the preset names and files (JSON and Slicer's XML) and their loading; no state.
+
 ``presets/NAME.json`` (format in ``presets/README.md``) and 3D Slicer's
 ``presets/slicer_volume_rendering_presets.xml``; :func:`load_preset` finds either by name,
 :func:`list_presets` lists them. The TFs are :class:`~mrviewer.transfer.model.TransferFunction`.

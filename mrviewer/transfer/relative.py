@@ -1,5 +1,7 @@
 """Volume-relative transfer functions: presets defined on the volume's own intensity distribution.
 
+Owns :class:`ForegroundAnchors` and the resolution of a relative TF for a volume (:func:`resolve_for`).
+
 MR has no absolute unit: the same tissue is 40 on one scanner and 900 on another, so a preset in
 fixed values (3D Slicer's ``MR-Default`` ramps in from 20) puts one series' background inside its
 opacity ramp and another's tissue below it. A *relative* TF (``values == "foreground"``; in JSON

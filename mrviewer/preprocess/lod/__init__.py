@@ -1,5 +1,8 @@
 """Level of detail: which resolution each block gets under the texture budget.
 
+The package owns the choice of levels (a pure function of the pyramid, the TF, the budget and the request);
+the chosen levels are held by :class:`mrviewer.preprocess.lod_state.LodState`.
+
 * :mod:`.report` -- the LOD report (blocks per level, reduction) and level arithmetic;
 * :mod:`.thesis` -- the thesis's selection by shared histogram bins (Towfeek 2007, 3.3);
 * :mod:`.statistics` -- the TF-independent statistics, built once per volume and cached;

@@ -1,5 +1,8 @@
 """Levels per block under a voxel budget: minimise the summed cost (issue 13, point 4).
 
+Owns the allocation (:func:`allocate`, its :class:`AllocationInfo` report and the hull steps); it knows
+costs and voxels, not what the costs measure. No state.
+
 Given a cost table ``cost[b, l]`` (the image error of block ``b`` at level ``l``, e.g. the
 visibility-weighted TF-space distortion ``W[b] * D[b, l]``; Ljung et al. 2004) and the voxels
 of level ``l``, ``(block_size >> l)^3``, choose one level per visible block that minimises

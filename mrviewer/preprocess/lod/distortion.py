@@ -1,5 +1,8 @@
 """TF-space distortion of every block at every level: the table D[b, l] (Ljung et al. 2004).
 
+Owns D[b, l] per TF (:func:`distortion_table`, :func:`exact_distortion`); the TF-independent statistics it
+reads are :mod:`.statistics`'. No state.
+
 Definition (DESIGN.md, "Beyond the thesis"; Ljung, Lundstrom, Ynnerman 2004, "Transfer function
 based adaptive decompression for volume rendering of large medical data sets", section 3)::
 

@@ -1,5 +1,7 @@
 """LOD costs for the maximum and minimum intensity projections: the loss of a block's extremum.
 
+Owns the MIP / MinIP costs (:func:`extremum_costs`); no state.
+
 A MIP shows, on each ray, the largest value the ray meets; a thin bright vessel decides the
 pixels it crosses through its peak value. Averaging a block down the pyramid lowers that peak
 (a vessel one voxel wide keeps about an eighth of its contrast per level), which the TF-weighted

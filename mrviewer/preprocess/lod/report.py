@@ -1,4 +1,8 @@
-"""The LOD report (what the thesis's Table 5.2 reports) and level arithmetic shared by every strategy."""
+"""The LOD report (what the thesis's Table 5.2 reports) and level arithmetic shared by every strategy.
+
+Owns :class:`LodReport` and the level arithmetic (:func:`level_voxels`, :func:`relevel`,
+:func:`budget_texels`).
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace

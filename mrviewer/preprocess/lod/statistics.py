@@ -1,5 +1,8 @@
 """The TF-independent statistics of a volume's block pyramid, built once and cached with it.
 
+Owns :class:`DistortionStats` (kept on the pyramid and cached with it), its building per block row and the
+bins and reconstructions it is defined by.
+
 Everything the level of detail needs to know about the data before a transfer function is
 chosen (DESIGN.md, "Beyond the thesis"); a TF then turns them into the distortion table
 (:func:`mrviewer.preprocess.lod.distortion.distortion_table`) and the cells' extinction

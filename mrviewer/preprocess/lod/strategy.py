@@ -1,5 +1,9 @@
 """The three LOD strategies and the one entry point that runs them.
 
+Owns :class:`View` (the camera and viewport the ``view`` LOD was chosen for, an immutable value) and
+:func:`select_levels`, the one entry point; the memo of a TF's costs that it fills is the caller's
+(:attr:`mrviewer.preprocess.lod_state.LodState.memo`).
+
 * ``thesis`` -- the thesis's selection (:mod:`.thesis`): blocks lowered by the number of
   histogram bins they share with the TF's opaque bins (Towfeek 2007, section 3.3). Kept as
   the thesis's reproduction.

@@ -1,5 +1,7 @@
 """The thesis's level-of-detail selection under a texture budget (Towfeek 2007, section 3.3).
 
+Owns the thesis's significance and its greedy fit (:func:`select_lod`); no state.
+
 Given a transfer function (TF), every block is either *invisible* (no value in its
 [min, max] has opacity > 0: it takes no texture memory) or gets a level ``l`` in
 ``0 .. log2(block_size)`` (``(block_size >> l)^3`` samples).

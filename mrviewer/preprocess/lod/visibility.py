@@ -1,5 +1,8 @@
 """Visibility from the camera: the weight ``W[b]`` of each block in the view-weighted LOD.
 
+Owns W[b] (:func:`block_weights`, :func:`floor_weights`) and the cells' extinction; the pixel rays are
+:mod:`mrviewer.rays`'. No state.
+
 The picture is made of what the rays reach (DESIGN.md, "Beyond the thesis"): a block behind opaque
 skin or bone contributes nothing to the image whatever its distortion. The view-weighted LOD
 minimises ``sum_b W[b] D[b, l_b]`` under the budget, with ``D`` the TF distortion of
