@@ -33,7 +33,7 @@ bool entry_invisible(uvec4 e) { return (e.w & 255u) == LEVEL_INVISIBLE; }
 uint entry_reach(uvec4 e) { return (e.w >> 8) & 127u; }
 // Skip-whole flag (bit 15, invisible blocks only): the block and its 26 neighbours are invisible
 // and the TF is transparent over the hull of their value ranges, so no sampling mode gives a
-// sample in the block, face shell included, a non-zero opacity (mrviewer/skipping.py).
+// sample in the block, face shell included, a non-zero opacity (mrviewer/preprocess/skipping.py).
 bool entry_skip_whole(uvec4 e) { return (e.w & 32768u) != 0u; }
 // Mean of an invisible block, as the texel value the volume texture would return.
 float entry_mean(uvec4 e) { return float(e.x) * (1.0 / 65535.0); }

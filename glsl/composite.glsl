@@ -15,7 +15,7 @@
 // that interior. Samples in the half-voxel shell at the faces are taken as usual: there they mix
 // in the neighbour's voxels, unless the sampling mode says the whole block may be skipped
 // (skip_whole_block: NB always, full and II where the neighbourhood is transparent too,
-// mrviewer/skipping.py). "Invisible" is the classification's (the TF for composite, the window's
+// mrviewer/preprocess/skipping.py). "Invisible" is the classification's (the TF for composite, the window's
 // stand-in for MIP and MinIP, mrviewer/projection.py), so skipping is exact for those; the
 // average counts every sample and does not skip. The index entry of the current block is kept
 // while consecutive samples stay in it (one index fetch per block visited, not per sample).
@@ -34,7 +34,7 @@
 uniform float u_step;          // step length dt in mm
 uniform float u_max_alpha;     // early ray termination threshold (0.99)
 uniform bool u_skip_empty;
-uniform int u_blend;           // 0 composite, 1 MIP, 2 MinIP, 3 average (mrviewer.projection.BLENDS)
+uniform int u_blend;           // 0 composite, 1 MIP, 2 MinIP, 3 average (mrviewer.modes.Blend.code)
 uniform vec2 u_window;         // a projection's grey window (lo, hi) as normalized values u
 uniform bool u_projection_tf;  // a projection in the TF's colours instead of grey
 

@@ -1,5 +1,5 @@
 #version 330 core
-// GLSL 3.3 ray caster (one full-screen pass). SAMPLING_FILE is set by mrviewer.shaders.
+// GLSL 3.3 ray caster (one full-screen pass). SAMPLING_FILE is set by mrviewer.render.shaders.
 #include "common.glsl"
 #include SAMPLING_FILE
 #include "transfer.glsl"
