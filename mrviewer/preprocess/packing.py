@@ -15,9 +15,10 @@ The index has one entry per block: atlas origin (x, y, z) in texels and a fourth
 low byte is the level (``INDEX_INVISIBLE`` for invisible blocks) and whose bits 8-14 hold the
 *reach*: the coarsest level among the visible blocks of the 3x3x3 neighbourhood. Interblock
 interpolation needs it to know where a sample is far enough from every neighbour's sample
-boundary for the one-fetch fast path to be exact. (Bit 15 is set at upload for blocks that
-empty-space skipping may jump over whole: :mod:`mrviewer.preprocess.skipping`.) :attr:`Atlas.means`
-holds the block means (used for invisible blocks).
+boundary for the one-fetch fast path to be exact. (Bit 15 is set in the index texels the LOD state
+makes, :class:`mrviewer.preprocess.lod_state.LodState`, for blocks that empty-space skipping may jump
+over whole: :mod:`mrviewer.preprocess.skipping`.) :attr:`Atlas.means` holds the block means (used for
+invisible blocks).
 """
 from __future__ import annotations
 
