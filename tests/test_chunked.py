@@ -17,6 +17,7 @@ from mrviewer.preprocess import dask_runner
 from mrviewer.preprocess.blocking import BlockPyramid, build_pyramid
 from mrviewer.preprocess.chunked import build_pyramid_chunked
 from mrviewer.preprocess.lod.statistics import DistortionStats
+from mrviewer.preprocess.request import PreprocessRequest
 from mrviewer.preprocess.lod.strategy import select_levels
 from mrviewer.preprocess.packing import pack
 from mrviewer.preprocess.pipeline import add_distortion_stats, bytes_per_voxel
@@ -113,8 +114,8 @@ def test_zarr_with_small_unaligned_chunks_gives_the_in_memory_result(phantom, tm
     assert_identical(pyr, ref)
     tf = load_preset("CT-Bone")
     bpv = bytes_per_voxel(vol.voxels.dtype)
-    lv_ref, rep_ref = select_levels(ref, tf, 2.0, strategy="tf", bytes_per_voxel=bpv)
-    lv, rep = select_levels(pyr, tf, 2.0, strategy="tf", bytes_per_voxel=bpv)
+    lv_ref, rep_ref = select_levels(ref, tf, 2.0, PreprocessRequest(strategy="tf"), bytes_per_voxel=bpv)
+    lv, rep = select_levels(pyr, tf, 2.0, PreprocessRequest(strategy="tf"), bytes_per_voxel=bpv)
     assert np.array_equal(lv, lv_ref) and rep == rep_ref
     assert set(np.unique(lv)) == {-1, 0, 1, 2, 3, 4}         # every level and invisible blocks: a real test
     a_ref = pack(vol.voxels, ref, lv_ref, rep_ref)

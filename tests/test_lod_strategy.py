@@ -36,8 +36,8 @@ def test_view_gives_hidden_blocks_the_coarsest_level_and_the_visible_surface_lev
     tf = tf_opaque()
     budget_mb = 20 * 16 ** 3 * 2 / 2 ** 20                                  # 20 of the 48 visible blocks at 16^3
     view = View(Camera(), model_matrix(vol.shape_xyz, vol.affine), (256, 256))
-    lv_view, rep = select_levels(pyr, tf, budget_mb, strategy="view", view=view)
-    lv_tf, _ = select_levels(pyr, tf, budget_mb, strategy="tf")
+    lv_view, rep = select_levels(pyr, tf, budget_mb, PreprocessRequest(strategy="view", view=view))
+    lv_tf, _ = select_levels(pyr, tf, budget_mb, PreprocessRequest(strategy="tf"))
     assert rep.strategy == "view"
     g_view = lv_view.reshape(pyr.grid)            # (bz, by, bx)
     g_tf = lv_tf.reshape(pyr.grid)
@@ -56,13 +56,13 @@ def test_strategies_never_exceed_the_budget_and_name_themselves():
     view = View(Camera(azimuth=30, elevation=20), model_matrix(vol.shape_xyz, vol.affine), (200, 120))
     for mb in (0.05, 0.2, 0.6, 5.0):
         for strategy in ("thesis", "tf", "view"):
-            lv, rep = select_levels(pyr, tf_opaque(), mb, strategy=strategy, view=view)
+            lv, rep = select_levels(pyr, tf_opaque(), mb, PreprocessRequest(strategy=strategy, view=view))
             assert rep.strategy == strategy
             assert int(np.prod(rep.atlas_shape)) * 2 <= mb * 2 ** 20 or rep.warnings, (strategy, mb)
     with pytest.raises(ValueError, match="camera"):
-        select_levels(pyr, tf_opaque(), 1.0, strategy="view")
+        select_levels(pyr, tf_opaque(), 1.0, PreprocessRequest(strategy="view"))
     with pytest.raises(ValueError, match="unknown LOD strategy"):
-        select_levels(pyr, tf_opaque(), 1.0, strategy="best")
+        select_levels(pyr, tf_opaque(), 1.0, PreprocessRequest(strategy="best"))
 
 
 def test_thesis_lod_builds_no_lod_statistics(tmp_path, monkeypatch):

@@ -22,6 +22,7 @@ from mrviewer.preprocess import row_reads
 from mrviewer.preprocess.lod.distortion import bin_means, distortion_table, exact_distortion
 from mrviewer.preprocess.lod.extremum import level_extrema
 from mrviewer.preprocess.lod.statistics import bin_average, cell_mean
+from mrviewer.preprocess.request import PreprocessRequest
 from mrviewer.preprocess.lod.strategy import View, select_levels
 from mrviewer.preprocess.lod.thesis import block_significance
 from mrviewer.preprocess.lod.visibility import (block_extinction, block_weights, cell_extinction, extinction_of,
@@ -261,8 +262,8 @@ def test_levels_atlas_and_incremental_repack_are_identical(case, bounded, kind):
         memo_n, memo_d = {}, {}
         sel = {}
         for name, p, memo in (("numpy", pyr, memo_n), ("disk", pd, memo_d)):
-            lv1, rep1 = select_levels(p, skin, budget, strategy=strategy, view=view, memo=memo)
-            lv2, rep2 = select_levels(p, bone, budget, strategy=strategy, view=view, memo=memo)
+            lv1, rep1 = select_levels(p, skin, budget, PreprocessRequest(strategy=strategy, view=view), memo=memo)
+            lv2, rep2 = select_levels(p, bone, budget, PreprocessRequest(strategy=strategy, view=view), memo=memo)
             chunk = 7 if name == "disk" else CHUNK_BLOCKS   # the on-disk copy also in small gathers
             a1 = pack(vol.voxels, p, lv1, rep1, chunk_blocks=chunk)
             prev = replace(a1, data=a1.data.copy())

@@ -9,7 +9,6 @@ import argparse
 import math
 
 from ..errors import InputError
-from ..limits import SPACING_RANGE_MM  # noqa: F401  (the readers' limit; cli.scene imports it from here)
 from ..modes import Backend, Blend, LodStrategy, ProjectionColors
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 
 from ..errors import InputError, printable
-from .arguments import SPACING_RANGE_MM
+from ..limits import SPACING_RANGE_MM
 
 
 def volume_of(args):

@@ -41,8 +41,7 @@ def cmd_snapshot(args) -> int:
         mode = SamplingMode.parse(args.mode)
         t0 = time.perf_counter()
         kind = MultiResolutionObject if mode.multiresolution else VolumeRenderObject
-        obj = kind.of(ctx, vol, tf, request_of(args, vol, View.of(camera, vol, args.size)), budget_mb=args.budget,
-                      camera=camera)
+        obj = kind.of(ctx, vol, tf, request_of(args, vol, View.of(camera, vol, args.size)), budget_mb=args.budget)
         t_prep = time.perf_counter() - t0
         for note in vol.notes:
             print(f"mrviewer: note: {printable(note)}", file=sys.stderr)

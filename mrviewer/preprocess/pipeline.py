@@ -171,9 +171,7 @@ def _levels(pyramid, volume, tf, budget_mb: float, request: PreprocessRequest, m
         levels, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bpv, max_texture=request.max_texture,
                                     force_level=request.levels.force, region=region)
         return levels, replace(report, strategy=request.strategy)
-    return select_levels(pyramid, tf, budget_mb, strategy=request.strategy, view=request.view,
-                         bytes_per_voxel=bpv, max_texture=request.max_texture, memo=memo,
-                         projection=request.projection, region=region)
+    return select_levels(pyramid, tf, budget_mb, request, bytes_per_voxel=bpv, memo=memo, region=region)
 
 
 def update(previous: Preprocessed | None, volume, tf, budget_mb: float, request: PreprocessRequest | None = None,

@@ -115,19 +115,24 @@ def projection_costs(pyramid, tf, projection, memo: dict | None = None) -> np.nd
     return memo[key]
 
 
-def select_levels(pyramid, tf, budget_mb: float, *, strategy: LodStrategy = LodStrategy.THESIS,
-                  view: View | None = None, bytes_per_voxel: int = 2, max_texture: int = 2048,
-                  memo: dict | None = None, projection=None, region=None) -> tuple[np.ndarray, LodReport]:
-    """Levels per block (``INVISIBLE`` = -1) under ``budget_mb`` by ``strategy``, and the report.
+def select_levels(pyramid, tf, budget_mb: float, request=None, *, bytes_per_voxel: int = 2, memo: dict | None = None,
+                  region=None) -> tuple[np.ndarray, LodReport]:
+    """Levels per block (``INVISIBLE`` = -1) under ``budget_mb`` by the request's strategy, and the report.
 
-    ``thesis`` is :func:`mrviewer.preprocess.lod.thesis.select_lod`; ``tf`` and ``view`` allocate by
+    ``request`` (:class:`mrviewer.preprocess.request.PreprocessRequest`, resolved; default: the
+    thesis's LOD) gives the strategy, the view, the blend mode and the texture limit. ``thesis`` is
+    :func:`mrviewer.preprocess.lod.thesis.select_lod`; ``tf`` and ``view`` allocate by
     :func:`mrviewer.preprocess.lod.allocation.allocate` on :func:`block_costs` (``memo``: see there),
-    or, for a ``projection`` (:class:`mrviewer.projection.Projection` other than compositing, with
-    ``tf`` its stand-in TF), on :func:`projection_costs`. ``region`` (n_blocks,) bool: blocks
-    outside it are invisible. ``strategy``: a :class:`mrviewer.modes.LodStrategy` or its name.
+    or, for a projection (:class:`mrviewer.projection.Projection` other than compositing, with ``tf``
+    its stand-in TF), on :func:`projection_costs`. ``region`` (n_blocks,) bool, the request's crop
+    box's blocks (:meth:`~mrviewer.preprocess.request.PreprocessRequest.region`): blocks outside it
+    are invisible.
     """
     from .thesis import block_visibility, select_lod
-    strategy = LodStrategy.parse(strategy)
+    strategy = LodStrategy.parse(request.strategy) if request is not None else LodStrategy.THESIS
+    view = request.view if request is not None else None
+    projection = request.projection if request is not None else None
+    max_texture = request.max_texture if request is not None else 2048
     if strategy is LodStrategy.THESIS:
         levels, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bytes_per_voxel,
                                     max_texture=max_texture, region=region)
