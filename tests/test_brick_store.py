@@ -90,6 +90,7 @@ def listing(folder: Path) -> list[str]:
 
 
 # --- equal to the in-memory path, a hit the second time -----------------------------------------------------
+@pytest.mark.slow
 def test_store_equals_the_in_memory_path_and_the_second_run_is_a_hit(phantom, bricks_env, tmp_path, monkeypatch):
     vol, ref = phantom
     src = lazy(vol, tmp_path / "v.zarr")
@@ -313,6 +314,7 @@ class _Discard(ChunkCollector):
         return None
 
 
+@pytest.mark.slow
 def test_streaming_writer_memory_stays_well_below_the_result(phantom, tmp_path):
     """256^3 phantom from Zarr (37 x 41 x 29 chunks), traced peaks, default store chunks, the synchronous
     scheduler (on threads the peak also depends on whether the workers' temporaries, up to ~25 MiB a call of

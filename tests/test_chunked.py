@@ -104,6 +104,7 @@ def odd():
 
 
 # --- bit-identical to the in-memory path -------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("zarr_format", [2, 3])
 def test_zarr_with_small_unaligned_chunks_gives_the_in_memory_result(phantom, tmp_path, zarr_format):
     """256^3 phantom as Zarr (37 x 41 x 29 chunks): pyramid, block statistics, histograms, LOD statistics,
@@ -167,6 +168,7 @@ def test_float_volume_and_no_statistics(tmp_path):
 
 
 # --- dask.distributed --------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_local_cluster_two_workers(odd, tmp_path, monkeypatch):
     """A 2-worker LocalCluster (separate processes): identical results through a Client and through
     $MRVIEWER_DASK_SCHEDULER; the memmap travels as its file name, not its data. Cluster start-up
@@ -244,6 +246,7 @@ def test_unreachable_scheduler_is_one_clear_line(odd, monkeypatch):
 
 
 # --- memory ------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_512_cubed_memmap_stays_within_outputs_plus_a_working_set(tmp_path):
     """512^3 int16 memmap (256 MiB): the pyramid, block statistics and histograms in a traced peak of
     outputs (41 MiB) + working set (measured 10 MiB, 51 MiB in all; 32 MiB allowed), where the in-memory

@@ -81,6 +81,7 @@ def test_classify():
     assert fz.classify(2, b"mrviewer: note: a\nmrviewer: error: x.zarr: corrupt\n", notes_ok=True) == "bad-stderr"
 
 
+@pytest.mark.slow
 def test_fuzz_every_reader(fz, tmp_path):
     """>= 500 seeded inputs over every reader: zero failures (on a 2-core CI machine < 60 s)."""
     t0 = time.monotonic()
@@ -105,6 +106,7 @@ def test_fuzz_every_reader(fz, tmp_path):
     assert wall < 120, f"fuzz run took {wall:.0f} s"
 
 
+@pytest.mark.slow
 def test_harness_detects_every_failure_kind(fz, tmp_path):
     """The workers misbehave on purpose: each kind of failure must be caught and classified,
     and the run must go on after a dead or hung worker."""

@@ -381,6 +381,7 @@ def chest(shared_data):
     return read_volume(shared_data / "lidc-idri-0001_chest_ct")
 
 
+@pytest.mark.slow
 def test_real_chest_ct_end_to_end(chest):
     from mrviewer.preprocess.pipeline import preprocess
     v = chest.voxels

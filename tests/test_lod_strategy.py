@@ -106,6 +106,7 @@ MEASURED = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("series, preset", list(MEASURED))
 def test_view_lod_beats_the_thesis_lod_on_the_real_cts(gl_ctx, shared_data, cache_env, series, preset):
     """II against full on the real CTs at 8:1: the view LOD beats the thesis LOD for its camera,

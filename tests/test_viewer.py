@@ -24,6 +24,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.xvfb
+
 REPO = Path(__file__).resolve().parents[1]
 BACKGROUND = (0.2, 0.3, 0.4)
 BG8 = np.array([round(c * 255) for c in BACKGROUND])
@@ -175,6 +177,7 @@ def _diff(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a.astype(np.float32) - b.astype(np.float32)).mean())
 
 
+@pytest.mark.slow
 def test_viewer_under_xvfb(tmp_path, xvfb):
     xwd = _need("xwd", "x11-apps")
     xdotool = _need("xdotool", "xdotool")
@@ -334,6 +337,7 @@ def _run_script(args, script, display, cwd, on_pause=None):
     return shots, states, v.out
 
 
+@pytest.mark.slow
 def test_viewer_compute_backend_matches_fragment(tmp_path, xvfb):
     """``--backend compute`` (the compute shader into an image, copied into the viewer's targets,
     refined in strips) shows the fragment backend's picture; the panel says which one runs."""
@@ -365,6 +369,7 @@ def test_viewer_compute_backend_matches_fragment(tmp_path, xvfb):
     assert d.max() <= 1 and (d > 0).mean() < 0.005, (d.max(), (d > 0).mean(), (d > 1).mean(), states)
 
 
+@pytest.mark.slow
 def test_script_screenshots_go_to_screenshot_dir(tmp_path, xvfb):
     """A relative path in a script's screenshot actions is inside --screenshot-dir (sub-folders
     made), an absolute one stays as given; key s names its file in --screenshot-dir too."""
@@ -435,6 +440,7 @@ def test_imgui_overflow_measures_what_does_not_fit():
         imgui.destroy_context(ctx)
 
 
+@pytest.mark.slow
 def test_panel_text_fits_at_800px(tmp_path, xvfb):
     """At a window width of 800 px no line of the panel reaches past its content width, in any frame:
     with a long file name, the Keys section open, an opacity and a colour point selected, after a
@@ -553,6 +559,7 @@ def test_draw_into_framebuffer_matches_render(gl_ctx, sample, backend):
                 o.release()
 
 
+@pytest.mark.slow
 def test_incremental_repack_matches_full_repack(gl_ctx, sample):
     """Only changed blocks are written, yet every block's texels and the images equal a full pack's."""
     from mrviewer.camera import Camera
@@ -639,6 +646,7 @@ def test_viewer_chooses_the_view_lod_again_when_the_view_settles(tmp_path, xvfb)
     assert b["blocks_per_level"] != a["blocks_per_level"], "the levels follow the view"
 
 
+@pytest.mark.slow
 def test_viewer_blend_crop_tf_shift_and_mpr(tmp_path, xvfb):
     """The radiologist's tools in the window (issue 15): a blend-mode switch to MIP (grey, opaque where
     the rays meet the volume), a crop that takes blocks out of the LOD, a ctrl-drag TF shift that
