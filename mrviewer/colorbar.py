@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .modes import ProjectionColors
+from .modes import Blend, ProjectionColors
 
 #: Fraction of the shown span added on each side of the TF's (or window's) span.
 PAD = 0.05
@@ -195,7 +195,8 @@ def legend_function(tf, projection=None, volume=None):
     """What the legend shows for a render: the grey window of a grey-scale projection (MIP,
     MinIP, average: ``projection.blend`` not ``"composite"`` and ``projection.colors`` ``"grey"``;
     its ``window``, else the volume's :func:`~mrviewer.windowing.default_window`), else ``tf``."""
-    if projection is None or not projection.is_projection or projection.colors is not ProjectionColors.GREY:
+    if projection is None or not Blend.parse(projection.blend).is_projection \
+            or ProjectionColors.parse(projection.colors) is not ProjectionColors.GREY:
         return tf
     window = getattr(projection, "window", None)
     if window is None:
