@@ -22,12 +22,15 @@ def add_volume_args(p: argparse.ArgumentParser) -> None:
                         "'spacing' attribute; overrides nothing else)")
 
 
-def _budget(text: str) -> float:
+def _budget(text: str):
+    """``--budget``: ``auto`` (what the GPU can spare, :mod:`mrviewer.render.gpu_memory`) or megabytes."""
+    if text.strip().lower() == "auto":
+        return "auto"
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not a number of megabytes")
-    if not v > 0:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number of megabytes (or auto)")
+    if not (v > 0 and math.isfinite(v)):
         raise argparse.ArgumentTypeError("the budget must be a positive number of megabytes")
     return v
 
@@ -67,7 +70,10 @@ def add_pre_args(p: argparse.ArgumentParser) -> None:
                    help="move the preset's ramps along the value axis by VALUE (units of the data, HU for CT)")
     p.add_argument("--tf-scale", type=_positive, default=1.0, metavar="FACTOR",
                    help="widen (> 1) or narrow (< 1) the preset's ramps about their centre (default 1)")
-    p.add_argument("--budget", type=_budget, default=32.0, help="texture budget in MB of atlas data (default 32)")
+    p.add_argument("--budget", type=_budget, default="auto",
+                   help="texture budget in MB of atlas data, or auto (default): half of the GPU's free memory "
+                        "(a quarter of the free system memory, at most 1 GB, on software GL); a volume whose "
+                        "visible blocks fit it is drawn at full resolution")
     p.add_argument("--block", type=_block, default=16, help="block edge in voxels, a power of two 2..128 (default 16)")
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the pre-processing cache")
     p.add_argument("--lod", choices=LodStrategy.choices(), default=None,

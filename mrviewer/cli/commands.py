@@ -60,14 +60,16 @@ def cmd_preprocess(args) -> int:
         from ..preprocess.lod.strategy import View
         view = View.of(Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom), vol)
     request = request_of(args, vol, view)
-    pre = preprocess(vol, classification(request.projection, tf, vol.value_range), args.budget, request)
+    from ..render.gpu_memory import resolve_budget
+    budget = resolve_budget(args.budget, vol)
+    pre = preprocess(vol, classification(request.projection, tf, vol.value_range), budget.mb, request)
     r = pre.report
     for note in vol.notes + r.warnings:
         print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
     total = t_read + pre.timings["metadata"] + pre.timings["pack"]
     nx, ny, nz = vol.shape_xyz
     print(f"volume   {printable(vol.source)}: {nx}x{ny}x{nz} {vol.voxels.dtype}, preset {tf.name}, "
-          f"budget {args.budget:g} MB")
+          f"budget {budget.describe()}")
     print(f"cache    {_cache_status(pre, args.no_cache)}")
     print("pre-processing times  read (s)  block meta-data (s)  LOD + packing (s)  total (s)  reduction")
     print(f"                      {t_read:8.2f}  {pre.timings['metadata']:19.2f}  {pre.timings['pack']:17.2f}"

@@ -10,6 +10,7 @@ import sys
 from ..errors import InputError, printable
 from ..modes import Backend, SamplingMode
 from ..preprocess.lod.strategy import View
+from ..render.gpu_memory import resolve_budget
 from .scene import grey_window_of, request_of, tf_of, volume_of
 
 
@@ -41,7 +42,9 @@ def cmd_snapshot(args) -> int:
         mode = SamplingMode.parse(args.mode)
         t0 = time.perf_counter()
         kind = MultiResolutionObject if mode.multiresolution else VolumeRenderObject
-        obj = kind.of(ctx, vol, tf, request_of(args, vol, View.of(camera, vol, args.size)), budget_mb=args.budget)
+        budget = resolve_budget(args.budget, vol, ctx) if mode.multiresolution else None
+        obj = kind.of(ctx, vol, tf, request_of(args, vol, View.of(camera, vol, args.size)),
+                      budget_mb=budget.mb if budget is not None else 0.0)
         t_prep = time.perf_counter() - t0
         for note in vol.notes:
             print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
@@ -49,6 +52,7 @@ def cmd_snapshot(args) -> int:
         print(f"preset   {tf.name}; mode {mode}; blend {blend}; backend {backend_words(rc)}"
               + (f"; {obj.crop.describe()}" if obj.crop is not None else ""))
         if mode.multiresolution:
+            print(f"budget   {budget.describe()}")
             for w in obj.report.warnings:
                 print(f"mrviewer: warning: {printable(w)}", file=sys.stderr)
             print("blocks per level " + obj.report.level_table().replace("\n", "\n                 "))

@@ -4,6 +4,10 @@ Owns :class:`Preprocessed` (pyramid, atlas, LOD report, timings, cache status), 
 (:func:`preprocess`) and the re-pack policy after a change (:func:`update`); the state between changes is
 :class:`mrviewer.preprocess.lod_state.LodState`'s.
 
+The lossless case: when every visible block fits the budget (and the 3-D texture limit) at level 0,
+nothing is lowered, whatever the strategy, and the LOD statistics are not built (the strategy had
+nothing to decide; the report says ``lossless``). Only a volume that does not fit gets them.
+
 Thesis Table 5.1 timings are measured here: ``metadata`` (blocking, pyramid, block
 statistics, histograms, or the cache load), ``pack`` (LOD selection and packing).
 
@@ -68,7 +72,7 @@ def add_distortion_stats(volume, pyramid: BlockPyramid) -> BlockPyramid:
 
 
 def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: bool = True, progress: bool = True,
-                                 distortion: bool = True):
+                                 distortion=True):
     """Like :func:`load_or_build_pyramid`, returning (pyramid, cache_status, path); path None unless stored.
 
     With ``distortion`` (default) the pyramid carries ``distortion_stats``
@@ -76,7 +80,10 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
     :data:`~mrviewer.preprocess.lod.statistics.DEFAULT_BINS` bins over
     :func:`~mrviewer.preprocess.lod.statistics.default_value_range`), built with it and stored in
     the same cache entry; a cached entry without them gets them added and is written again
-    (status "written").
+    (status "written"). ``distortion`` may also be a function of the pyramid (its levels, block
+    ranges and histograms) that says whether the statistics are needed: the pre-processing asks
+    whether the visible blocks fit the budget at level 0 before it pays for them. A volume read
+    lazily builds them in its one chunked pass whenever they may be needed.
 
     A failed write is reported on stderr and in the status, never raised; a bad
     ``$MRVIEWER_CACHE_MAX_GB`` raises InputError before any work.
@@ -87,23 +94,25 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
     statistics stay on disk, read lazily.
     """
     from .brick_cache import brick_store_bytes, load_or_build_store
+    wants = distortion if callable(distortion) else (lambda _pyramid: bool(distortion))
+    maybe = callable(distortion) or bool(distortion)          # what a lazy volume's one pass must build
     if volume.nbytes > brick_store_bytes():
-        return load_or_build_store(volume, block_size, use_cache=use_cache, progress=progress, distortion=distortion)
+        return load_or_build_store(volume, block_size, use_cache=use_cache, progress=progress, distortion=maybe)
     key = None
     pyr = None
     if use_cache:
         _cache.max_bytes()  # a bad limit fails now, not after the build
         key = _cache.fingerprint(volume.voxels, volume.spacing, volume.affine, block_size)
         pyr = _cache.load(key, shape=volume.voxels.shape, dtype=volume.voxels.dtype, block_size=block_size)
-        if pyr is not None and (pyr.distortion_stats is not None or not distortion):
+        if pyr is not None and (pyr.distortion_stats is not None or not wants(pyr)):
             return pyr, "hit", str(_cache.entry_path(key))
-    if pyr is not None and distortion and pyr.distortion_stats is None and not volume.in_memory:
+    if pyr is not None and pyr.distortion_stats is None and not volume.in_memory:
         pyr = None      # a lazy volume's statistics come with its chunked build, not from reading it whole
     if pyr is None and not volume.in_memory:
         # A memory map or a chunked store: per chunk on Dask (preprocess/chunked.py), with the
         # statistics in the same pass; the scheduler from $MRVIEWER_DASK_SCHEDULER (--scheduler).
         from .chunked import build_pyramid_chunked
-        pyr = build_pyramid_chunked(volume.voxels, block_size, stats=distortion, modality=volume.modality,
+        pyr = build_pyramid_chunked(volume.voxels, block_size, stats=maybe, modality=volume.modality,
                                     value_range=volume.value_range, progress=progress)
     elif pyr is None:
         from tqdm import tqdm
@@ -111,7 +120,7 @@ def load_or_build_pyramid_status(volume, block_size: int = 16, *, use_cache: boo
         with tqdm(total=nbz, desc="blocking + pyramid", unit="block row", file=sys.stderr,
                   disable=None if progress else True, leave=False) as bar:
             pyr = build_pyramid(volume.voxels, block_size, progress=bar.update)
-    if distortion and pyr.distortion_stats is None:
+    if pyr.distortion_stats is None and wants(pyr):
         add_distortion_stats(volume, pyr)
     if not use_cache:
         return pyr, "off", None
@@ -139,14 +148,14 @@ def preprocess(volume, tf, budget_mb: float = 32.0, request: PreprocessRequest |
         raise ValueError("the one-level case (full) packs no atlas: see mrviewer.preprocess.lod_state.LodState")
     t0 = time.perf_counter()
     status, path = "off", None
-    needs_stats = request.needs_statistics           # the thesis's LOD uses the block histograms
+    fits = _Level0Fit(volume, tf, budget_mb, request)
     if pyramid is None:
+        # the statistics only where the strategy reads them and the visible blocks do not fit at level 0
+        needs = (lambda p: not fits(p)) if request.needs_statistics else False
         pyramid, status, path = load_or_build_pyramid_status(volume, request.block_size, use_cache=request.use_cache,
-                                                             progress=request.progress, distortion=needs_stats)
-    if needs_stats and getattr(pyramid, "distortion_stats", None) is None:
-        add_distortion_stats(volume, pyramid)         # a pyramid passed in without them: once, kept on it
+                                                             progress=request.progress, distortion=needs)
     t1 = time.perf_counter()
-    levels_sel, report = _levels(pyramid, volume, tf, budget_mb, request, memo)
+    levels_sel, report = _choose(pyramid, volume, tf, budget_mb, request, memo, fits)
     choice = request.levels
     if choice.per_block is not None:
         from .lod import relevel
@@ -159,6 +168,48 @@ def preprocess(volume, tf, budget_mb: float = 32.0, request: PreprocessRequest |
     return Preprocessed(pyramid=pyramid, atlas=atlas, report=report, cache_hit=status == "hit", cache_path=path,
                         cache_status=status,
                         timings={"metadata": t1 - t0, "pack": t2 - t1})
+
+
+class _Level0Fit:
+    """Whether every visible block fits the budget (and the texture limit) at level 0, once per pyramid:
+    then the LOD has nothing to decide, and no LOD statistics are needed. Calling it gives the
+    all-level-0 (levels, report), or None where the budget bites or the levels are given."""
+
+    def __init__(self, volume, tf, budget_mb: float, request: PreprocessRequest):
+        self.args = (volume, tf, budget_mb, request)
+        self.memo: dict = {}
+
+    def __call__(self, pyramid):
+        if id(pyramid) not in self.memo:
+            self.memo[id(pyramid)] = (pyramid, self._fit(pyramid))
+        return self.memo[id(pyramid)][1]
+
+    def _fit(self, pyramid):
+        from .lod.thesis import select_lod
+        volume, tf, budget_mb, request = self.args
+        if request.levels.chosen:
+            return None
+        bpv = bytes_per_voxel(volume.voxels.dtype)
+        try:
+            levels, report = select_lod(pyramid, tf, budget_mb, bytes_per_voxel=bpv, max_texture=request.max_texture,
+                                        force_level=0, region=request.region(volume))
+        except ValueError:                              # the level-0 atlas exceeds the 3-D texture limit
+            return None
+        if report.atlas_mb > float(budget_mb):
+            return None
+        return levels, replace(report, strategy=request.strategy, lossless=True)
+
+
+def _choose(pyramid, volume, tf, budget_mb: float, request: PreprocessRequest, memo: dict | None, fits=None):
+    """The levels and the report: all visible blocks at level 0 where they fit the budget (no LOD
+    statistics needed), else the strategy's (its statistics added to the pyramid when it lacks them)."""
+    fits = fits or _Level0Fit(volume, tf, budget_mb, request)
+    lossless = fits(pyramid)
+    if lossless is not None:
+        return lossless
+    if request.needs_statistics and getattr(pyramid, "distortion_stats", None) is None:
+        add_distortion_stats(volume, pyramid)         # a pyramid without them (passed in, or lossless before)
+    return _levels(pyramid, volume, tf, budget_mb, request, memo)
 
 
 def _levels(pyramid, volume, tf, budget_mb: float, request: PreprocessRequest, memo: dict | None):
@@ -196,7 +247,7 @@ def update(previous: Preprocessed | None, volume, tf, budget_mb: float, request:
     request = (request or PreprocessRequest()).resolved()
     t0 = time.perf_counter()
     if request.incremental and previous is not None and not request.levels.chosen:
-        levels_sel, report = _levels(previous.pyramid, volume, tf, budget_mb, request, memo)
+        levels_sel, report = _choose(previous.pyramid, volume, tf, budget_mb, request, memo)
         res = repack(previous.atlas, volume.voxels, previous.pyramid, levels_sel, report)
         if res is not None:
             atlas, written = res

@@ -83,7 +83,10 @@ class Viewer(InputHandlers):
         self.mpr = MprPanes(self.ctx, volume, self.gui)   # the MPR slices beside the 3-D view (key x)
         self.mpr.set_window_from(*o.mpr_window)
 
-        self.budget = o.budget_mb
+        from ..render.gpu_memory import resolve_budget
+        #: the budget chosen at start (``auto``: what the GPU can spare) and why; the HUD shows it
+        self.budget_choice = resolve_budget(o.budget_mb, volume, self.ctx)
+        self.budget = float(min(max(self.budget_choice.mb, BUDGET_MIN_MB), BUDGET_MAX_MB))
         self.tf = tf
         # the LOD strategy is the request's: None is LodStrategy.default, ``view`` for this camera
         request = PreprocessRequest(strategy=o.lod, view=View.of(replace(self.camera), volume, self.area_px()),

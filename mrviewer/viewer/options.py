@@ -26,7 +26,8 @@ from .script import Script
 class ViewerOptions:
     """How ``mrviewer view`` starts (see the module docstring).
 
-    * ``mode``: the sampling of the refined image; ``budget_mb``, ``block_size``, ``use_cache``,
+    * ``mode``: the sampling of the refined image; ``budget_mb`` (MB, or ``"auto"``: what the GPU can
+      spare, :func:`mrviewer.render.gpu_memory.resolve_budget`), ``block_size``, ``use_cache``,
       ``lod`` (None: :meth:`mrviewer.modes.LodStrategy.default`, ``view`` for the viewer's camera):
       the pre-processing (:class:`mrviewer.preprocess.request.PreprocessRequest`);
     * ``projection`` (None: compositing), ``crop`` (None: the whole volume): the blend mode and
@@ -41,7 +42,7 @@ class ViewerOptions:
     """
 
     mode: SamplingMode = SamplingMode.II
-    budget_mb: float = 32.0
+    budget_mb: float | str = "auto"
     block_size: int = 16
     use_cache: bool = True
     lod: LodStrategy | None = None
@@ -65,7 +66,8 @@ class ViewerOptions:
                      "lod": None if self.lod is None else LodStrategy.parse(self.lod)}
         except ValueError as exc:
             raise InputError(str(exc)) from None
-        fixed.update(budget_mb=float(self.budget_mb), block_size=int(self.block_size), step=float(self.step),
+        budget = self.budget_mb if self.budget_mb == "auto" else float(self.budget_mb)
+        fixed.update(budget_mb=budget, block_size=int(self.block_size), step=float(self.step),
                      background=tuple(float(c) for c in self.background),
                      size=tuple(int(v) for v in self.size), screenshot_dir=Path(self.screenshot_dir))
         for name, value in fixed.items():

@@ -271,6 +271,11 @@ class Panel:
         flow(button_w(" + "))
         if imgui.button(" + "):
             v.change_budget(2.0)
+        if v.budget == v.budget_choice.mb:
+            imgui.text_wrapped(f"chosen: {v.budget_choice.reason}")
+        report = v.obj.report
+        if report is not None and report.lossless:
+            imgui.text_wrapped("every visible block at full resolution")
         rp = v.repacker
         if rp.job is not None:
             flow(imgui.calc_text_size("re-packing...").x)

@@ -32,6 +32,8 @@ class LodReport:
     budget_mb: float
     warnings: list[str] = field(default_factory=list)
     strategy: str = LodStrategy.THESIS   # which LOD strategy chose the levels (mrviewer.preprocess.lod)
+    #: Every visible block at level 0 because they all fit the budget: the strategy had nothing to decide.
+    lossless: bool = False
 
     @property
     def reduction(self) -> float:
@@ -58,7 +60,9 @@ class LodReport:
         return (f"blocks {self.n_blocks} ({self.block_size}^3), visible {self.n_blocks - self.invisible}, "
                 f"invisible {self.invisible}; reduction {self.reduction:.1f}:1; "
                 f"atlas {x}x{y}x{z} = {self.atlas_mb:.1f} MB of {self.budget_mb:g} MB budget "
-                f"({100 * self.atlas_use:.0f} % of its cells filled); LOD {self.strategy}")
+                f"({100 * self.atlas_use:.0f} % of its cells filled); "
+                + ("every visible block at full resolution (they fit the budget)" if self.lossless
+                   else f"LOD {self.strategy}"))
 
 
 def level_voxels(levels: np.ndarray, block_size: int) -> np.ndarray:
