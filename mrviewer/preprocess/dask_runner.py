@@ -11,7 +11,10 @@ blocks.
 * :func:`run_chunks`: computes one Delayed per chunk and hands each result to a consumer as it comes,
   so results never pile up: locally a sink task per chunk stores it (as ``dask.array.store`` does);
   with distributed the client stores each result as it completes (``as_completed``). A tqdm bar on
-  stderr counts the chunks (a dask callback locally, ``as_completed`` with distributed).
+  stderr counts the chunks (a dask callback locally, ``as_completed`` with distributed). A cluster run
+  never hangs and never ends in distributed's traceback: no workers for :data:`NO_WORKERS_TIMEOUT_S`, a
+  lost scheduler, dead workers (``KilledWorker``) or a failing read on a worker are an
+  :class:`~mrviewer.errors.InputError` naming the scheduler (the CLI's one line, exit status 2).
 
 No scheduling of our own: dask orders and runs the tasks in both cases.
 """
@@ -31,6 +34,15 @@ from ..errors import InputError
 SCHEDULER_ENV = "MRVIEWER_DASK_SCHEDULER"
 #: Seconds to wait for a dask.distributed scheduler to answer before giving up.
 CONNECT_TIMEOUT_S = 10
+#: Seconds a refused connection to a dask.distributed scheduler is retried (one still starting).
+REFUSED_RETRY_S = 1.0
+#: Seconds a dask.distributed run waits for a worker (none joined yet, or all died and no nanny restarts
+#: one) before it gives up.
+NO_WORKERS_TIMEOUT_S = 10.0
+#: Seconds without a result before the cluster's workers are counted (one scheduler call).
+HEALTH_CHECK_S = 1.0
+#: Seconds between looks at the completed futures while none is ready.
+POLL_S = 0.02
 
 
 class ArraySource:
@@ -103,14 +115,15 @@ def dask_scheduler(scheduler=None):
                 raise InputError(f"Dask scheduler {s}: dask.distributed is not installed; "
                                  "pip install 'mrviewer[cluster]' (or distributed)") from None
             try:
+                _refused(s)
                 client = Client(s, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
             except (OSError, TimeoutError, ValueError) as exc:
-                raise InputError(f"Dask scheduler {s}: cannot connect ({exc}); start one with `dask scheduler` "
-                                 f"or fix --scheduler / ${SCHEDULER_ENV}") from None
+                raise InputError(f"Dask scheduler {s}: cannot connect ({' '.join(str(exc).split())}); start one "
+                                 f"with `dask scheduler` or fix --scheduler / ${SCHEDULER_ENV}") from None
             try:
                 yield client, None
             finally:
-                client.close()
+                _close(client)
         else:
             raise InputError(f"Dask scheduler {s!r}: use 'threads', 'sync' or a dask.distributed address "
                              f"such as tcp://HOST:8786 (--scheduler / ${SCHEDULER_ENV})")
@@ -119,6 +132,36 @@ def dask_scheduler(scheduler=None):
     if not isinstance(scheduler, Client):
         raise InputError(f"Dask scheduler {scheduler!r}: give an address tcp://HOST:PORT or a dask.distributed Client")
     yield scheduler, None
+
+
+def _refused(address: str) -> None:
+    """Raise OSError at once when nothing listens at a ``tcp://`` address (refused, or an unknown host).
+
+    ``distributed`` retries a refused connection until its timeout (:data:`CONNECT_TIMEOUT_S`), for a
+    scheduler that is still starting; a wrong port or host then cost the whole timeout. They are retried
+    here for :data:`REFUSED_RETRY_S` only. Other failures (no route, a host that does not answer) are
+    left to ``Client``. A scheduler logs this probe as a connection "closed before handshake" (INFO).
+    """
+    import socket
+    import time
+    from distributed.comm import parse_address, parse_host_port
+    scheme, loc = parse_address(address)
+    if scheme != "tcp":
+        return
+    host, port = parse_host_port(loc, 8786)
+    deadline = time.monotonic() + REFUSED_RETRY_S
+    while True:
+        try:
+            socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S).close()
+            return
+        except (ConnectionRefusedError, socket.gaierror) as exc:
+            if time.monotonic() >= deadline:
+                raise OSError(f"nothing listens at {host}:{port}, connection refused"
+                              if isinstance(exc, ConnectionRefusedError) else
+                              f"unknown host {host}: {exc.strerror or exc}") from None
+            time.sleep(0.1)
+        except OSError:
+            return
 
 
 def chunk_tasks(fn, regions: list, *args) -> list:
@@ -149,11 +192,7 @@ def run_chunks(tasks: list, consume, client, local: str | None, desc: str, progr
     with tqdm(total=len(tasks), desc=desc, unit="chunk", file=sys.stderr, disable=None if progress else True,
               leave=False) as bar:
         if client is not None:
-            from distributed import as_completed
-            for future in as_completed(client.compute(tasks)):
-                consume(future.result())
-                bar.update(1)
-                del future                              # the cluster drops the result
+            _run_distributed(tasks, consume, client, bar)
             return
         from dask.callbacks import Callback
         token = uuid.uuid4().hex
@@ -168,3 +207,100 @@ def run_chunks(tasks: list, consume, client, local: str | None, desc: str, progr
 
         with Callback(posttask=done):
             dask.compute(*sinks, scheduler=local)
+
+
+def _run_distributed(tasks: list, consume, client, bar) -> None:
+    """``run_chunks`` through a dask.distributed Client: ``consume`` here, per future, as each completes.
+
+    ``as_completed`` is given the Client's event loop: without ``loop`` it asks ``default_client()``,
+    and the Client that :func:`dask_scheduler` connects is not the default (``set_as_default=False``),
+    so it raised ``ValueError: No clients found`` (issue 23 point 6; a test's ``Client(cluster)`` is the
+    default, which hid it). The wait is bounded: a cluster without workers for :data:`NO_WORKERS_TIMEOUT_S`,
+    a lost scheduler, a task whose workers died (``KilledWorker``) or a failing read on a worker end in
+    an :class:`InputError` naming the scheduler.
+    """
+    import time
+    from distributed import as_completed
+    address = _address(client)
+    pending = as_completed(client.compute(tasks), loop=client.loop)
+    last = time.monotonic()                             # the last result, or the last check of the workers
+    workers_seen = last                                 # the last time the cluster had a worker
+    while not pending.is_empty():
+        batch = pending.next_batch(block=False)
+        if not batch:
+            now = time.monotonic()
+            if now - last >= HEALTH_CHECK_S:
+                last = now
+                if _n_workers(client, address):
+                    workers_seen = now
+                elif now - workers_seen >= NO_WORKERS_TIMEOUT_S:
+                    raise InputError(f"Dask scheduler {address}: no workers for {NO_WORKERS_TIMEOUT_S:g} s, "
+                                     f"{pending.count()} of {len(tasks)} chunks left; start workers with "
+                                     f"`dask worker {address}` or fix --scheduler / ${SCHEDULER_ENV}")
+            time.sleep(POLL_S)
+            continue
+        for future in batch:
+            consume(_result(future, address))
+            bar.update(1)
+        del batch, future                               # the cluster drops the results
+        last = workers_seen = time.monotonic()
+
+
+def _close(client) -> None:
+    """Close a Client we connected, quietly and within :data:`CONNECT_TIMEOUT_S`.
+
+    After the scheduler went away the Client is still trying to reconnect; closing cancels that, which
+    distributed logs as a traceback on stderr: that log is muted, the user's one line says it all.
+    """
+    import logging
+    log = logging.getLogger("distributed.client")
+    level = log.level
+    if client.status != "running":
+        log.setLevel(logging.CRITICAL)
+    try:
+        client.close(timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError):
+        pass                                            # the results are in (or an InputError is on its way)
+    finally:
+        log.setLevel(level)
+
+
+def _address(client) -> str:
+    return str(getattr(client.scheduler, "address", None) or client)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    if len(text) > 300:
+        text = text[:297] + "..."
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _n_workers(client, address: str) -> int:
+    """How many workers the scheduler has; an InputError when the Client lost it."""
+    if client.status != "running":
+        raise InputError(f"Dask scheduler {address}: lost the connection (client {client.status}); "
+                         "check that the scheduler still runs, then run again")
+    try:
+        return len(client.nthreads(callback_timeout=CONNECT_TIMEOUT_S))
+    except (OSError, TimeoutError) as exc:
+        raise InputError(f"Dask scheduler {address}: no answer ({_one_line(exc)}); "
+                         "check that the scheduler still runs, then run again") from None
+
+
+def _result(future, address: str):
+    """``future.result()``, with dask.distributed's failures as one-line InputErrors naming the scheduler."""
+    from concurrent.futures import CancelledError
+    from distributed import KilledWorker
+    try:
+        return future.result()
+    except KilledWorker as exc:
+        raise InputError(f"Dask scheduler {address}: the workers died running a chunk ({_one_line(exc)}); "
+                         "see the workers' logs (memory limit?) and run again") from None
+    except CancelledError as exc:
+        why = getattr(exc, "reason", None) or type(exc).__name__
+        raise InputError(f"Dask scheduler {address}: the run was cancelled ({why}); "
+                         "check that the scheduler still runs, then run again") from None
+    except (OSError, TimeoutError) as exc:
+        raise InputError(f"Dask scheduler {address}: a chunk failed on a worker ({_one_line(exc)}); the "
+                         "workers must reach the scheduler and read the volume at the same path") from None
