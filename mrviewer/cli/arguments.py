@@ -72,7 +72,7 @@ def add_pre_args(p: argparse.ArgumentParser) -> None:
                    help="widen (> 1) or narrow (< 1) the preset's ramps about their centre (default 1)")
     p.add_argument("--budget", type=_budget, default="auto",
                    help="texture budget in MB of atlas data, or auto (default): half of the GPU's free memory "
-                        "(a quarter of the free system memory, at most 1 GB, on software GL); a volume whose "
+                        "(a quarter of the system memory, at most 1 GB, on software GL); a volume whose "
                         "visible blocks fit it is drawn at full resolution")
     p.add_argument("--block", type=_block, default=16, help="block edge in voxels, a power of two 2..128 (default 16)")
     p.add_argument("--no-cache", action="store_true", help="neither read nor write the pre-processing cache")

@@ -4,8 +4,10 @@ Owns the query of the GL's free texture memory and the rule that turns it into a
 
 * NVIDIA: ``GL_NVX_gpu_memory_info``, ``GPU_MEMORY_INFO_CURRENT_AVAILABLE_VIDMEM_NVX`` (0x9049, KB);
 * AMD: ``GL_ATI_meminfo``, ``TEXTURE_FREE_MEMORY_ATI`` (0x87FC, four KB values, the first the free total);
-* software GL (Mesa's llvmpipe: textures live in system memory) and any GL that says nothing: a stated
-  fallback, a quarter of the system's available memory, at most :data:`FALLBACK_MAX_MB`.
+* software GL (Mesa's llvmpipe: textures live in system memory): a stated fallback, a quarter of the
+  system's memory, at most :data:`FALLBACK_MAX_MB` (the machine's total, not what happens to be free, so
+  that the same machine always chooses the same budget and so the same levels);
+* any other GL that says nothing: :data:`UNKNOWN_MB`.
 
 The budget is :data:`SHARE` of what is free (the rest stays for the render targets, the window and
 other programs), capped by the largest atlas ``GL_MAX_3D_TEXTURE_SIZE`` allows
@@ -71,12 +73,12 @@ def _get_integers(enum: int, count: int):
     return list(out[:count])
 
 
-def available_system_mb() -> float | None:
-    """``MemAvailable`` of /proc/meminfo in MB (None where there is none)."""
+def system_memory_mb() -> float | None:
+    """``MemTotal`` of /proc/meminfo in MB (None where there is none)."""
     try:
         with open("/proc/meminfo") as f:
             for line in f:
-                if line.startswith("MemAvailable:"):
+                if line.startswith("MemTotal:"):
                     return int(line.split()[1]) / 1024.0
     except OSError:
         return None
@@ -91,9 +93,9 @@ def auto_budget(ctx, max_texture: int, bytes_per_voxel: int = 2) -> BudgetChoice
     if kb is not None:
         mb, reason = SHARE * kb / 1024.0, f"half of the {kb / 1024.0:,.0f} MB free on the GPU ({source})"
     elif is_software_gl(ctx):
-        system = available_system_mb() or 4 * FALLBACK_MAX_MB
+        system = system_memory_mb() or 4 * FALLBACK_MAX_MB
         mb = min(system / 4.0, FALLBACK_MAX_MB)
-        reason = (f"software GL reports no GPU memory: a quarter of the {system:,.0f} MB of free system memory, "
+        reason = (f"software GL reports no GPU memory: a quarter of the {system:,.0f} MB of system memory, "
                   f"at most {FALLBACK_MAX_MB:.0f} MB")
     else:
         mb, reason = UNKNOWN_MB, f"{source}: the stated default"
