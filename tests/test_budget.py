@@ -75,3 +75,12 @@ def test_a_budget_that_bites_builds_the_statistics_and_lowers_blocks(gl_ctx, sam
     with MultiResolutionObject.of(gl_ctx, sample, tf, request, budget_mb=0.25) as obj:
         assert not obj.report.lossless and obj.pre.pyramid.distortion_stats is not None
         assert np.any(obj.pre.atlas.levels > 0)
+
+
+def test_the_default_mode_is_full_for_a_volume_that_fits_whole(sample):
+    from mrviewer.modes import SamplingMode
+    from mrviewer.render.gpu_memory import BudgetChoice, default_mode
+    whole_mb = sample.voxels.size * 2 / 2 ** 20
+    assert default_mode(sample, BudgetChoice(whole_mb * 1.01, "test"), 2048)[0] is SamplingMode.FULL
+    assert default_mode(sample, BudgetChoice(whole_mb * 0.99, "test"), 2048)[0] is SamplingMode.II
+    assert default_mode(sample, BudgetChoice(1024.0, "test"), max(sample.shape_xyz) - 1)[0] is SamplingMode.II

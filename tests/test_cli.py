@@ -25,9 +25,19 @@ def _cache(tmp_path, monkeypatch):
     monkeypatch.setenv("MRVIEWER_CACHE", str(tmp_path / "cache"))
 
 
-def test_snapshot_png_of_the_embedded_sample(tmp_path, capsys):
+def test_snapshot_of_a_volume_that_fits_is_full_by_default(tmp_path, capsys):
+    """The default budget (auto) holds the sample whole: the default mode is full, and says why."""
     out = tmp_path / "sample.png"
     assert main(["snapshot", "-o", str(out), "--size", "72x56", "--preset", "CT-Bone"]) == 0
+    text = capsys.readouterr().out
+    assert "mode full: the volume fits the budget" in text and "render   full 72x56" in text, text
+    assert "B0(16^3)" not in text, text                            # no LOD: nothing to decide
+    assert read_image(out).shape == (56, 72, 4)
+
+
+def test_snapshot_png_of_the_embedded_sample(tmp_path, capsys):
+    out = tmp_path / "sample.png"
+    assert main(["snapshot", "-o", str(out), "--size", "72x56", "--preset", "CT-Bone", "--mode", "ii"]) == 0
     text = capsys.readouterr().out
     assert "B0(16^3)" in text and "reduction" in text, text       # the LOD report
     assert "render   ii 72x56" in text and " ms " in text, text     # the render time
@@ -233,7 +243,8 @@ def test_snapshot_says_preset_mode_and_backend(tmp_path, capsys, gl_ctx):
     out = capsys.readouterr().out
     expect = choose_backend(gl_ctx)
     glsl = "GLSL 4.3" if expect == "compute" else "GLSL 3.3"
-    assert f"preset   skin; mode ii; blend composite; backend {expect} ({glsl}) on " in out, out
+    # the default mode of a volume that fits the (auto) budget whole is full
+    assert f"preset   skin; mode full; blend composite; backend {expect} ({glsl}) on " in out, out
 
 
 def test_hu_preset_on_non_hu_data_warns_once_and_default_is_not_hu(tmp_path, capsys):

@@ -202,7 +202,8 @@ def test_viewer_under_xvfb(tmp_path, xvfb):
     ]
     (tmp_path / "script.json").write_text(json.dumps(script))
     t0 = time.perf_counter()
-    v = _Viewer(["--size", "640x480", "--background", ",".join(map(str, BACKGROUND)), "--script", "script.json"],
+    v = _Viewer(["--size", "640x480", "--mode", "ii", "--background", ",".join(map(str, BACKGROUND)),
+                 "--script", "script.json"],
                 xvfb, tmp_path)
     shots, states = {}, {}
     try:
@@ -346,7 +347,7 @@ def test_viewer_compute_backend_matches_fragment(tmp_path, xvfb):
     for backend in ("fragment", "compute"):
         cwd = tmp_path / backend
         cwd.mkdir()
-        sh, st, _ = _run_script(["--size", "480x360", "--background", ",".join(map(str, BACKGROUND)),
+        sh, st, _ = _run_script(["--size", "480x360", "--mode", "ii", "--background", ",".join(map(str, BACKGROUND)),
                                  "--backend", backend], script, xvfb, cwd)
         shots[backend], states[backend] = sh["view"], st["view"]
     for backend, st in states.items():

@@ -59,8 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_volume_args(p)
     add_pre_args(p)
     p.add_argument("-o", "--output", required=True, help="output image (.png 8-bit RGBA, .exr float RGBA)")
-    p.add_argument("--mode", choices=SamplingMode.choices(), default=SamplingMode.II.value,
-                   help="sampling (default ii)")
+    p.add_argument("--mode", choices=SamplingMode.choices(), default=None,
+                   help="sampling: full (the volume as one texture), nb or ii (its blocks at levels of detail); "
+                        "default full where the volume fits the budget whole, else ii")
     p.add_argument("--size", type=parse_size, default=(512, 512), help="WxH pixels (default 512x512)")
     add_view_args(p)
     p.add_argument("--background", type=parse_color, default=(0.0, 0.0, 0.0, 1.0),
@@ -87,8 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("view", help="desktop viewer: a window with the TF presets, TF editor and LOD report")
     add_volume_args(p)
     add_pre_args(p)
-    p.add_argument("--mode", choices=SamplingMode.choices(), default=SamplingMode.II.value,
-                   help="sampling of the refined image (default ii)")
+    p.add_argument("--mode", choices=SamplingMode.choices(), default=None,
+                   help="sampling of the refined image: full, nb or ii (default full where the volume fits the "
+                        "budget whole, else ii)")
     p.add_argument("--size", type=parse_size, default=(1280, 800), help="window WxH (default 1280x800)")
     add_view_args(p)
     p.add_argument("--background", type=parse_color, default=(0.10, 0.10, 0.12, 1.0),

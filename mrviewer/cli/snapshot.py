@@ -10,7 +10,7 @@ import sys
 from ..errors import InputError, printable
 from ..modes import Backend, SamplingMode
 from ..preprocess.lod.strategy import View
-from ..render.gpu_memory import resolve_budget
+from ..render.gpu_memory import default_mode, resolve_budget
 from .scene import grey_window_of, request_of, tf_of, volume_of
 
 
@@ -19,7 +19,7 @@ def cmd_snapshot(args) -> int:
     from ..camera import Camera
     from ..render.context import create_context
     from ..images import check_output_path, write_image
-    from ..render.volume_object import MultiResolutionObject, VolumeRenderObject
+    from ..render.volume_object import MultiResolutionObject, VolumeRenderObject, max_texture_size
     from ..render.raycast import RayCaster
 
     out = _check_snapshot_output(args, check_output_path)   # before any reading or rendering
@@ -39,25 +39,25 @@ def cmd_snapshot(args) -> int:
         vol = volume_of(args)
         tf = tf_of(args, vol)
         camera = Camera(azimuth=args.azimuth, elevation=args.elevation, zoom=args.zoom)
-        mode = SamplingMode.parse(args.mode)
         t0 = time.perf_counter()
+        budget = resolve_budget(args.budget, vol, ctx)
+        mode, why = (SamplingMode.parse(args.mode), "--mode") if args.mode is not None else \
+            default_mode(vol, budget, max_texture_size(ctx))
         kind = MultiResolutionObject if mode.multiresolution else VolumeRenderObject
-        budget = resolve_budget(args.budget, vol, ctx) if mode.multiresolution else None
-        obj = kind.of(ctx, vol, tf, request_of(args, vol, View.of(camera, vol, args.size)),
-                      budget_mb=budget.mb if budget is not None else 0.0)
+        obj = kind.of(ctx, vol, tf, request_of(args, vol, View.of(camera, vol, args.size)), budget_mb=budget.mb)
         t_prep = time.perf_counter() - t0
         for note in vol.notes:
             print(f"mrviewer: note: {printable(note)}", file=sys.stderr)
         blend = obj.projection.blend + (f" {obj.projection.window.describe()}" if obj.projection.is_projection else "")
         print(f"preset   {tf.name}; mode {mode}; blend {blend}; backend {backend_words(rc)}"
               + (f"; {obj.crop.describe()}" if obj.crop is not None else ""))
+        print(f"budget   {budget.describe()}; mode {mode}: {why}")
         if mode.multiresolution:
-            print(f"budget   {budget.describe()}")
             for w in obj.report.warnings:
                 print(f"mrviewer: warning: {printable(w)}", file=sys.stderr)
             print("blocks per level " + obj.report.level_table().replace("\n", "\n                 "))
             print("         " + obj.report.summary())
-        settings = _render_settings(args)
+        settings = _render_settings(args, mode)
         decorate = _decorations(args, vol, tf, settings, obj.projection)
         if args.turntable is not None:
             return _snapshot_turntable(args, rc, obj, camera, settings, decorate, out)
@@ -102,10 +102,10 @@ def _snapshot_slice(args, out) -> int:
     return 0
 
 
-def _render_settings(args):
-    """The RenderSettings of ``snapshot``'s options (the same for every frame it renders)."""
+def _render_settings(args, mode: SamplingMode):
+    """The RenderSettings of ``snapshot``'s options in ``mode`` (the same for every frame it renders)."""
     from ..render.raycast import RenderSettings
-    return RenderSettings(mode=args.mode, step=args.step, shading=not args.no_shading, background=args.background,
+    return RenderSettings(mode=mode, step=args.step, shading=not args.no_shading, background=args.background,
                           jitter=not args.no_jitter)
 
 

@@ -1,6 +1,8 @@
 """What the GPU can spare for the atlas: ``--budget auto``.
 
-Owns the query of the GL's free texture memory and the rule that turns it into a texture budget:
+Owns the query of the GL's free texture memory, the rule that turns it into a texture budget, and
+what the budget allows where ``--mode`` is not given (:func:`default_mode`: ``full`` for a volume
+that fits whole, else ``ii``):
 
 * NVIDIA: ``GL_NVX_gpu_memory_info``, ``GPU_MEMORY_INFO_CURRENT_AVAILABLE_VIDMEM_NVX`` (0x9049, KB);
 * AMD: ``GL_ATI_meminfo``, ``TEXTURE_FREE_MEMORY_ATI`` (0x87FC, four KB values, the first the free total);
@@ -20,6 +22,8 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 from dataclasses import dataclass
+
+import numpy as np
 
 #: Share of the free texture memory the atlas may take.
 SHARE = 0.5
@@ -130,3 +134,21 @@ def resolve_budget(value, volume, ctx=None) -> BudgetChoice:
         return auto_budget(own, max_texture_size(own), bpv)
     finally:
         own.release()
+
+
+def fits_whole(volume, budget_mb: float, max_texture: int) -> bool:
+    """Whether the whole volume, as one 3-D texture, fits the budget and the GL's 3-D texture limit
+    and is in memory: then ``full`` draws it losslessly and at once. A volume read lazily (Zarr, a
+    memory map) goes through its blocks, which are read chunk by chunk."""
+    from ..preprocess.pipeline import bytes_per_voxel
+    nbytes = float(np.prod(volume.voxels.shape, dtype=np.float64)) * bytes_per_voxel(volume.voxels.dtype)
+    return volume.in_memory and max(volume.shape_xyz) <= max_texture and nbytes <= float(budget_mb) * 2 ** 20
+
+
+def default_mode(volume, budget: BudgetChoice, max_texture: int):
+    """The sampling where ``--mode`` is not given, and why: ``full`` for a volume that fits the budget
+    whole (:func:`fits_whole`), else ``ii`` over the packed blocks."""
+    from ..modes import SamplingMode
+    if fits_whole(volume, budget.mb, max_texture):
+        return SamplingMode.FULL, "the volume fits the budget: drawn whole, at full resolution"
+    return SamplingMode.II, "the volume does not fit the budget whole: its blocks at levels of detail"

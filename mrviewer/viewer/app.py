@@ -87,6 +87,10 @@ class Viewer(InputHandlers):
         #: the budget chosen at start (``auto``: what the GPU can spare) and why; the HUD shows it
         self.budget_choice = resolve_budget(o.budget_mb, volume, self.ctx)
         self.budget = float(min(max(self.budget_choice.mb, BUDGET_MIN_MB), BUDGET_MAX_MB))
+        if o.mode is None:                    # full for a volume that fits the budget whole, else ii
+            from ..render.gpu_memory import default_mode
+            from ..render.volume_object import max_texture_size
+            self.mode = default_mode(volume, self.budget_choice, max_texture_size(self.ctx))[0]
         self.tf = tf
         # the LOD strategy is the request's: None is LodStrategy.default, ``view`` for this camera
         request = PreprocessRequest(strategy=o.lod, view=View.of(replace(self.camera), volume, self.area_px()),

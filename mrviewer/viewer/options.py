@@ -26,7 +26,8 @@ from .script import Script
 class ViewerOptions:
     """How ``mrviewer view`` starts (see the module docstring).
 
-    * ``mode``: the sampling of the refined image; ``budget_mb`` (MB, or ``"auto"``: what the GPU can
+    * ``mode``: the sampling of the refined image (None: :func:`mrviewer.render.gpu_memory.default_mode`,
+      ``full`` for a volume that fits the budget whole, else ``ii``); ``budget_mb`` (MB, or ``"auto"``: what the GPU can
       spare, :func:`mrviewer.render.gpu_memory.resolve_budget`), ``block_size``, ``use_cache``,
       ``lod`` (None: :meth:`mrviewer.modes.LodStrategy.default`, ``view`` for the viewer's camera):
       the pre-processing (:class:`mrviewer.preprocess.request.PreprocessRequest`);
@@ -41,7 +42,7 @@ class ViewerOptions:
     * ``screenshot_dir``: where relative screenshot paths go; ``script``: the loaded ``--script``.
     """
 
-    mode: SamplingMode = SamplingMode.II
+    mode: SamplingMode | None = None
     budget_mb: float | str = "auto"
     block_size: int = 16
     use_cache: bool = True
@@ -62,7 +63,7 @@ class ViewerOptions:
 
     def __post_init__(self):
         try:
-            fixed = {"mode": SamplingMode.parse(self.mode), "backend": Backend.parse(self.backend),
+            fixed = {"mode": None if self.mode is None else SamplingMode.parse(self.mode), "backend": Backend.parse(self.backend),
                      "lod": None if self.lod is None else LodStrategy.parse(self.lod)}
         except ValueError as exc:
             raise InputError(str(exc)) from None
