@@ -681,3 +681,28 @@ def test_viewer_blend_crop_tf_shift_and_mpr(tmp_path, xvfb):
     assert p["mpr"]["shown"] and p["scene"]["crop_box"] is None
     assert p["mpr"]["indices"]["sagittal"] != p["mpr"]["counts"]["sagittal"] // 2, p["mpr"]
     assert p["area_px"][0] < area_w                 # the 3-D view narrowed for the slice column
+
+
+@pytest.mark.slow
+def test_first_picture_at_once_then_the_view_lod_from_the_background(tmp_path, xvfb, shared_data):
+    """A real chest CT at a budget that bites: the viewer opens on the thesis's LOD (no LOD statistics)
+    while the view LOD is built off the GL thread; the window keeps drawing meanwhile, and the picture
+    is replaced in place when the background change is in."""
+    script = [{"pause": "first"}, {"refined": 240}, {"settle": True}, {"pause": "refined"}, {"quit": True}]
+    shots, states, _ = _run_script([str(shared_data / "lidc-idri-0001_chest_ct"), "--size", "480x360",
+                                    "--mode", "ii", "--budget", "8", "--background", ",".join(map(str, BACKGROUND))],
+                                   script, xvfb, tmp_path)
+    first, refined = states["first"], states["refined"]
+    for tag, img in shots.items():              # kept beside the test's tmp_path for a person to look at
+        from mrviewer.images import write_image
+        write_image(tmp_path / f"{tag}.png", img.astype(np.float32) / 255.0)
+    assert first["lod_shown"] == "thesis" and first["lod_refining"], first
+    assert not first["lossless"]                             # the budget bites: 8 MB for a 67 MB CT
+    assert refined["lod_shown"] == "view" and not refined["lod_refining"], refined
+    assert refined["lod_refine_s"] > 0 and refined["first_lod_s"] < refined["lod_refine_s"], refined
+    area_w = first["area_px"][0]
+    a, b = shots["first"][:, :area_w], shots["refined"][:, :area_w]
+    assert np.abs(a.astype(int) - BG8).max(axis=-1).mean() > 5      # the first picture shows the CT
+    assert _diff(a, b) > 0.05                                       # and the refined one replaced it
+    print(f"first LOD {first['first_lod_s']:.2f} s, view LOD in the background {refined['lod_refine_s']:.1f} s; "
+          f"frame {first['frame_ms']:.0f} ms while refining, {refined['frame_ms']:.0f} ms settled")

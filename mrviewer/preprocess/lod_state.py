@@ -23,6 +23,7 @@ import threading
 import numpy as np
 
 from ..crop import CropBox
+from ..modes import LodStrategy
 from ..projection import Projection, classification
 from .atlas_format import INDEX_INVISIBLE
 from .blocking import block_grid, block_min_max
@@ -122,6 +123,11 @@ class LodState:
         return self.request.projection
 
     @property
+    def busy(self) -> bool:
+        """True while a change is being computed (on any thread)."""
+        return self._lock.locked()
+
+    @property
     def incremental(self) -> bool:
         """The re-pack policy of the next changes: only the blocks whose level or visibility changed."""
         return self.request.incremental
@@ -169,13 +175,20 @@ class LodState:
     def set_crop(self, crop: CropBox | None) -> LodChange:
         return self.change(crop=crop)
 
+    def set_strategy(self, strategy) -> LodChange:
+        """Choose the levels by another strategy (:class:`mrviewer.modes.LodStrategy`): the viewer's
+        first picture by the thesis's LOD, then, off the GL thread, the view LOD."""
+        return self.change(strategy=strategy)
+
     def change(self, *, tf=None, budget_mb: float | None = None, view=None, projection=_KEEP,
-               crop=_KEEP) -> LodChange:
+               crop=_KEEP, strategy=None) -> LodChange:
         """Change any of these (None / left out: unchanged; ``projection=None`` is compositing,
         ``crop=None`` no crop) and return the new :class:`LodChange`. A change that cannot move the
         packed blocks (a view under a strategy that ignores it) returns :attr:`current` again."""
         with self._lock:
             request = self.request
+            if strategy is not None:
+                request = replace(request, strategy=LodStrategy.parse(strategy))
             if view is not None:
                 request = replace(request, view=view)
             if projection is not _KEEP:
@@ -185,6 +198,7 @@ class LodState:
             request = self._resolved(request)
             moved = (tf is not None and tf is not self.tf) or (budget_mb is not None and budget_mb != self.budget_mb) \
                 or request.projection != self.request.projection or request.crop != self.request.crop \
+                or request.strategy is not self.request.strategy \
                 or (request.view != self.request.view and request.strategy.needs_view and not self.one_level)
             self.tf = self.tf if tf is None else tf
             self.budget_mb = self.budget_mb if budget_mb is None else float(budget_mb)

@@ -21,12 +21,13 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..errors import InputError, printable
-from ..modes import SamplingMode
+from ..modes import LodStrategy, SamplingMode
 from .controls import BUDGET_MAX_MB, BUDGET_MIN_MB, DEG_PER_PX, ZOOM_PER_CLICK
 from .input import InputHandlers
 from .mpr_panes import MprPanes
 from .orientation_overlay import OrientationOverlay
 from .panel import Panel, editor_range
+from .background import BackgroundLod
 from .refinement import Refiner, Repacker, render_settings
 from .scene import SceneControls
 from .options import ViewerOptions
@@ -92,11 +93,22 @@ class Viewer(InputHandlers):
             from ..render.volume_object import max_texture_size
             self.mode = default_mode(volume, self.budget_choice, max_texture_size(self.ctx))[0]
         self.tf = tf
-        # the LOD strategy is the request's: None is LodStrategy.default, ``view`` for this camera
-        request = PreprocessRequest(strategy=o.lod, view=View.of(replace(self.camera), volume, self.area_px()),
+        # The LOD strategy is the request's (None: LodStrategy.default, ``view`` for this camera). The first
+        # picture comes from what is cheap, the thesis's LOD (no LOD statistics); the final strategy's
+        # levels are built in the background and replace it (viewer/background.py).
+        final = LodStrategy.resolve(o.lod, has_camera=True)
+        first = LodStrategy.THESIS if final.needs_statistics else final
+        request = PreprocessRequest(strategy=first, view=View.of(replace(self.camera), volume, self.area_px()),
                                     projection=o.projection, crop=o.crop, block_size=o.block_size,
                                     use_cache=o.use_cache, incremental=True)
+        t_first = time.perf_counter()
         self.obj = MultiResolutionObject.of(self.ctx, volume, tf, request, budget_mb=self.budget)
+        #: seconds from the voxels in memory to the first picture's textures (its LOD and upload)
+        self.first_lod_s = time.perf_counter() - t_first
+        self.lod_worker = BackgroundLod()
+        if final is not first:
+            state = self.obj.state
+            self.lod_worker.start(f"{final} LOD", lambda: state.set_strategy(final))
         # re-packing and re-LOD; the levels were chosen for this view
         self.repacker = Repacker(self.obj, tf, self.budget, self._view_key())
         self.rc = RayCaster(self.ctx, backend=self.backend)
@@ -264,7 +276,20 @@ class Viewer(InputHandlers):
             self.repacker.schedule("transfer function")
             return
         self.touch()
+        if self.lod_worker.busy:              # the state is the worker's: the TF table alone meanwhile
+            self.obj.preview_transfer_function(tf)
+            self.repacker.previewed()
+            return
         self.repacker.drag(tf, self.budget)
+
+    def apply_background(self, change) -> None:
+        """Upload a change the background worker finished (None: nothing yet); the picture refines."""
+        if change is None:
+            return
+        self.obj.apply(change)
+        what, seconds = self.lod_worker.what, self.lod_worker.last_seconds
+        self.repacker.applied(f"{what} (background)", seconds)
+        self.status(f"refined: {what} in {seconds:.1f} s")
 
     def _run_job(self) -> None:
         what = self.repacker.run_job(self.tf, self.budget)
@@ -300,17 +325,23 @@ class Viewer(InputHandlers):
         return (self._drag is not None or self.editor.dragging
                 or time.perf_counter() - self._last_input < self.settle_s)
 
-    def settled(self) -> bool:
-        """The refined image of the current state is on screen and nothing is pending."""
+    def shown(self) -> bool:
+        """The refined image of what the GPU holds now is on screen and no re-pack is pending (a LOD
+        being built in the background may still replace it)."""
         return (self.repacker.job is None and not self.interacting() and self.refiner.shown_key == self._keys()[1]
                 and self.refiner.swaps_since_shown >= 2)
+
+    def settled(self) -> bool:
+        """The refined image of the final state is on screen: nothing is pending, in the background neither."""
+        return not self.lod_worker.busy and self.shown()
 
     def _view_key(self):
         c = self.camera
         return (c.azimuth, c.elevation, c.zoom, tuple(c.pan), tuple(self.area_px()))
 
     def _update_volume(self) -> None:
-        if self.repacker.relod_if_view_moved(self.camera, self.area_px(), self._view_key(), self.interacting()):
+        waiting = self.interacting() or self.lod_worker.busy
+        if self.repacker.relod_if_view_moved(self.camera, self.area_px(), self._view_key(), waiting):
             self.status(f"LOD chosen for this view in {self.repacker.last_relod * 1000:.0f} ms")
         self.refiner.update(self.camera, self.area_px(), self._keys(), self._settings, self.interaction_lod,
                             self.interacting)
@@ -366,6 +397,9 @@ class Viewer(InputHandlers):
             "reduction": float(r.reduction), "atlas_mb": float(r.atlas_mb),
             "last_repack_s": None if self.repacker.last_repack is None else self.repacker.last_repack[1],
             "last_repack": dict(self.obj.last_repack), "lod": self.obj.lod, "last_relod_s": self.repacker.last_relod,
+            "lod_shown": str(r.strategy), "lossless": bool(r.lossless), "first_lod_s": self.first_lod_s,
+            "lod_refining": self.lod_worker.busy, "lod_refine_s": self.lod_worker.last_seconds,
+            "frame_ms": self.frame_ms,
             "lo": self.refiner.lo_info, "refined": self.refiner.refined_info, "fps": self.fps,
             "window": list(self.wnd.size), "buffer": list(self.wnd.buffer_size), "area_px": list(self.area_px()),
             "panel_px": int(round(self.panel_width() * self.wnd.pixel_ratio)),
@@ -406,7 +440,9 @@ class Viewer(InputHandlers):
             self.script.step(self)
         if self.quit_requested:
             return
-        self._run_job()
+        self.apply_background(self.lod_worker.poll())
+        if not self.lod_worker.busy:          # the state is the worker's until its change is in
+            self._run_job()
         self._update_volume()
         self.wnd.use()
         self.ctx.scissor = None
@@ -441,6 +477,7 @@ class Viewer(InputHandlers):
     def release(self) -> None:
         """Free every GL object the viewer made (textures, framebuffers, programs, atlas) and imgui."""
         from imgui_bundle import imgui
+        self.lod_worker.shutdown()            # a change under way finishes before the textures go
         self.refiner.release()
         self._blitter.release()
         self.rc.release()

@@ -63,7 +63,8 @@ class ViewerOptions:
 
     def __post_init__(self):
         try:
-            fixed = {"mode": None if self.mode is None else SamplingMode.parse(self.mode), "backend": Backend.parse(self.backend),
+            fixed = {"mode": None if self.mode is None else SamplingMode.parse(self.mode),
+                     "backend": Backend.parse(self.backend),
                      "lod": None if self.lod is None else LodStrategy.parse(self.lod)}
         except ValueError as exc:
             raise InputError(str(exc)) from None

@@ -273,6 +273,8 @@ class Panel:
             v.change_budget(2.0)
         if v.budget == v.budget_choice.mb:
             imgui.text_wrapped(f"chosen: {v.budget_choice.reason}")
+        if v.lod_worker.busy:
+            imgui.text_wrapped(f"refining: {v.lod_worker.progress()}")
         report = v.obj.report
         if report is not None and report.lossless:
             imgui.text_wrapped("every visible block at full resolution")

@@ -37,9 +37,10 @@ class Script:
     ``{"tf_shift_drag": [dx, dy]}`` (a ctrl+left drag of that many pixels in the 3-D view: the TF's
     shift and scale, the LOD chosen again on release),
     ``{"wait": seconds}``, ``{"frames": n}``, ``{"settle": true}`` (until the refined image is
-    on screen), ``{"pause": "tag"}`` (settle, then print ``mrviewer: script: paused TAG ...``
-    with the window id and the viewer's state as JSON on stdout and wait for a line on stdin,
-    at most 120 s: a test takes its X screenshot meanwhile), ``{"print": "tag"}`` (the state,
+    on screen and no LOD is being built in the background), ``{"refined": seconds}`` (until the LOD
+    built in the background is in, at most that long), ``{"pause": "tag"}`` (until the refined image
+    of what the GPU holds is on screen, then print ``mrviewer: script: paused TAG ...`` with the
+    window id and the viewer's state as JSON on stdout and wait for a line on stdin, at most 120 s: a test takes its X screenshot meanwhile), ``{"print": "tag"}`` (the state,
     without waiting), ``{"quit": true}``.
     """
 
@@ -47,7 +48,7 @@ class Script:
             "reset", "screenshot", "screenshot_window", "tf_drag", "tf_add", "tf_move", "tf_remove", "tf_target",
             "resize", "keys_help", "mpr", "mpr_click", "mpr_scroll", "mpr_slice", "mpr_window",
             "blend", "crop", "jitter", "tf_shift_drag",
-            "wait", "frames", "settle", "pause", "print", "quit"}
+            "wait", "frames", "settle", "refined", "pause", "print", "quit"}
 
     def __init__(self, actions, source: str = "script"):
         if not isinstance(actions, list):
@@ -279,12 +280,17 @@ class Script:
         for _ in range(int(arg)):
             yield
 
+    def _do_refined(self, v, arg):
+        v.apply_background(v.lod_worker.wait(timeout=float(arg) if arg not in (True, None) else 120.0))
+        v.touch_clock()
+        yield
+
     def _do_settle(self, v, arg):
         while not v.settled():
             yield
 
     def _do_pause(self, v, arg):
-        while not v.settled():
+        while not v.shown():              # the picture on screen now: a background LOD may still come
             yield
         v.sync_display()
         print(f"mrviewer: script: paused {arg} window=0x{v.window_id():x} state={json.dumps(v.state())}", flush=True)
