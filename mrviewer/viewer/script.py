@@ -40,8 +40,9 @@ class Script:
     on screen and no LOD is being built in the background), ``{"refined": seconds}`` (until the LOD
     built in the background is in, at most that long), ``{"pause": "tag"}`` (until the refined image
     of what the GPU holds is on screen, then print ``mrviewer: script: paused TAG ...`` with the
-    window id and the viewer's state as JSON on stdout and wait for a line on stdin, at most 120 s: a test takes its X screenshot meanwhile), ``{"print": "tag"}`` (the state,
-    without waiting), ``{"quit": true}``.
+    window id and the viewer's state as JSON on stdout and wait for a line on stdin, at most 120 s: a
+    test takes its X screenshot meanwhile), ``{"print": "tag"}`` (the state, without waiting),
+    ``{"quit": true}``.
     """
 
     KEYS = {"preset", "mode", "rotate", "pan", "zoom", "key", "budget", "shading", "step", "interaction_lod",
