@@ -29,6 +29,11 @@ Reconstructions (what ``v_l`` is):
   within one level; DESIGN.md, NB/II): sample coordinate ``u = (k + 0.5) / 2^l - 0.5`` clamped
   to ``[0, s - 1]`` along each axis, ``s = block_size >> l``.
 
+Implementations (:data:`KERNELS`, :func:`kernel_impl`): the compiled kernels of :mod:`.statistics_kernels`
+(numba; the default where it imports) and this module's numpy code, the reference they are tested against:
+the same arrays bit for bit (exact counts of bins that both compute by the same float operations in the same
+order, :func:`reconstruct_level`). ``$MRVIEWER_KERNELS`` or ``impl=`` chooses.
+
 References
 ----------
 .. [1] P. Ljung, C. Lundstrom, A. Ynnerman, "Transfer function based adaptive decompression for
@@ -38,6 +43,7 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+import functools
 import os
 
 import numpy as np
@@ -47,8 +53,9 @@ from ..row_reads import csr_row_sums
 
 __all__ = ["DistortionStats", "RECONSTRUCTIONS", "DEFAULT_BINS", "MAX_BINS", "CELL_LEVEL", "CT_WINDOW",
            "distortion_stats", "default_value_range", "count_dtype", "cell_level_for", "upsample_matrix",
-           "bin_average", "cell_mean", "reconstruct_level", "block_stats_rows", "stats_bins", "window_range",
-           "value_bins", "bin_edges", "integer_values", "inside_mask", "check_reconstruction"]
+           "upsample_taps", "bin_average", "cell_mean", "reconstruct_level", "block_stats_rows", "stats_bins",
+           "window_range", "value_bins", "bin_edges", "integer_values", "inside_mask", "check_reconstruction",
+           "KERNELS", "KERNELS_ENV", "kernel_impl", "numba_available", "kernel_bin_params"]
 
 #: The value reconstructions v_l the statistics can be built for.
 RECONSTRUCTIONS = ("nearest", "trilinear")
@@ -58,16 +65,22 @@ DEFAULT_BINS = 256
 MAX_BINS = 256
 #: Blocks per inner chunk while building the statistics (bounded temporaries, ~ 10 MB).
 _CHUNK_BLOCKS = 64
+#: The implementations of the statistics: the numpy reference and the compiled kernels (:mod:`.statistics_kernels`)
+#: on Python threads, or on numba's (``parallel=True``: compiled once more; the comparison in its docstring).
+KERNELS = ("numpy", "numba", "numba-prange")
+#: Environment variable choosing the implementation when ``impl`` is not given (default numba where it imports).
+KERNELS_ENV = "MRVIEWER_KERNELS"
 #: Level of the cells whose value histograms the statistics keep (cells of 2^3 = 8 voxels on a side;
 #: the visibility's default level, :func:`mrviewer.preprocess.lod.visibility.block_weights`).
 CELL_LEVEL = 3
 
 
-def upsample_matrix(block_size: int, level: int) -> np.ndarray:
-    """Weights (block_size, s) of the clamped linear interpolation along one axis, s = block_size >> level.
+def upsample_taps(block_size: int, level: int):
+    """The two taps of the clamped linear interpolation along one axis: (i0, i1, w0, w1), each (block_size,).
 
-    Row k: level-0 voxel centre k + 0.5 in the level-l sample coordinate ``u = (k + 0.5)/2^l - 0.5``,
-    clamped to [0, s - 1] (the block's sample boundary, NB's clamp); rows sum to 1.
+    Level-0 voxel k reads samples ``i0[k]`` and ``i1[k]`` of level ``level`` with weights ``w0[k] + w1[k] = 1``
+    (float32, exact: multiples of 2^-(level+1)); sample coordinate ``u = (k + 0.5)/2^l - 0.5`` clamped to
+    [0, s - 1] (the block's sample boundary, NB's clamp), s = block_size >> level.
     """
     s = block_size >> level
     f = 1 << level
@@ -75,25 +88,41 @@ def upsample_matrix(block_size: int, level: int) -> np.ndarray:
     i0 = np.floor(u).astype(np.int64)
     i1 = np.minimum(i0 + 1, s - 1)
     t = u - i0
-    w = np.zeros((block_size, s), dtype=np.float64)
-    np.add.at(w, (np.arange(block_size), i0), 1.0 - t)
-    np.add.at(w, (np.arange(block_size), i1), t)
+    return i0, i1, (1.0 - t).astype(np.float32), t.astype(np.float32)
+
+
+def upsample_matrix(block_size: int, level: int) -> np.ndarray:
+    """Weights (block_size, s) of the clamped linear interpolation along one axis, s = block_size >> level.
+
+    Row k: the taps of :func:`upsample_taps` (level-0 voxel centre k + 0.5 in the level-l sample
+    coordinate ``u = (k + 0.5)/2^l - 0.5``, clamped to [0, s - 1]); rows sum to 1.
+    """
+    i0, i1, w0, w1 = upsample_taps(block_size, level)
+    w = np.zeros((block_size, block_size >> level), dtype=np.float64)
+    np.add.at(w, (np.arange(block_size), i0), w0.astype(np.float64))
+    np.add.at(w, (np.arange(block_size), i1), w1.astype(np.float64))
     return w
 
 
 def reconstruct_level(samples: np.ndarray, block_size: int, level: int, reconstruction: str) -> np.ndarray:
-    """Level-l samples (k, s, s, s) -> values at the level-0 voxels (k, bs, bs, bs)."""
+    """Level-l samples (k, s, s, s) -> values at the level-0 voxels (k, bs, bs, bs).
+
+    Trilinear: separable passes along x, then y, then z, each ``a[i0] * w0 + a[i1] * w1`` in float32
+    (:func:`upsample_taps`), every product and sum rounded to float32 on its own. That order is the
+    definition the compiled kernel (:mod:`.statistics_kernels`) repeats bit for bit; a BLAS product
+    (the matrix form of :func:`upsample_matrix`) rounds differently from one CPU to the next (fused
+    multiply-adds, blocking).
+    """
     k, s = samples.shape[0], samples.shape[1]
     f = block_size // s
     if reconstruction == "nearest" or s == 1:
         rep = np.broadcast_to(samples[:, :, None, :, None, :, None], (k, s, f, s, f, s, f))
         return rep.reshape(k, block_size, block_size, block_size)
-    w = upsample_matrix(block_size, level).astype(np.float32)
+    i0, i1, w0, w1 = upsample_taps(block_size, level)
     a = samples.astype(np.float32)
-    a = a @ w.T                                        # x: (k, s, s, bs)
-    a = np.matmul(w, a)                                # y: (k, s, bs, bs)
-    a = np.matmul(w, a.reshape(k, s, block_size * block_size))   # z: (k, bs, bs*bs)
-    return a.reshape(k, block_size, block_size, block_size)
+    a = a[..., i0] * w0 + a[..., i1] * w1                                        # x: (k, s, s, bs)
+    a = a[:, :, i0] * w0[:, None] + a[:, :, i1] * w1[:, None]                    # y: (k, s, bs, bs)
+    return a[:, i0] * w0[:, None, None] + a[:, i1] * w1[:, None, None]           # z: (k, bs, bs, bs)
 
 
 def check_reconstruction(reconstruction: str) -> str:
@@ -234,11 +263,11 @@ def _stats_rows(voxels, pyramid, ids, vmin, vmax, k, reconstruction):
     bs = pyramid.block_size
     v0 = gather_level0(voxels, ids, bs, pyramid.pad_value).reshape(ids.size, bs ** 3)
     levels = {level: pyramid.levels[level][ids] for level in range(1, pyramid.n_levels)}
-    return block_stats_rows(v0, levels, ids, voxels.shape, bs, vmin, vmax, k, reconstruction)
+    return block_stats_rows(v0, levels, ids, voxels.shape, bs, vmin, vmax, k, reconstruction, impl="numpy")
 
 
 def block_stats_rows(v0: np.ndarray, levels: dict, ids: np.ndarray, shape, block_size: int,
-                     vmin: float, vmax: float, k: int, reconstruction: str):
+                     vmin: float, vmax: float, k: int, reconstruction: str, impl: str | None = None):
     """The statistics' rows of some blocks, from their samples: the per-block-range piece of :func:`distortion_stats`.
 
     Parameters
@@ -256,6 +285,9 @@ def block_stats_rows(v0: np.ndarray, levels: dict, ids: np.ndarray, shape, block
         The range the ``k`` bins divide.
     k : int
     reconstruction : str
+    impl : {"numba", "numpy", "numba-prange"}, optional
+        :func:`kernel_impl` (default: ``$MRVIEWER_KERNELS``, else numba where it imports): the same rows.
+        The compiled kernel runs serially here (``nogil``): the callers' threads (Dask's) are the parallelism.
 
     Returns
     -------
@@ -267,6 +299,8 @@ def block_stats_rows(v0: np.ndarray, levels: dict, ids: np.ndarray, shape, block
     Each block's entries depend on that block's samples only, so any grouping of blocks gives the
     same rows.
     """
+    if kernel_impl(impl) != "numpy":
+        return _block_stats_rows_numba(v0, levels, ids, shape, block_size, (vmin, vmax, k), reconstruction)
     bs = block_size
     nl = int(np.log2(bs)) + 1
     n = ids.size
@@ -325,6 +359,216 @@ def _cell_rows(b0: np.ndarray, ids: np.ndarray, block_size: int, k: int):
     return ids[blk].astype(np.int64) * e ** 3 + loc, b.astype(np.uint8), cnt
 
 
+# ------------------------------------------------------------------------------------------------
+# the compiled kernels' side (mrviewer.preprocess.lod.statistics_kernels): their inputs from the reference's
+# definitions, and their rows in the reference's layout
+# ------------------------------------------------------------------------------------------------
+
+
+@functools.cache
+def numba_available() -> bool:
+    """Whether the compiled kernels import (numba installed and working)."""
+    try:
+        from . import statistics_kernels  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def kernel_impl(impl: str | None = None) -> str:
+    """The implementation to run: ``impl``, else ``$MRVIEWER_KERNELS``, else "numba" where it imports, else "numpy"."""
+    name = (impl or os.environ.get(KERNELS_ENV, "")).strip().lower()
+    if not name:
+        return "numba" if numba_available() else "numpy"
+    if name not in KERNELS:
+        raise ValueError(f"kernels must be one of {KERNELS}, got {name!r} (impl or ${KERNELS_ENV})")
+    if name != "numpy" and not numba_available():
+        raise RuntimeError(f"the numba kernels were asked for (impl or ${KERNELS_ENV}) but numba does not import")
+    return name
+
+
+def _kernel_values(values: np.ndarray) -> np.ndarray:
+    """Values of a dtype the kernels are compiled for, with the same bins: float16 and bool (value_bins' float
+    path) as float32, a non-native byte order as the native one."""
+    dt = values.dtype
+    if (dt.kind == "f" and dt.itemsize < 4) or dt.kind == "b":
+        return values.astype(np.float32)
+    if not dt.isnative:
+        return values.astype(dt.newbyteorder("="))
+    return values
+
+
+@functools.lru_cache(maxsize=32)
+def kernel_bin_params(dtype, vmin: float, vmax: float, k: int):
+    """(ip, fp, lut) of :func:`mrviewer.preprocess.lod.statistics_kernels.bin_values`: :func:`value_bins`
+    of values of ``dtype`` (the kernels' dtype, :func:`_kernel_values`).
+
+    Integers of <= 16 bits with an integral range: a table of :func:`value_bins` of every value of the
+    dtype (exact by construction); wider integers: its integer division; else its float64 formula;
+    an empty range: zeros.
+    """
+    from . import statistics_kernels as kern
+    dt = np.dtype(dtype)
+    ip = np.zeros(5, np.int64)
+    fp = np.array([float(vmin), k / (vmax - vmin) if vmax > vmin else 0.0, float(k - 1)])
+    lut = np.zeros(1, np.uint8)
+    if vmax <= vmin:
+        ip[0] = kern.BIN_ZERO
+    elif dt.kind in "iu" and float(vmin).is_integer() and float(vmax).is_integer():
+        if dt.itemsize <= 2:
+            info = np.iinfo(dt)
+            lut = value_bins(np.arange(info.min, info.max + 1).astype(dt), vmin, vmax, k).astype(np.uint8)
+            ip[:2] = kern.BIN_LUT, info.min
+        else:
+            ip[:] = kern.BIN_DIV, 0, int(vmin), int(vmax) - int(vmin), k
+    else:
+        ip[0] = kern.BIN_FLOAT
+    for a in (ip, fp, lut):
+        a.flags.writeable = False
+    return ip, fp, lut
+
+
+def _bins(values: np.ndarray, vmin: float, vmax: float, k: int, parallel: bool = False) -> np.ndarray:
+    """:func:`value_bins` as uint8, by the compiled kernel."""
+    from . import statistics_kernels as kern
+    values = _kernel_values(np.asarray(values))
+    return kern.bin_values(values, kernel_bin_params(values.dtype, float(vmin), float(vmax), int(k)), parallel)
+
+
+@functools.lru_cache(maxsize=16)
+def _tap_tables(block_size: int):
+    """:func:`upsample_taps` of every level, stacked: (i0, i1 (nl, bs) int64, w0, w1 (nl, bs) float32)."""
+    nl = int(np.log2(block_size)) + 1
+    taps = [upsample_taps(block_size, level) for level in range(nl)]
+    return tuple(np.ascontiguousarray(np.stack([t[i] for t in taps])) for i in range(4))
+
+
+def _kernel_levels(levels: dict, i0: int, i1: int, block_size: int, bins: tuple, trilinear: bool, parallel: bool):
+    """The level samples of blocks ``i0 .. i1`` of ``levels`` in the kernel's flat layout: (lev float32, lbin
+    uint8, loff): level l's samples of block b at ``loff[l] + b * s^3``; ``lev`` where the trilinear
+    reconstruction reads them (s > 1), ``lbin`` (their :func:`value_bins`) where they are repeated."""
+    nl = int(np.log2(block_size)) + 1
+    n = i1 - i0
+    sizes = [0] + [n * (block_size >> level) ** 3 for level in range(1, nl)]
+    loff = np.zeros(nl + 1, np.int64)
+    np.cumsum(sizes, out=loff[1:])
+    loff = loff[:-1]
+    lev = np.zeros(int(loff[-1] + sizes[-1]) if trilinear else 1, np.float32)
+    lbin = np.zeros(int(loff[-1] + sizes[-1]), np.uint8)
+    for level in range(1, nl):
+        a = levels[level][i0:i1]
+        o, m = int(loff[level]), sizes[level]
+        if trilinear and block_size >> level > 1:
+            lev[o:o + m] = a.reshape(-1)
+        else:
+            lbin[o:o + m] = _bins(a, *bins, parallel=parallel).reshape(-1)
+    return lev, lbin, loff
+
+
+def _kernel_params(block_size: int, bins: tuple, reconstruction: str, pad_bin: int = 0):
+    """(ip, fp) of :func:`mrviewer.preprocess.lod.statistics_kernels.stats_rows`."""
+    vmin, vmax, k = bins
+    bs = block_size
+    ip = np.array([bs, int(np.log2(bs)) + 1, cell_level_for(bs), k, reconstruction == "trilinear", pad_bin], np.int64)
+    fp = np.array([float(vmin), k / (vmax - vmin) if vmax > vmin else 0.0, float(k - 1)])
+    return ip, fp
+
+
+def _inside_extent(coords: np.ndarray, shape, block_size: int) -> np.ndarray:
+    """(n, 3) voxels (z, y, x) of each block inside the volume, from block coordinates (n, 3) (bx, by, bz)."""
+    dims = np.array(shape, np.int64)
+    return np.clip(dims[None, :] - coords[:, ::-1] * block_size, 0, block_size)
+
+
+def _block_stats_rows_numba(v0, levels, ids, shape, block_size, bins, reconstruction):
+    """:func:`block_stats_rows` by the compiled kernel (serial), the same arrays in the same dtypes."""
+    from . import statistics_kernels as kern
+    bs = block_size
+    nl = int(np.log2(bs)) + 1
+    n = ids.size
+    vmin, vmax, k = bins
+    b0 = _bins(v0, vmin, vmax, k).reshape(n * bs, bs, bs)
+    geom = np.zeros((n, 9), np.int64)
+    geom[:, 0] = np.arange(n) * bs
+    geom[:, 3:6] = bs
+    geom[:, 6:9] = _inside_extent(block_coords(ids, block_grid(shape, bs)), shape, bs)
+    tri = reconstruction == "trilinear"
+    lev, lbin, loff = _kernel_levels(levels, 0, n, bs, bins, tri, False)
+    ip, fp = _kernel_params(bs, bins, reconstruction)
+    pair, cnt, row_nnz, cbin, ccnt, cell_nnz = kern.stats_rows((b0, geom, lev, lbin, loff, _tap_tables(bs)), ip, fp)
+    e3 = (bs >> cell_level_for(bs)) ** 3
+    ids64 = ids.astype(np.int64)
+    row = np.repeat((ids64[:, None] * nl + np.arange(nl)).reshape(-1), row_nnz)
+    cell_row = np.repeat((ids64[:, None] * e3 + np.arange(e3)).reshape(-1), cell_nnz)
+    return row, pair, cnt.astype(np.int64), cell_row, cbin, ccnt.astype(np.int64)
+
+
+def _kernel_tasks(grid, most: int, n_tasks: int) -> list:
+    """Block ranges (bz, by0, by1) of the kernels' calls: parts of one block row each (contiguous block ids,
+    a box of the volume), at most ``most`` blocks, about ``n_tasks`` of them (at least the block rows)."""
+    gz, gy, gx = grid
+    split = min(gy, max(-(-n_tasks // gz), -(-gy * gx // most)))
+    step = -(-gy // split)
+    return [(bz, by, min(gy, by + step)) for bz in range(gz) for by in range(0, gy, step)]
+
+
+def _stats_numba(voxels, pyramid: BlockPyramid, bins: tuple, reconstruction: str, workers: int | None,
+                 prange: bool = False):
+    """The rows of :func:`distortion_stats` by the compiled kernels: (row_nnz, pair, count, cell_nnz,
+    cell_bin, cell_count), per-row entry counts of every block in block order.
+
+    The volume is read in boxes of whole rows of blocks (:func:`_kernel_tasks`; ``voxels[z0:z1, y0:y1]``: a
+    view of an array, one read of a store), each binned and handed to the serial kernel, on ``workers``
+    threads (the kernels release the GIL). ``prange``: one box after the other, each by the kernels'
+    ``parallel=True`` drivers on numba's threads (``workers`` of them).
+    """
+    from . import statistics_kernels as kern
+    bs, nl, grid = pyramid.block_size, pyramid.n_levels, pyramid.grid
+    gz, gy, gx = grid
+    nz, ny = voxels.shape[:2]
+    vmin, vmax, k = bins
+    workers = int(workers or os.cpu_count() or 1)
+    most = kern.max_blocks(bs, nl)
+    tri = reconstruction == "trilinear"
+    pad = _kernel_values(np.array([pyramid.pad_value]).astype(voxels.dtype))
+    ip, fp = _kernel_params(bs, bins, reconstruction, int(_bins(pad, vmin, vmax, k)[0]))
+    taps = _tap_tables(bs)
+
+    def run(task):
+        bz, by0, by1 = task
+        b0 = _bins(voxels[bz * bs:min(nz, (bz + 1) * bs), by0 * bs:min(ny, by1 * bs)], vmin, vmax, k, prange)
+        c0, c1 = (bz * gy + by0) * gx, (bz * gy + by1) * gx
+        coords = block_coords(np.arange(c0, c1), grid)
+        geom = np.zeros((c1 - c0, 9), np.int64)
+        geom[:, 1] = (coords[:, 1] - by0) * bs
+        geom[:, 2] = coords[:, 0] * bs
+        geom[:, 3:6] = geom[:, 6:9] = _inside_extent(coords, voxels.shape, bs)
+        lev, lbin, loff = _kernel_levels(pyramid.levels, c0, c1, bs, bins, tri, prange)
+        return kern.stats_rows((b0, geom, lev, lbin, loff, taps), ip, fp, parallel=prange)
+
+    if prange:
+        threads = kern.num_threads()
+        kern.set_num_threads(min(workers, _numba_max_threads()))
+        try:
+            parts = [run(t) for t in _kernel_tasks(grid, most, 1)]
+        finally:
+            kern.set_num_threads(threads)
+    else:
+        tasks = _kernel_tasks(grid, most, 4 * workers if workers > 1 else 1)
+        if workers > 1 and len(tasks) > 1:
+            with ThreadPoolExecutor(workers) as ex:
+                parts = list(ex.map(run, tasks))
+        else:
+            parts = [run(t) for t in tasks]
+    return tuple(parts[0][i] if len(parts) == 1 else np.concatenate([p[i] for p in parts]) for i in (2, 0, 1, 5, 3, 4))
+
+
+def _numba_max_threads() -> int:
+    """The most threads numba's ``parallel=True`` kernels can use (``NUMBA_NUM_THREADS``, default the CPU count)."""
+    import numba
+    return int(numba.config.NUMBA_NUM_THREADS)
+
+
 def stats_bins(n_bins: int, reconstruction: str, data_range, value_range=None):
     """Checked parameters of :func:`distortion_stats`: (k, (vmin, vmax) of the bins, data_range as floats)."""
     check_reconstruction(reconstruction)
@@ -340,7 +584,7 @@ def stats_bins(n_bins: int, reconstruction: str, data_range, value_range=None):
 
 def distortion_stats(voxels: np.ndarray, pyramid: BlockPyramid, n_bins: int = DEFAULT_BINS,
                      reconstruction: str = "trilinear", *, value_range=None,
-                     workers: int | None = None) -> DistortionStats:
+                     workers: int | None = None, impl: str | None = None) -> DistortionStats:
     """The TF-independent statistics (module docstring): per block and level the folded joint
     histogram (what :func:`mrviewer.preprocess.lod.distortion.distortion_table`, eq. (2) there, multiplies),
     and per cell of level :func:`cell_level_for` the histogram of the level-0 bins.
@@ -359,17 +603,49 @@ def distortion_stats(voxels: np.ndarray, pyramid: BlockPyramid, n_bins: int = DE
         values outside it fall into the end bins (e.g. a CT window, when outliers such as metal
         or the scanner's outside-FOV fill would waste the bins).
     workers : int, optional
-        Threads over chunks of blocks (numpy releases the GIL); default the CPU count (max 8).
+        Threads over chunks of blocks (numpy and the kernels release the GIL); default the CPU count (numpy:
+        at most 8).
+    impl : {"numba", "numpy", "numba-prange"}, optional
+        :func:`kernel_impl`: the compiled kernels (:mod:`.statistics_kernels`, the default where numba
+        imports), or the numpy reference: the same arrays bit for bit. "numba-prange" runs the kernels'
+        ``parallel=True`` drivers on numba's threads instead of serial kernels on Python threads (the
+        benchmark's comparison).
 
     Notes
     -----
-    Vectorized per chunk of blocks: one reconstruction per level (matrix products), one sort of
-    the (block, level, pair) keys of the off-diagonal voxels, whose runs are the counts. No loop over
-    blocks or voxels.
+    numpy: vectorized per chunk of blocks: one reconstruction per level, one sort of the (block, level,
+    pair) keys of the off-diagonal voxels, whose runs are the counts. numba: per block, the pairs counted
+    in a dense table. No Python loop over blocks or voxels in either.
     """
     if tuple(voxels.shape) != tuple(pyramid.shape):
         raise ValueError(f"voxels {voxels.shape} are not the pyramid's volume {pyramid.shape}")
     k, (vmin, vmax), data_range = stats_bins(n_bins, reconstruction, pyramid.value_range, value_range)
+    nb, nl, bs = pyramid.n_blocks, pyramid.n_levels, pyramid.block_size
+    impl = kernel_impl(impl)
+    if impl != "numpy":
+        row_nnz, pair, count, cell_nnz, cell_bin, cell_count = _stats_numba(voxels, pyramid, (vmin, vmax, k),
+                                                                            reconstruction, workers,
+                                                                            impl == "numba-prange")
+    else:
+        row_nnz, pair, count, cell_nnz, cell_bin, cell_count = _stats_numpy(voxels, pyramid, (vmin, vmax, k),
+                                                                            reconstruction, workers)
+    indptr = np.zeros(nb * nl + 1, np.int64)
+    np.cumsum(row_nnz, out=indptr[1:])
+    cl = cell_level_for(bs)
+    cell_indptr = np.zeros(nb * (bs >> cl) ** 3 + 1, np.int64)
+    np.cumsum(cell_nnz, out=cell_indptr[1:])
+    return DistortionStats(n_bins=k, value_range=(vmin, vmax), data_range=data_range,
+                           integer=bool(np.issubdtype(voxels.dtype, np.integer)),
+                           reconstruction=reconstruction, block_size=bs, n_blocks=nb, n_levels=nl,
+                           indptr=indptr, pair=pair, count=count.astype(count_dtype(bs), copy=False),
+                           bmin=pyramid.bmin, bmax=pyramid.bmax, cell_level=cl, cell_indptr=cell_indptr,
+                           cell_bin=cell_bin, cell_count=cell_count.astype(np.uint16, copy=False))
+
+
+def _stats_numpy(voxels, pyramid: BlockPyramid, bins: tuple, reconstruction: str, workers: int | None):
+    """The rows of :func:`distortion_stats` by the numpy reference, threads over chunks of blocks: as
+    :func:`_stats_numba`'s."""
+    vmin, vmax, k = bins
     nb, nl, bs = pyramid.n_blocks, pyramid.n_levels, pyramid.block_size
     chunks = [np.arange(c0, min(c0 + _CHUNK_BLOCKS, nb)) for c0 in range(0, nb, _CHUNK_BLOCKS)]
     workers = workers or min(os.cpu_count() or 1, 8)
@@ -382,23 +658,13 @@ def distortion_stats(voxels: np.ndarray, pyramid: BlockPyramid, n_bins: int = DE
             parts = list(ex.map(run, chunks))
     else:
         parts = [run(c) for c in chunks]
-    rows = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int64)
-    pair = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.uint16)
-    count = (np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.int64)).astype(count_dtype(bs))
-    indptr = np.zeros(nb * nl + 1, np.int64)
-    np.cumsum(np.bincount(rows, minlength=nb * nl), out=indptr[1:])
-    cl = cell_level_for(bs)
-    n_cells = nb * (bs >> cl) ** 3
-    crow = np.concatenate([p[3] for p in parts]) if parts else np.zeros(0, np.int64)
-    cell_indptr = np.zeros(n_cells + 1, np.int64)
-    np.cumsum(np.bincount(crow, minlength=n_cells), out=cell_indptr[1:])
-    cell_bin = np.concatenate([p[4] for p in parts]) if parts else np.zeros(0, np.uint8)
-    cell_count = (np.concatenate([p[5] for p in parts]) if parts else np.zeros(0, np.int64)).astype(np.uint16)
-    return DistortionStats(n_bins=k, value_range=(vmin, vmax), data_range=data_range,
-                           integer=bool(np.issubdtype(voxels.dtype, np.integer)),
-                           reconstruction=reconstruction, block_size=bs, n_blocks=nb, n_levels=nl,
-                           indptr=indptr, pair=pair, count=count, bmin=pyramid.bmin, bmax=pyramid.bmax,
-                           cell_level=cl, cell_indptr=cell_indptr, cell_bin=cell_bin, cell_count=cell_count)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.uint16), np.zeros(0, np.int64), np.zeros(0, np.int64),
+             np.zeros(0, np.uint8), np.zeros(0, np.int64))
+    rows, pair, count, crow, cell_bin, cell_count = (np.concatenate([p[i] for p in parts]) if parts else empty[i]
+                                                      for i in range(6))
+    n_cells = nb * (bs >> cell_level_for(bs)) ** 3
+    return (np.bincount(rows, minlength=nb * nl), pair, count, np.bincount(crow, minlength=n_cells),
+            cell_bin, cell_count)
 
 
 def bin_edges(stats: DistortionStats) -> np.ndarray:
