@@ -121,3 +121,72 @@ def test_corrupt_chunk_is_one_line_and_no_cache_entry(ct_store, tmp_path, capsys
     assert rc == 2 and len(err) == 1 and "bad.zarr" in err[0], err
     assert not (tmp_path / "x.png").exists()
     assert not list(cache_env.glob("*.npz")) if cache_env.exists() else True
+
+
+# --------------------------------------------------------------------------------------
+# memory: a Zarr array is never held whole (issue 23, point 5)
+# --------------------------------------------------------------------------------------
+
+_PEAK_CHILD = """
+import sys
+# The slab reads (the value range, the fingerprint) scaled down with the volume: at 4 MB a slab is one
+# row of 64^3 chunks here (32 MB, 1/8 of the 512^3 array), as a 64 MB slab is one row of 128^3 chunks
+# (256 MB, 1/8) of the issue's 2 GiB 1024^3 array.
+import mrviewer.volume, mrviewer.preprocess.cache
+mrviewer.volume.slab_min_max.__defaults__ = (4 << 20,)
+mrviewer.preprocess.cache.STREAM_SLAB_BYTES = 4 << 20
+from mrviewer.cli import main
+import mrviewer.preprocess.pipeline, mrviewer.preprocess.chunked, skimage.filters  # noqa: F401
+if sys.argv[1] == "baseline":      # the imports and the store opened: the peak every run starts from
+    from mrviewer.reading import read_volume
+    read_volume(sys.argv[2], spacing=(1.0, 1.0, 1.0))
+    rc = 0
+else:
+    rc = main(sys.argv[1:])
+peak = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")][0]
+sys.stdout.write("\\npeak_kib %d\\n" % peak)
+sys.exit(rc)
+"""
+
+
+def _peak_mb(*args, env) -> tuple[float, str]:
+    """The child's (``_PEAK_CHILD``) peak RSS in MiB and its standard output."""
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-c", _PEAK_CHILD, *(str(a) for a in args)], capture_output=True,
+                       text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return int(r.stdout.rsplit("peak_kib", 1)[1]) / 1024, r.stdout
+
+
+@pytest.mark.slow
+def test_preprocess_of_a_zarr_array_holds_no_copy_of_it(tmp_path):
+    """``mrviewer preprocess X.zarr`` (a plain Zarr array: no unit, so the relative default preset is
+    resolved on the volume), a miss and then a cache hit, holds no copy of the array: its peak RSS
+    stays under the imports and the opened store (the baseline) plus the volume's size. Before the
+    fix, resolving the relative TF took ``np.asarray`` of the whole array, 2x its size (Dask's chunks
+    and their concatenation): 4.26 GB for the issue's 2 GiB 1024^3 array, and here (2-core VM)
+    baseline 50 MB, miss and hit 566 MB for this 256 MB one. Now the TF reads the windowing's strided
+    sample of a few chunks: miss 189 MB, hit 175 MB, the rest being one slab read (the value range,
+    the fingerprint), the pyramid build (a few chunks per thread), the blocks' meta-data and the 2 MB
+    atlas. One copy (baseline + 256 MB) fails the bound; two did."""
+    import os
+    import zarr
+    n, c = 512, 64
+    path = tmp_path / "x.zarr"
+    arr = zarr.open_array(str(path), mode="w", shape=(n,) * 3, chunks=(c,) * 3, dtype="i2")
+    ax = (np.arange(n, dtype=np.float32) - n / 2) / (n / 2)
+    for z in range(0, n, c):                 # a smooth body in -1000 air: some blocks invisible, the LOD bites
+        zz, yy, xx = ax[z:z + c, None, None], ax[None, :, None], ax[None, None, :]
+        r2 = zz ** 2 * 0.6 + yy ** 2 / 0.5 + (xx / 0.8) ** 2
+        body = 40 + 300 * np.sin(8 * zz) * np.cos(6 * yy) * np.cos(5 * xx)
+        arr[z:z + c] = np.where(r2 < 1, body, -1000).astype(np.int16)
+    volume_mb = n ** 3 * 2 / 2 ** 20
+    env = {**os.environ, "MRVIEWER_CACHE": str(tmp_path / "cache"),
+           "MRVIEWER_BRICK_STORE_BYTES": str(16 << 20)}      # the brick-store path that 1024^3 takes
+    base, _ = _peak_mb("baseline", path, env=env)
+    run = ["preprocess", path, "--spacing", "1,1,1", "--budget", "2", "--lod", "thesis"]
+    (miss, out_miss), (hit, out_hit) = _peak_mb(*run, env=env), _peak_mb(*run, env=env)
+    assert "cache    miss, written" in out_miss and "cache    hit" in out_hit, (out_miss, out_hit)
+    for what, peak in (("miss", miss), ("hit", hit)):
+        assert peak < base + volume_mb, (what, peak, base, volume_mb)

@@ -33,6 +33,8 @@ from ..projection import Projection
 from ..crop import CropBox
 
 LUT_SIZE = 4096
+#: Bytes of texels encoded and written at a time into a volume or atlas texture (:meth:`_encoded_texture3d`).
+UPLOAD_SLAB_BYTES = 32 << 20
 
 
 def max_texture_size(ctx) -> int:
@@ -157,10 +159,27 @@ class VolumeRenderObject:
         z, y, x = arr_zyx.shape[:3]
         # the array itself through the buffer protocol: no bytes copy of a (budget-sized) atlas
         tex = self.ctx.texture3d((x, y, z), components, np.ascontiguousarray(arr_zyx), dtype=dtype)
+        return self._sampling(tex, linear)
+
+    @staticmethod
+    def _sampling(tex, linear: bool):
         import moderngl
         tex.filter = (moderngl.LINEAR, moderngl.LINEAR) if linear else (moderngl.NEAREST, moderngl.NEAREST)
         tex.repeat_x = tex.repeat_y = tex.repeat_z = False
         return tex
+
+    def _encoded_texture3d(self, values_zyx):
+        """The linear 1-component texture of ``self.encoding.encode(values_zyx)``, encoded and written
+        :data:`UPLOAD_SLAB_BYTES` of z-slices at a time: no texel copy of the whole (budget-sized) atlas
+        or volume beside it (issue 23: 256 MB of the 1024^3 snapshot's peak at --budget 256)."""
+        enc = self.encoding
+        z, y, x = values_zyx.shape
+        tex = self.ctx.texture3d((x, y, z), 1, None, dtype=enc.gl_dtype)
+        step = max(1, UPLOAD_SLAB_BYTES // max(1, y * x * np.dtype(enc.store).itemsize))
+        for z0 in range(0, z, step):
+            part = enc.encode(np.asarray(values_zyx[z0:z0 + step]))
+            tex.write(np.ascontiguousarray(part), viewport=(0, 0, z0, x, y, part.shape[0]))
+        return self._sampling(tex, linear=True)
 
     def full_texture(self):
         """The whole volume as one 3-D texture (uploaded on first use)."""
@@ -171,8 +190,7 @@ class VolumeRenderObject:
             if max(self.dims) > self.max_texture:
                 raise InputError(f"{self.volume.source}: {self.dims} exceeds this GPU's 3-D texture limit "
                                  f"({self.max_texture}); use --mode nb or --mode ii")
-            data = self.encoding.encode(self.volume.voxels)
-            self._full = self._texture3d(data, 1, self.encoding.gl_dtype, linear=True)
+            self._full = self._encoded_texture3d(self.volume.voxels)
         return self._full
 
     def _upload_tf(self, tf) -> None:
@@ -315,7 +333,7 @@ class MultiResolutionObject(VolumeRenderObject):
         else:
             if self._atlas is not None:
                 self._atlas.release()
-            self._atlas = self._texture3d(self.encoding.encode(atlas.data), 1, self.encoding.gl_dtype, linear=True)
+            self._atlas = self._encoded_texture3d(atlas.data)
         self.last_repack = dict(change.info, upload_s=time.perf_counter() - t0)
 
     def _write_blocks(self, atlas, written: np.ndarray) -> None:

@@ -85,16 +85,20 @@ class ForegroundAnchors:
                 f"({UPPER_PERCENTILE:g}th percentile of the foreground)")
 
 
-def _voxels(volume) -> np.ndarray:
-    """The voxel array of a :class:`~mrviewer.volume.Volume` or of an array itself."""
-    return np.asarray(getattr(volume, "voxels", volume))
+def _voxels(volume):
+    """The voxel array of a :class:`~mrviewer.volume.Volume` or of an array itself, as it is: a lazy
+    store or a memory map is not read whole here (:func:`~mrviewer.windowing.sample_voxels` reads only
+    its sample; ``np.asarray`` of a 2 GiB Zarr array held twice its size, issue 23). Anything without
+    a shape (a nested list) becomes an array."""
+    vox = getattr(volume, "voxels", volume)
+    return vox if hasattr(vox, "shape") and hasattr(vox, "dtype") else np.asarray(vox)
 
 
 def foreground_anchors(volume) -> ForegroundAnchors:
     """The anchors of ``volume`` (a Volume or a voxel array): Otsu's ``t`` and the foreground's
     :data:`UPPER_PERCENTILE` percentile (both on the strided sample of :mod:`mrviewer.windowing`)."""
     vox = _voxels(volume)
-    if vox.size == 0:
+    if int(np.prod(vox.shape, dtype=np.int64)) == 0:
         raise ValueError("an empty volume has no intensity distribution to anchor a relative TF on")
     t = foreground_threshold(vox)
     upper = float(foreground_percentiles(vox, [UPPER_PERCENTILE], threshold=t)[0])
