@@ -24,7 +24,9 @@ _HEX64_RE = re.compile(r"[0-9a-f]{64}")
 #: Entry format; part of the key. 2: manifest checksum and ``volume_dtype`` added. 3: the distortion
 #: statistics (``distortion`` field, arrays ``dist_indptr``, ``dist_pair``, ``dist_count``). 4: their
 #: cell histograms (``cell_indptr``, ``cell_bin``, ``cell_count``; fields ``cell_level``, ``cell_nnz``).
-FORMAT_VERSION = 4
+#: 5: the statistics' trilinear reconstruction in elementwise float32 passes (the same on every CPU, which
+#: BLAS products were not; the compiled kernels match it bit for bit).
+FORMAT_VERSION = 5
 #: Manifest fields and their JSON types (exactly these, no others).
 MANIFEST_FIELDS = {"key": str, "version": int, "block_size": int, "grid": list, "shape": list, "dtype": str,
                    "volume_dtype": str, "pad_value": (int, float), "value_range": list, "sha256": dict,
