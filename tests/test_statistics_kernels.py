@@ -23,7 +23,11 @@ from mrviewer.preprocess.lod.statistics import (KERNELS_ENV, block_stats_rows, d
                                                 distortion_stats, kernel_bin_params, kernel_impl,
                                                 reconstruct_level, upsample_matrix, value_bins)
 
-pytestmark = pytest.mark.skipif(not st.numba_available(), reason="numba does not import")
+
+
+def test_numba_imports():
+    """numba is a dependency (pyproject.toml): the kernels below must run, never skip."""
+    assert st.numba_available()
 
 REPO = Path(__file__).resolve().parents[1]
 
