@@ -1,6 +1,11 @@
-"""Compiled kernels of the pre-processing (issue 23, point 2): the LOD statistics, numpy reference against numba.
+"""Compiled kernels of the pre-processing (issue 23, point 2): the pyramid and the LOD statistics, numpy reference
+against numba.
 
 For each volume (the embedded sample CT, the 256^3 CT phantom of :mod:`benchmarks.phantom`):
+
+* :func:`mrviewer.preprocess.blocking.build_pyramid` (16^3 blocks: levels, min/max/mean, binary histograms) by the
+  numpy reference and by the compiled kernel (:mod:`mrviewer.preprocess.pyramid_kernels`), on 1 thread and on
+  every core, every array compared;
 
 * :func:`mrviewer.preprocess.lod.statistics.distortion_stats` (trilinear, 256 bins over the CT window, 16^3
   blocks) by the numpy reference and by the numba kernels, on 1 thread and on every core: voxels/s (the
@@ -90,6 +95,26 @@ def volumes(n: int, quick: bool, sample: str | None):
     yield f"phantom {n}^3", phantom_volume(n)
 
 
+PYRAMID_ARRAYS = ("bmin", "bmax", "bmean", "hist")
+
+
+def pyramid_rows(name: str, v: np.ndarray, counts, repeats: int) -> list[dict]:
+    """build_pyramid by the numpy reference and the compiled kernel, every array compared."""
+    from mrviewer.preprocess.blocking import build_pyramid
+    rows, ref = [], None
+    for impl in ("numpy", "numba"):
+        for w in counts:
+            build_pyramid(v, 16, workers=w, impl=impl)                                   # warm (JIT)
+            pyr, t = best_time(lambda: build_pyramid(v, 16, workers=w, impl=impl), repeats)
+            arrays = {k: getattr(pyr, k) for k in PYRAMID_ARRAYS} | {f"level {l}": a for l, a in pyr.levels.items()}
+            ref = arrays if ref is None else ref
+            if not all(a.dtype == ref[k].dtype and np.array_equal(a, ref[k]) for k, a in arrays.items()):
+                raise AssertionError(f"{name}: the pyramid by {impl} on {w} threads differs from the numpy reference")
+            rows.append({"stage": "pyramid", "volume": name, "shape": list(v.shape), "dtype": str(v.dtype),
+                         "impl": impl, "threads": w, "seconds": t, "mvox_s": v.size / t / 1e6})
+    return rows
+
+
 def run(n: int = 256, repeats: int = 3, threads: int | None = None, quick: bool = False,
         sample: str | None = None) -> dict:
     from mrviewer.preprocess.blocking import build_pyramid
@@ -100,6 +125,7 @@ def run(n: int = 256, repeats: int = 3, threads: int | None = None, quick: bool 
     rows = []
     for name, vol in volumes(64 if quick else n, quick, sample):
         v = vol.voxels
+        rows += pyramid_rows(name, v, counts, repeats)
         pyr = build_pyramid(v, 16)
         vr = default_value_range(pyr, vol.modality)
         ref = None
@@ -114,11 +140,13 @@ def run(n: int = 256, repeats: int = 3, threads: int | None = None, quick: bool 
                 same = all(a.dtype == ref[k].dtype and np.array_equal(a, ref[k]) for k, a in arrays.items())
                 if not same:
                     raise AssertionError(f"{name}: {impl} on {w} threads differs from the numpy reference")
-                rows.append({"volume": name, "shape": list(v.shape), "dtype": str(v.dtype), "impl": impl,
+                rows.append({"stage": "statistics", "volume": name, "shape": list(v.shape), "dtype": str(v.dtype),
+                             "impl": impl,
                              "threads": w, "seconds": t, "mvox_s": v.size / t / 1e6, "nnz": stats.nnz,
                              "cell_nnz": stats.cell_nnz})
     for r in rows:
-        base = next(b for b in rows if b["volume"] == r["volume"] and b["impl"] == "numpy" and b["threads"] == 1)
+        base = next(b for b in rows if (b["stage"], b["volume"]) == (r["stage"], r["volume"]) and b["impl"] == "numpy"
+                    and b["threads"] == 1)
         r["speedup_vs_numpy_1"] = base["seconds"] / r["seconds"]
     return {"machine": {"platform": platform.platform(), "processor": platform.processor(),
                         "cpu_count": os.cpu_count(), "numba_threads": kern.num_threads(),
@@ -127,9 +155,9 @@ def run(n: int = 256, repeats: int = 3, threads: int | None = None, quick: bool 
 
 
 def report(res: dict) -> str:
-    lines = [f"{'volume':16s} {'impl':13s} {'thr':>3s} {'seconds':>8s} {'Mvox/s':>8s} {'x numpy-1':>9s}"]
+    lines = [f"{'stage':10s} {'volume':16s} {'impl':13s} {'thr':>3s} {'seconds':>8s} {'Mvox/s':>8s} {'x numpy-1':>9s}"]
     for r in res["rows"]:
-        lines.append(f"{r['volume']:16s} {r['impl']:13s} {r['threads']:3d} {r['seconds']:8.3f} {r['mvox_s']:8.1f} "
+        lines.append(f"{r['stage']:10s} {r['volume']:16s} {r['impl']:13s} {r['threads']:3d} {r['seconds']:8.3f} {r['mvox_s']:8.1f} "
                      f"{r['speedup_vs_numpy_1']:9.1f}")
     fc = res["first_call"]
     if fc:

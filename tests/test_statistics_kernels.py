@@ -19,15 +19,15 @@ from benchmarks.phantom import phantom_volume
 from mrviewer.preprocess.blocking import build_pyramid, gather_level0
 from mrviewer.preprocess.chunked import build_pyramid_chunked
 from mrviewer.preprocess.lod import statistics as st
-from mrviewer.preprocess.lod.statistics import (KERNELS_ENV, block_stats_rows, default_value_range,
-                                                distortion_stats, kernel_bin_params, kernel_impl,
-                                                reconstruct_level, upsample_matrix, value_bins)
+from mrviewer.preprocess.kernels import KERNELS_ENV, kernel_impl, numba_available
+from mrviewer.preprocess.lod.statistics import (block_stats_rows, default_value_range, distortion_stats,
+                                                kernel_bin_params, reconstruct_level, upsample_matrix, value_bins)
 
 
 
 def test_numba_imports():
     """numba is a dependency (pyproject.toml): the kernels below must run, never skip."""
-    assert st.numba_available()
+    assert numba_available()
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -194,11 +194,13 @@ def test_kernel_switch(monkeypatch):
     assert kernel_impl() == "numba"                               # the default where numba imports
     monkeypatch.setenv(KERNELS_ENV, "numpy")
     assert kernel_impl() == "numpy" and kernel_impl("numba") == "numba"
+    v = smooth_uint8()
+    pyr = build_pyramid(v, 16)
     monkeypatch.setenv(KERNELS_ENV, "cuda")
     with pytest.raises(ValueError, match="kernels must be one of"):
         kernel_impl()
-    v = smooth_uint8()
-    pyr = build_pyramid(v, 16)
+    with pytest.raises(ValueError, match="kernels must be one of"):
+        build_pyramid(v, 16)                                      # the pyramid's kernel asks the same switch
     with pytest.raises(ValueError):
         distortion_stats(v, pyr, impl="fortran")
 

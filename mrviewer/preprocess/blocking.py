@@ -30,6 +30,7 @@ import os
 import numpy as np
 
 from ..transfer import bin_index
+from .kernels import kernel_impl
 
 #: Number of bins of the binary block histogram (thesis: 1024).
 N_BINS = 1024
@@ -185,15 +186,25 @@ def block_outputs(n_blocks: int, dtype, block_size: int) -> dict:
     }
 
 
-def process_blocks(blocks: np.ndarray, vmin: float, vmax: float, n_levels: int, out: dict, start: int = 0):
+def process_blocks(blocks: np.ndarray, vmin: float, vmax: float, n_levels: int, out: dict, start: int = 0,
+                   impl: str | None = None):
     """Pyramid levels, min/max/mean and binary histogram of ``blocks`` (n, bs, bs, bs), into ``out``.
 
     ``out`` (:func:`block_outputs`) receives them at rows ``start .. start + n``; ``vmin``/``vmax``
     are the volume's range (the histogram bins). Each block's result depends on that block only.
+    ``impl`` (:func:`~mrviewer.preprocess.kernels.kernel_impl`; default ``$MRVIEWER_KERNELS``, else numba
+    where it imports): the compiled kernel of :mod:`.pyramid_kernels` or this function's numpy code, its
+    reference (the same arrays, bit for bit).
     """
     nrow, bs = blocks.shape[0], blocks.shape[1]
     b0 = start
     flat = blocks.reshape(nrow, -1)
+    if nrow and blocks.dtype.kind in "iuf" and blocks.dtype.isnative and kernel_impl(impl) != "numpy":
+        from .pyramid_kernels import pyramid_blocks      # numba's import (~0.3 s) only where a pyramid is built
+        fused = blocks.dtype.kind in "iu" and blocks.dtype.itemsize <= 2 and vmax > vmin
+        pyramid_blocks(blocks, vmin, vmax, N_BINS, _accum_dtype(blocks.dtype), out, start,
+                       None if fused else _block_bins(flat, vmin, vmax))
+        return
     out["bmin"][b0:b0 + nrow] = flat.min(axis=1)
     out["bmax"][b0:b0 + nrow] = flat.max(axis=1)
     adt = _accum_dtype(blocks.dtype)
@@ -221,14 +232,14 @@ def process_blocks(blocks: np.ndarray, vmin: float, vmax: float, n_levels: int, 
         out["bmean"][b0 + c0:b0 + c1] = (acc.reshape(k) / float(8 ** (n_levels - 1))).astype(np.float32)
 
 
-def _process_slab(voxels, bz, bs, grid, pad_value, vmin, vmax, n_levels, out):
+def _process_slab(voxels, bz, bs, grid, pad_value, value_range, n_levels, out, impl):
     """Pyramid levels, min/max/mean and binary histogram for one block row (in place into ``out``)."""
     nrow = grid[1] * grid[2]
-    process_blocks(_slab_blocks(voxels, bz, bs, grid, pad_value), vmin, vmax, n_levels, out, bz * nrow)
+    process_blocks(_slab_blocks(voxels, bz, bs, grid, pad_value), *value_range, n_levels, out, bz * nrow, impl)
 
 
 def build_pyramid(voxels: np.ndarray, block_size: int = 16, *, workers: int | None = None,
-                  progress=None) -> BlockPyramid:
+                  progress=None, impl: str | None = None) -> BlockPyramid:
     """Cut ``voxels`` into blocks and compute every block's pyramid and meta-data.
 
     Parameters
@@ -241,6 +252,8 @@ def build_pyramid(voxels: np.ndarray, block_size: int = 16, *, workers: int | No
         Threads working on block rows in parallel (numpy releases the GIL); default: CPU count.
     progress : callable, optional
         Called with the number of block rows finished (for a progress bar).
+    impl : str, optional
+        :func:`process_blocks`' implementation (the compiled kernel by default, the numpy reference).
 
     Notes
     -----
@@ -258,9 +271,10 @@ def build_pyramid(voxels: np.ndarray, block_size: int = 16, *, workers: int | No
     ldt = level_dtype(voxels.dtype)
     out = block_outputs(nb, voxels.dtype, bs)
     workers = workers or min(os.cpu_count() or 1, 8)
+    kernel_impl(impl)                                     # a bad choice fails here, once
 
     def run(bz):
-        _process_slab(voxels, bz, bs, grid, pad_value, vmin, vmax, n_levels, out)
+        _process_slab(voxels, bz, bs, grid, pad_value, (vmin, vmax), n_levels, out, impl)
         if progress is not None:
             progress(1)
 

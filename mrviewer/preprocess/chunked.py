@@ -29,7 +29,7 @@ fit in memory: a ``numpy.memmap``, a ``zarr.Array`` or any [z, y, x] array-like.
 Schedulers and progress: :mod:`mrviewer.preprocess.dask_runner` (threaded by default, dask.distributed
 on request; the same graph on both).
 
-Memory: a few chunks per worker (a 64^3 int16 chunk is 512 KiB, its statistics' temporaries a few
+Memory: a few chunks per worker (a 128^3 int16 task is 4 MiB, its blocks as much again, its statistics' temporaries a few
 tens of MB: :data:`STATS_BLOCKS`), plus the outputs, plus one band's statistics while it is appended
 and up to a quarter of the statistics as the appended arrays' spare capacity.
 """
@@ -48,9 +48,13 @@ from .lod.statistics import (DEFAULT_BINS, DistortionStats, block_stats_rows, ce
 from .dask_runner import SCHEDULER_ENV, as_dask, chunk_tasks, dask_scheduler, run_chunks
 
 __all__ = ["build_pyramid_chunked", "process_chunk", "ChunkSpec", "ChunkResult", "ChunkCollector", "SCHEDULER_ENV",
-           "append_band", "block_rows"]
+           "append_band", "block_rows", "TASK_EDGE"]
 
-#: Blocks per statistics call inside a chunk (any grouping gives the same rows): a 64^3 chunk's 64 blocks in one call.
+#: Default task edge in voxels (a multiple of the block size up to 128). 512^3 phantom from OME-Zarr (64^3 chunks),
+#: threaded on the 2-core VM, warm: 64^3 tasks 2.95 s, 128^3 2.04 s, 256^3 2.14 s (a read pass 0.41 s; dask's
+#: read alone of 64^3 tasks 1.23 s, of 128^3 0.52 s: per-task overhead and one zarr call per task).
+TASK_EDGE = 128
+#: Blocks per statistics call inside a chunk (any grouping gives the same rows): 64 blocks per call (a 128^3 task: 8 calls).
 #: On the 256^3 CT phantom (sync scheduler, tracemalloc peak incl. 23 MiB of outputs, VM) 16 blocks: 2.28 s,
 #: 33 MiB; 64: 2.02 s, 46 MiB; threaded on the 512^3 phantom from OME-Zarr, 16: 12.6 s, 64: 9.7 s (fewer,
 #: larger numpy calls hold the GIL less).
@@ -324,7 +328,7 @@ class ChunkCollector:
 
 
 def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, scheduler=None, progress: bool = True,
-                          modality: str = "OT", value_range=None, chunk_blocks: int = 4, collector=None):
+                          modality: str = "OT", value_range=None, chunk_blocks: int | None = None, collector=None):
     """:func:`~mrviewer.preprocess.blocking.build_pyramid` (+ the LOD statistics) per chunk on a Dask array.
 
     Parameters
@@ -345,8 +349,8 @@ def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, s
     value_range : (min, max), optional
         The volume's exact minimum and maximum when known (e.g. ``Volume.value_range``): saves the
         range pass. A wrong range gives a wrong pyramid.
-    chunk_blocks : int
-        Chunk edge in blocks (default 4: 64^3 voxels for 16^3 blocks).
+    chunk_blocks : int, optional
+        Chunk edge in blocks (default :data:`TASK_EDGE` voxels: 8 blocks of 16).
     collector : callable, optional
         ``collector(spec, dtype, chunk_grid)`` -> the object that stores the chunks' results (``add``) and
         gives the return value (``result()``); default :class:`ChunkCollector` (in memory). E.g.
@@ -363,7 +367,7 @@ def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, s
     bs = check_block_size(block_size)
     if len(getattr(voxels, "shape", ())) != 3:
         raise ValueError("voxels must be a 3-D array [z, y, x]")
-    cb = int(chunk_blocks)
+    cb = max(1, TASK_EDGE // bs) if chunk_blocks is None else int(chunk_blocks)
     if cb < 1:
         raise ValueError(f"chunk_blocks must be >= 1, got {chunk_blocks}")
     shape = tuple(int(n) for n in voxels.shape)

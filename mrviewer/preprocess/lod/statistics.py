@@ -29,7 +29,7 @@ Reconstructions (what ``v_l`` is):
   within one level; DESIGN.md, NB/II): sample coordinate ``u = (k + 0.5) / 2^l - 0.5`` clamped
   to ``[0, s - 1]`` along each axis, ``s = block_size >> l``.
 
-Implementations (:data:`KERNELS`, :func:`kernel_impl`): the compiled kernels of :mod:`.statistics_kernels`
+Implementations (:data:`mrviewer.preprocess.kernels.KERNELS`, :func:`~mrviewer.preprocess.kernels.kernel_impl`): the compiled kernels of :mod:`.statistics_kernels`
 (numba; the default where it imports) and this module's numpy code, the reference they are tested against:
 the same arrays bit for bit (exact counts of bins that both compute by the same float operations in the same
 order, :func:`reconstruct_level`). ``$MRVIEWER_KERNELS`` or ``impl=`` chooses.
@@ -49,13 +49,14 @@ import os
 import numpy as np
 
 from ..blocking import BlockPyramid, block_coords, block_grid, gather_level0
+from ..kernels import kernel_impl
 from ..row_reads import csr_row_sums
 
 __all__ = ["DistortionStats", "RECONSTRUCTIONS", "DEFAULT_BINS", "MAX_BINS", "CELL_LEVEL", "CT_WINDOW",
            "distortion_stats", "default_value_range", "count_dtype", "cell_level_for", "upsample_matrix",
            "upsample_taps", "bin_average", "cell_mean", "reconstruct_level", "block_stats_rows", "stats_bins",
            "window_range", "value_bins", "bin_edges", "integer_values", "inside_mask", "check_reconstruction",
-           "KERNELS", "KERNELS_ENV", "kernel_impl", "numba_available", "kernel_bin_params"]
+           "kernel_bin_params"]
 
 #: The value reconstructions v_l the statistics can be built for.
 RECONSTRUCTIONS = ("nearest", "trilinear")
@@ -65,11 +66,6 @@ DEFAULT_BINS = 256
 MAX_BINS = 256
 #: Blocks per inner chunk while building the statistics (bounded temporaries, ~ 10 MB).
 _CHUNK_BLOCKS = 64
-#: The implementations of the statistics: the numpy reference and the compiled kernels (:mod:`.statistics_kernels`)
-#: on Python threads, or on numba's (``parallel=True``: compiled once more; the comparison in its docstring).
-KERNELS = ("numpy", "numba", "numba-prange")
-#: Environment variable choosing the implementation when ``impl`` is not given (default numba where it imports).
-KERNELS_ENV = "MRVIEWER_KERNELS"
 #: Level of the cells whose value histograms the statistics keep (cells of 2^3 = 8 voxels on a side;
 #: the visibility's default level, :func:`mrviewer.preprocess.lod.visibility.block_weights`).
 CELL_LEVEL = 3
@@ -363,28 +359,6 @@ def _cell_rows(b0: np.ndarray, ids: np.ndarray, block_size: int, k: int):
 # the compiled kernels' side (mrviewer.preprocess.lod.statistics_kernels): their inputs from the reference's
 # definitions, and their rows in the reference's layout
 # ------------------------------------------------------------------------------------------------
-
-
-@functools.cache
-def numba_available() -> bool:
-    """Whether the compiled kernels import (numba installed and working)."""
-    try:
-        from . import statistics_kernels  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def kernel_impl(impl: str | None = None) -> str:
-    """The implementation to run: ``impl``, else ``$MRVIEWER_KERNELS``, else "numba" where it imports, else "numpy"."""
-    name = (impl or os.environ.get(KERNELS_ENV, "")).strip().lower()
-    if not name:
-        return "numba" if numba_available() else "numpy"
-    if name not in KERNELS:
-        raise ValueError(f"kernels must be one of {KERNELS}, got {name!r} (impl or ${KERNELS_ENV})")
-    if name != "numpy" and not numba_available():
-        raise RuntimeError(f"the numba kernels were asked for (impl or ${KERNELS_ENV}) but numba does not import")
-    return name
 
 
 def _kernel_values(values: np.ndarray) -> np.ndarray:

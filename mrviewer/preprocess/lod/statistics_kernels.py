@@ -37,33 +37,21 @@ entries (``np.empty``: only the pages written are committed), moved together at 
 Values are finite (the readers refuse NaN and infinities); the kernels follow the reference for those only
 as far as the float formula's clipping does.
 
-The numba cache: a second process loads the machine code instead of compiling it (~0.4 s instead of ~9 s).
-``NUMBA_CACHE_DIR`` defaults here, before numba is imported, to ``<mrviewer cache>/numba``
-(:func:`mrviewer.preprocess.cache_folder.cache_dir`): numba's own default writes ``__pycache__`` beside this
-file, which a read-only site-packages refuses (numba then falls back to a per-user folder). Numba's files
-are keyed by source path, modification time and CPU, so an edit or another machine compiles anew.
+The numba cache folder: :mod:`mrviewer.preprocess.kernels` (imported first).
 """
 from __future__ import annotations
 
-import os
 import threading
 
-from ..cache_folder import cache_dir
-
-if not os.environ.get("NUMBA_CACHE_DIR"):
-    try:
-        os.environ["NUMBA_CACHE_DIR"] = str(cache_dir() / "numba")
-    except Exception:                     # no cache folder to be had (platformdirs missing): numba's own default
-        pass
+from .. import kernels  # noqa: F401  (first: it sets NUMBA_CACHE_DIR before numba is imported)
 
 from llvmlite import ir  # noqa: E402
-import numba  # noqa: E402  (after NUMBA_CACHE_DIR)
+import numba  # noqa: E402
 from numba import njit, prange, types  # noqa: E402
 from numba.extending import intrinsic  # noqa: E402
 import numpy as np  # noqa: E402
 
-if not numba.config.CACHE_DIR and os.environ.get("NUMBA_CACHE_DIR"):   # numba was imported before it was set
-    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+kernels.numba_available()                 # numba's cache folder, should numba have been imported before
 
 __all__ = ["BIN_LUT", "BIN_DIV", "BIN_FLOAT", "BIN_ZERO", "bin_values", "stats_rows", "max_blocks", "num_threads",
            "set_num_threads", "PARALLEL_LOCK"]
