@@ -706,3 +706,30 @@ def test_first_picture_at_once_then_the_view_lod_from_the_background(tmp_path, x
     assert _diff(a, b) > 0.05                                       # and the refined one replaced it
     print(f"first LOD {first['first_lod_s']:.2f} s, view LOD in the background {refined['lod_refine_s']:.1f} s; "
           f"frame {first['frame_ms']:.0f} ms while refining, {refined['frame_ms']:.0f} ms settled")
+
+
+@pytest.mark.slow
+def test_a_large_store_opens_on_its_own_coarse_level_then_refines(tmp_path, xvfb, shared_data):
+    """The chest CT as OME-Zarr (mrviewer convert) at a budget its blocks fit only at level 2: the first picture
+    is every block at the store's level 2, read from the store (no pyramid of the volume built), and the
+    volume's own pyramid and view LOD replace it from the background."""
+    from mrviewer.convert import convert
+    from mrviewer.reading import read_volume
+    store = convert(read_volume(shared_data / "lidc-idri-0001_chest_ct"), tmp_path / "chest.zarr", progress=False)
+    script = [{"pause": "first"}, {"refined": 240}, {"settle": True}, {"pause": "refined"}, {"quit": True}]
+    shots, states, _ = _run_script([str(store), "--size", "480x360", "--mode", "ii", "--budget", "8", "--no-cache",
+                                    "--background", ",".join(map(str, BACKGROUND))], script, xvfb, tmp_path)
+    first, refined = states["first"], states["refined"]
+    # 9,216 blocks: 72 MB at level 0, 9 MB at level 1, 1.1 MB at level 2 (int16)
+    assert first["store_level"] == 2 and first["lod_refining"], first
+    assert set(i for i, n in enumerate(first["blocks_per_level"]) if n) == {2}, first["blocks_per_level"]
+    assert refined["store_level"] is None and refined["lod_shown"] == "view" and not refined["lod_refining"]
+    assert refined["blocks_per_level"][0] > 0                        # the final LOD has full-resolution blocks
+    area_w = first["area_px"][0]
+    a, b = shots["first"][:, :area_w], shots["refined"][:, :area_w]
+    fa = np.abs(a.astype(int) - BG8).max(axis=-1) > 12
+    fb = np.abs(b.astype(int) - BG8).max(axis=-1) > 12
+    assert fa.mean() > 0.05 and _diff(a, b) > 0.05                  # the coarse picture shows, then is replaced
+    assert (fa & fb).sum() / (fa | fb).sum() > 0.7                  # by the same anatomy (footprint IoU)
+    print(f"first picture (store level 2) {first['first_lod_s']:.2f} s, final in the background "
+          f"{refined['lod_refine_s']:.1f} s")

@@ -28,8 +28,8 @@ from ..projection import Projection, classification
 from .atlas_format import INDEX_INVISIBLE
 from .blocking import block_grid, block_min_max
 from .packing import Atlas
-from .pipeline import Preprocessed, update
-from .request import PreprocessRequest
+from .pipeline import Preprocessed, preprocess, update
+from .request import LevelChoice, PreprocessRequest
 from .skipping import INDEX_SKIP_WHOLE, skippable_blocks
 from .texels import TexelEncoding
 
@@ -87,8 +87,11 @@ class LodState:
     """
 
     def __init__(self, volume, tf, budget_mb: float = 32.0, request: PreprocessRequest | None = None, *,
-                 value_range=None):
+                 value_range=None, preview=None):
         self.volume = volume
+        #: The first change's blocks from a store's coarse level (:class:`mrviewer.preprocess.store_preview.StorePreview`),
+        #: until the next change builds the volume's own pyramid.
+        self.preview = preview
         vmin, vmax = volume.value_range
         if value_range is not None:
             if value_range[0] > vmin or value_range[1] < vmax:
@@ -199,7 +202,8 @@ class LodState:
             moved = (tf is not None and tf is not self.tf) or (budget_mb is not None and budget_mb != self.budget_mb) \
                 or request.projection != self.request.projection or request.crop != self.request.crop \
                 or request.strategy is not self.request.strategy \
-                or (request.view != self.request.view and request.strategy.needs_view and not self.one_level)
+                or (request.view != self.request.view and request.strategy.needs_view and not self.one_level) \
+                or self.preview is not None
             self.tf = self.tf if tf is None else tf
             self.budget_mb = self.budget_mb if budget_mb is None else float(budget_mb)
             self.request = request
@@ -232,7 +236,15 @@ class LodState:
             index = np.zeros((visible.size, 4), np.uint16)
             index[:, 3] = np.where(visible, 0, INDEX_INVISIBLE)
             index, means = index.reshape(*self.grid, 4), bmean
+        elif last_version < 0 and self.preview is not None:
+            # every block at the store's level (LevelChoice.force), from the preview's pyramid
+            first = replace(request, levels=LevelChoice(force=self.preview.level))
+            self._pre = preprocess(self.volume, cls, self.budget_mb, first, pyramid=self.preview.pyramid)
+            info = {"preview_level": self.preview.level, "preview_s": self.preview.seconds}
+            index, means = self._pre.atlas.index, self._pre.atlas.means
         else:
+            if self.preview is not None:          # the volume's own pyramid replaces the preview's
+                self.preview, self._pre = None, None
             self._pre, written, info = update(self._pre, self.volume, cls, self.budget_mb, request, self.memo)
             index, means = self._pre.atlas.index, self._pre.atlas.means
         return LodChange(version=last_version + 1, tf=self.tf, projection=request.projection, crop=request.crop,

@@ -50,7 +50,7 @@ from .zarr_metadata import (V2_FILES, V3_FILE, ZarrNode, bad_metadata, check_spa
                             compose_transforms, finite_numbers, first_multiscale, is_ngff_image, is_zarr_store,
                             mm_factors, mrviewer_attrs, ngff_affine, read_node)
 
-__all__ = ["read_zarr", "is_zarr_store", "read_block", "store_disk_usage", "StoreArray", "StoreView", "StoreInfo",
+__all__ = ["read_zarr", "read_level", "is_zarr_store", "read_block", "store_disk_usage", "StoreArray", "StoreView", "StoreInfo",
            "V2_FILES", "V3_FILE"]
 
 #: A read error of these types is the caller's (a bad index), not the store's: it stays as it is.
@@ -70,6 +70,12 @@ class StoreInfo:
     nchunks: int                   # chunks of the level-0 array
     codecs: str                    # e.g. "blosc zstd"
     value_range: tuple[float, float] | None  # mrviewer's attribute, when present
+    #: every multiscale level's array path (level 0 first) and its voxel size over level 0's, per [z, y, x]
+    #: (2^k for the levels mrviewer convert writes); () for a plain array
+    level_paths: tuple[str, ...] = ()
+    level_factors: tuple[tuple[float, float, float], ...] = ()
+    #: the voxel offset of level k's first voxel centre in level 0's voxels, per [z, y, x]
+    level_offsets: tuple[tuple[float, float, float], ...] = ()
 
 
 # --------------------------------------------------------------------------------------
@@ -316,12 +322,52 @@ def _image(path: Path, src: str, node: ZarrNode, ms: dict, version: str, notes: 
                      "(+x left, +y posterior, +z superior)")
     if "source" in mrv:
         notes.append(f"written by mrviewer from {mrv['source']}")
+    paths, factors, offsets = _levels(datasets, arr.ndim, where, s, t, s2, t2)
     info = StoreInfo(path=src, array=apath, zarr_format=node.zarr_format, ngff=version, levels=len(datasets),
                      chunks=tuple(int(c) for c in arr.chunks[lead:]), nchunks=int(arr.nchunks),
-                     codecs=_codec_words(arr), value_range=mrv.get("value_range"))
+                     codecs=_codec_words(arr), value_range=mrv.get("value_range"), level_paths=paths,
+                     level_factors=factors, level_offsets=offsets)
     voxels = _voxels(arr, lead, src, info, notes)
     return finish_lazy_volume(voxels, affine, src, notes, modality=mrv.get("modality"), unit=mrv.get("unit"),
                               name_hint=src, value_range=mrv.get("value_range"))
+
+
+def _levels(datasets, ndim: int, where, s0, t0, s2, t2):
+    """The multiscale levels whose paths and transforms are sound, in order from level 0: their paths, voxel
+    sizes over level 0's and first voxel centres in level 0's voxels ([z, y, x]). The list stops at the first
+    level that is not (a damaged coarse level costs its first picture, not the volume)."""
+    paths, factors, offsets = [], [], []
+    for d in datasets:
+        p = d.get("path")
+        if not isinstance(p, str) or not p.strip("/") or p.startswith("/") or ".." in p.split("/"):
+            break
+        try:
+            s, t = compose_transforms(d.get("coordinateTransformations"), ndim, where, "a dataset", required=True)
+        except InputError:
+            break
+        s, t = s * s2, t * s2 + t2
+        f, o = s[-3:] / s0[-3:], (t[-3:] - t0[-3:]) / s0[-3:]
+        if not (np.all(np.isfinite(f)) and np.all(f >= 1) and np.all(np.isfinite(o))):
+            break
+        paths.append(p)
+        factors.append(tuple(float(x) for x in f))
+        offsets.append(tuple(float(x) for x in o))
+    return tuple(paths), tuple(factors), tuple(offsets)
+
+
+def read_level(info: StoreInfo, k: int) -> np.ndarray:
+    """Multiscale level ``k`` of the store (:attr:`StoreInfo.level_paths`) read whole, [z, y, x], in the dtype
+    the volume's voxels have; a damaged level is one InputError naming it."""
+    src = info.path
+    arr = _open_array(Path(info.path) / info.level_paths[k], src, info.zarr_format)
+    if arr.ndim < 3:
+        raise InputError(f"{src}: level {k} ('{info.level_paths[k]}') is {arr.ndim}-D; the store is damaged")
+    lead = arr.ndim - 3
+    if any(int(n) != 1 for n in arr.shape[:lead]):
+        raise InputError(f"{src}: level {k} ('{info.level_paths[k]}') has shape {tuple(arr.shape)}, unlike level 0")
+    limits.check_memory(src, math.prod(int(n) for n in arr.shape) * np.dtype(arr.dtype).itemsize,
+                        f"level {k} of the store", copies=2, fix="give a smaller --budget")
+    return read_block(_voxels(arr, lead, src, info, []), Ellipsis, src)
 
 
 def _plain_array(path: Path, src: str, node: ZarrNode, spacing, notes: list[str]) -> Volume:

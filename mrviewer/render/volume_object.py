@@ -67,17 +67,18 @@ class VolumeRenderObject:
 
     @classmethod
     def of(cls, ctx, volume, tf, request: PreprocessRequest | None = None, *, budget_mb: float = 32.0,
-           camera: Camera | None = None, value_range=None):
+           camera: Camera | None = None, value_range=None, preview=None):
         """The LOD state of ``volume`` for this context (its ``GL_MAX_3D_TEXTURE_SIZE``), and the object.
 
-        ``request`` as for :class:`~mrviewer.preprocess.lod_state.LodState`. A ``camera`` with no
-        ``request.view`` frames the ``view`` LOD too (unless another strategy is asked for).
+        ``request`` and ``preview`` (the first picture from a store's coarse level) as for
+        :class:`~mrviewer.preprocess.lod_state.LodState`. A ``camera`` with no ``request.view`` frames the
+        ``view`` LOD too (unless another strategy is asked for).
         """
         request = cls._request(request or PreprocessRequest(), ctx)
         if camera is not None and request.view is None and request.strategy in (None, LodStrategy.VIEW) \
                 and request.levels.atlas:
             request = replace(request, view=View.of(camera, volume))
-        return cls(ctx, LodState(volume, tf, budget_mb, request, value_range=value_range), camera)
+        return cls(ctx, LodState(volume, tf, budget_mb, request, value_range=value_range, preview=preview), camera)
 
     @staticmethod
     def _request(request: PreprocessRequest, ctx) -> PreprocessRequest:

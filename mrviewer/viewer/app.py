@@ -49,6 +49,7 @@ class Viewer(InputHandlers):
         from imgui_bundle import imgui
         from ..preprocess.lod.strategy import View
         from ..preprocess.request import PreprocessRequest
+        from ..preprocess.store_preview import preview_level, store_preview
         from ..render.volume_object import MultiResolutionObject
         from ..render.raycast import RayCaster, choose_backend
         from .tf_editor import Histogram, TFCanvas, TFEditModel
@@ -102,11 +103,14 @@ class Viewer(InputHandlers):
                                     projection=o.projection, crop=o.crop, block_size=o.block_size,
                                     use_cache=o.use_cache, incremental=True)
         t_first = time.perf_counter()
-        self.obj = MultiResolutionObject.of(self.ctx, volume, tf, request, budget_mb=self.budget)
+        # A large multiscale store: the first picture from its own coarse level (preprocess/store_preview.py).
+        level = preview_level(volume, self.budget, o.block_size) if self.mode.multiresolution else None
+        preview = store_preview(volume, level, o.block_size) if level is not None else None
+        self.obj = MultiResolutionObject.of(self.ctx, volume, tf, request, budget_mb=self.budget, preview=preview)
         #: seconds from the voxels in memory to the first picture's textures (its LOD and upload)
         self.first_lod_s = time.perf_counter() - t_first
         self.lod_worker = BackgroundLod()
-        if final is not first:
+        if final is not first or preview is not None:
             state = self.obj.state
             self.lod_worker.start(f"{final} LOD", lambda: state.set_strategy(final))
         # re-packing and re-LOD; the levels were chosen for this view
@@ -398,6 +402,7 @@ class Viewer(InputHandlers):
             "last_repack_s": None if self.repacker.last_repack is None else self.repacker.last_repack[1],
             "last_repack": dict(self.obj.last_repack), "lod": self.obj.lod, "last_relod_s": self.repacker.last_relod,
             "lod_shown": str(r.strategy), "lossless": bool(r.lossless), "first_lod_s": self.first_lod_s,
+            "store_level": self.obj.change.info.get("preview_level"),
             "lod_refining": self.lod_worker.busy, "lod_refine_s": self.lod_worker.last_seconds,
             "frame_ms": self.frame_ms,
             "lo": self.refiner.lo_info, "refined": self.refiner.refined_info, "fps": self.fps,
