@@ -12,6 +12,9 @@ its own process so that its peak resident memory (``VmHWM`` of ``/proc/self/stat
   :func:`mrviewer.preprocess.chunked.build_pyramid_chunked`, the value range from the store);
 * ``zarr-pyramid``: the same without the LOD statistics (the blocking, pyramid and block
   statistics alone: the ablation that says where the time goes);
+* ``first-picture``: the viewer's first LOD state of the store from its own coarse level
+  (:mod:`mrviewer.preprocess.store_preview`; ``--budget`` MB, default 256): the level read, its blocks'
+  meta-data, the LOD and the atlas packed (the CPU side of the first picture; the upload is the atlas's size);
 * ``zarr-cluster``: the same on a ``dask.distributed.LocalCluster`` of 2 workers x 1 thread (with
   ``--cluster``).
 
@@ -78,6 +81,23 @@ vol = read_volume(STORE)
 pyr = build_pyramid_chunked(vol.voxels, 16, stats=False, value_range=vol.value_range, progress=False)
 RESULT = {"seconds": time.perf_counter() - t, "blocks": int(pyr.n_blocks)}
 """,
+    "first-picture": """
+import time
+from mrviewer.reading import read_volume
+from mrviewer.modes import LodStrategy
+from mrviewer.preprocess.lod_state import LodState
+from mrviewer.preprocess.request import PreprocessRequest
+from mrviewer.preprocess.store_preview import preview_level, store_preview
+from mrviewer.transfer import load_preset
+BUDGET_MB = float(sys.argv[3] or 256)
+t = time.perf_counter()
+vol = read_volume(STORE)
+level = preview_level(vol, BUDGET_MB)
+state = LodState(vol, load_preset("CT-Bone"), BUDGET_MB, PreprocessRequest(strategy=LodStrategy.THESIS, progress=False),
+                 preview=store_preview(vol, level))
+RESULT = {"seconds": time.perf_counter() - t, "level": level, "budget_mb": BUDGET_MB,
+          "atlas_mb": state.current.pre.report.atlas_mb}
+""",
     "zarr-cluster": """
 import time
 from distributed import Client, LocalCluster
@@ -120,8 +140,8 @@ def run_code(code: str, store: Path, npy: Path, *, env=None, extra: str = "", ec
     return json.loads(line[7:])
 
 
-def run_step(name: str, store: Path, npy: Path) -> dict:
-    return run_code(STEP_CODE[name], store, npy)
+def run_step(name: str, store: Path, npy: Path, extra: str = "") -> dict:
+    return run_code(STEP_CODE[name], store, npy, extra=extra)
 
 
 def finish(result: dict, out) -> int:
@@ -171,11 +191,12 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, default=Path("/tmp/mrviewer-scale"))
     ap.add_argument("--steps", nargs="+", default=["baseline", "read", "in-memory", "zarr"], choices=list(STEP_CODE))
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--budget", type=float, default=256.0, help="MB, for first-picture (default 256)")
     a = ap.parse_args(argv)
     npy, store, prep = prepare(a.n, a.work)
     result = {"n": a.n, "prepare": prep, "steps": {}}
     for name in a.steps:
-        r = run_step(name, store, npy)
+        r = run_step(name, store, npy, str(a.budget))
         result["steps"][name] = r
         print(f"{a.n}^3 {name:13s} {r['seconds']:8.2f} s  peak RSS {r['peak_rss_mb']:8.0f} MB", flush=True)
     return finish(result, a.out)
