@@ -118,16 +118,27 @@ SLAB_BYTES = 64 << 20
 
 
 def slabs(voxels, slab_bytes: int = SLAB_BYTES):
-    """The voxels of an array-like ``[z, y, x]`` as numpy slabs of whole z-slices of about ``slab_bytes``
-    (a whole number of the store's z-chunks where it has chunks, so each chunk is read once), in order."""
-    nz = int(voxels.shape[0])
-    slice_bytes = max(1, int(np.prod(voxels.shape[1:], dtype=np.int64)) * np.dtype(voxels.dtype).itemsize)
-    step = max(1, slab_bytes // slice_bytes)
+    """The voxels of an array-like ``[z, y, x]`` as numpy slabs of about ``slab_bytes``, in order: whole
+    z-slices (a whole number of the store's z-chunks where it has chunks, so each chunk is read once), and
+    where one row of z-chunks is larger than ``slab_bytes``, that row in pieces of whole y-chunks (a 1024^3
+    int16 store of 128^3 chunks: 64 MB pieces of its 256 MB rows, not the rows)."""
+    nz, ny = int(voxels.shape[0]), int(voxels.shape[1])
+    itemsize = np.dtype(voxels.dtype).itemsize
+    slice_bytes = max(1, int(np.prod(voxels.shape[1:], dtype=np.int64)) * itemsize)
+    step, ystep = max(1, slab_bytes // slice_bytes), ny
     chunks = getattr(voxels, "chunks", None)
-    if chunks and isinstance(chunks[0], (int, np.integer)) and chunks[0] > 0:
-        step = max(int(chunks[0]), step // int(chunks[0]) * int(chunks[0]))
+    if chunks and all(isinstance(c, (int, np.integer)) and c > 0 for c in chunks[:2]):
+        cz, cy = int(chunks[0]), int(chunks[1])
+        step = max(cz, step // cz * cz)
+        if step * slice_bytes > slab_bytes and ny > cy:
+            line_bytes = step * max(1, int(voxels.shape[2])) * itemsize          # one y-line of the chunk row
+            ystep = min(ny, max(cy, slab_bytes // line_bytes // cy * cy))
     for z0 in range(0, nz, step):
-        yield np.asarray(voxels[z0:z0 + step])
+        if ystep >= ny:
+            yield np.asarray(voxels[z0:z0 + step])
+        else:
+            for y0 in range(0, ny, ystep):
+                yield np.asarray(voxels[z0:z0 + step, y0:y0 + ystep])
 
 
 def slab_min_max(voxels, slab_bytes: int = SLAB_BYTES) -> tuple[float, float]:

@@ -330,9 +330,7 @@ def test_streaming_writer_memory_stays_well_below_the_result(phantom, tmp_path):
     src = store(tmp_path / "v.zarr", vol.voxels)
     vr = ref.value_range
     sliced = brick_store._Slices(src)                      # what build_brick_store reads a Zarr source through
-    # 64^3 tasks: 4 bands of chunks at 256^3, so that a band is a small share of the volume (at the default 128^3
-    # a band is half of it at 256^3, 1/16 at 2048^3)
-    kw = dict(modality="CT", progress=False, value_range=vr, scheduler="synchronous", chunk_blocks=4)
+    kw = dict(modality="CT", progress=False, value_range=vr, scheduler="synchronous")
     build_pyramid_chunked(sliced, collector=_Discard, **kw)                  # imports outside the trace
     _, base = traced_peak(lambda: build_pyramid_chunked(sliced, collector=_Discard, **kw))
     pyr, in_memory = traced_peak(lambda: build_pyramid_chunked(sliced, **kw))

@@ -129,21 +129,16 @@ def test_zarr_with_small_unaligned_chunks_gives_the_in_memory_result(phantom, tm
 def test_memmap_source_bounded_memory_and_identical(phantom, tmp_path):
     """The phantom as a memmap: identical result; traced peak = outputs + a small working set.
 
-    Measured (2-core VM, 2 threads, 64^3 tasks): peak 62 MiB, of which outputs 23 MiB (statistics 18), so a
+    Measured (2-core VM, 2 threads): peak 62 MiB, of which outputs 23 MiB (statistics 18), so a
     39 MiB working set against the 64 MiB allowed; the in-memory path needs the 32 MiB volume plus
     206 MiB traced while it builds. (512^3 phantom: 167 MiB with 120 MiB of outputs, against 973 MiB.)
     """
     vol, ref = phantom
     mm = memmap_of(tmp_path / "v.npy", vol.voxels)
     build_pyramid_chunked(mm[:32, :32, :32], progress=False)          # imports outside the trace
-    pyr, peak = traced_peak(lambda: build_pyramid_chunked(mm, modality=vol.modality, progress=False, chunk_blocks=4))
-    assert_identical(pyr, ref)
-    assert peak < output_bytes(pyr) + 64 * 2 ** 20, peak / 2 ** 20
-    # The default 128^3 tasks (TASK_EDGE: a third faster from a store of 64^3 chunks) hold 8x the voxels and
-    # statistics per task in flight: a 52-72 MiB working set measured (3 runs); allowed 64 MiB per thread.
     pyr, peak = traced_peak(lambda: build_pyramid_chunked(mm, modality=vol.modality, progress=False))
     assert_identical(pyr, ref)
-    assert peak < output_bytes(pyr) + 2 * 64 * 2 ** 20, peak / 2 ** 20
+    assert peak < output_bytes(pyr) + 64 * 2 ** 20, peak / 2 ** 20
 
 
 @pytest.mark.parametrize("block_size, chunk_blocks", [(16, 4), (16, 3), (8, 5)])
@@ -186,8 +181,7 @@ def test_local_cluster_two_workers(odd, tmp_path, monkeypatch):
     cluster = LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None, silence_logs=logging.ERROR)
     with cluster, Client(cluster) as client:
         bars = record_progress(monkeypatch)
-        pyr = build_pyramid_chunked(store(tmp_path / "v.zarr", odd.voxels), modality=odd.modality, scheduler=client,
-                                    chunk_blocks=4)
+        pyr = build_pyramid_chunked(store(tmp_path / "v.zarr", odd.voxels), modality=odd.modality, scheduler=client)
         assert_identical(pyr, ref)
         n_chunks = 2 * 2 * 2                                  # 75 x 83 x 97 in 64^3 chunks
         assert [b["n"] for b in bars] == [n_chunks, n_chunks]

@@ -132,9 +132,12 @@ import sys
 # The slab reads (the value range, the fingerprint) scaled down with the volume: at 4 MB a slab is one
 # row of 64^3 chunks here (32 MB, 1/8 of the 512^3 array), as a 64 MB slab is one row of 128^3 chunks
 # (256 MB, 1/8) of the issue's 2 GiB 1024^3 array.
+# (Only where the test asks: SMALL_SLABS; the 1024^3 test runs the real sizes.)
+import os
 import mrviewer.volume, mrviewer.preprocess.cache
-mrviewer.volume.slab_min_max.__defaults__ = (4 << 20,)
-mrviewer.preprocess.cache.STREAM_SLAB_BYTES = 4 << 20
+if os.environ.get("SMALL_SLABS"):
+    mrviewer.volume.slab_min_max.__defaults__ = (4 << 20,)
+    mrviewer.preprocess.cache.STREAM_SLAB_BYTES = 4 << 20
 from mrviewer.cli import main
 import mrviewer.preprocess.pipeline, mrviewer.preprocess.chunked, skimage.filters  # noqa: F401
 if sys.argv[1] == "baseline":      # the imports and the store opened: the peak every run starts from
@@ -182,7 +185,7 @@ def test_preprocess_of_a_zarr_array_holds_no_copy_of_it(tmp_path):
         body = 40 + 300 * np.sin(8 * zz) * np.cos(6 * yy) * np.cos(5 * xx)
         arr[z:z + c] = np.where(r2 < 1, body, -1000).astype(np.int16)
     volume_mb = n ** 3 * 2 / 2 ** 20
-    env = {**os.environ, "MRVIEWER_CACHE": str(tmp_path / "cache"),
+    env = {**os.environ, "MRVIEWER_CACHE": str(tmp_path / "cache"), "SMALL_SLABS": "1",
            "MRVIEWER_BRICK_STORE_BYTES": str(16 << 20)}      # the brick-store path that 1024^3 takes
     base, _ = _peak_mb("baseline", path, env=env)
     run = ["preprocess", path, "--spacing", "1,1,1", "--budget", "2", "--lod", "thesis"]
@@ -190,3 +193,33 @@ def test_preprocess_of_a_zarr_array_holds_no_copy_of_it(tmp_path):
     assert "cache    miss, written" in out_miss and "cache    hit" in out_hit, (out_miss, out_hit)
     for what, peak in (("miss", miss), ("hit", hit)):
         assert peak < base + volume_mb, (what, peak, base, volume_mb)
+
+
+@pytest.mark.slow
+def test_a_1024_cubed_zarr_array_stays_within_the_readme_memory_bound(tmp_path):
+    """The issue's 1024^3 int16 Zarr array (2 GiB, 128^3 chunks), ``preprocess --lod tf --budget 64`` (the brick
+    store with the LOD statistics, then the LOD and the atlas) in a child process, a miss and then a cache hit:
+    peak RSS within what the README states, the baseline (imports, the store opened) plus the budget plus
+    0.5 GB plus 500 bytes a block (262,144 blocks: 131 MB); 2.2 GB in all, against the 2 GiB array and the
+    4.3 GB measured before issue 23. Measured on the 2-core VM: baseline 50 MB, miss 598 MB, hit 365 MB, bound
+    751 MB. The slab reads of the value range and the fingerprint take 64 MB pieces of a chunk row (a row of 128^3
+    chunks is 256 MB here): reading whole rows the miss peaked at 739 MB and the hit at 740 MB."""
+    import os
+    import zarr
+    n, c, budget = 1024, 128, 64
+    path = tmp_path / "x.zarr"
+    arr = zarr.open_array(str(path), mode="w", shape=(n,) * 3, chunks=(c,) * 3, dtype="i2")
+    ax = (np.arange(n, dtype=np.float32) - n / 2) / (n / 2)
+    for z in range(0, n, c):
+        zz, yy, xx = ax[z:z + c, None, None], ax[None, :, None], ax[None, None, :]
+        r2 = zz ** 2 * 0.6 + yy ** 2 / 0.5 + (xx / 0.8) ** 2
+        body = 40 + 300 * np.sin(8 * zz) * np.cos(6 * yy) * np.cos(5 * xx)
+        arr[z:z + c] = np.where(r2 < 1, body, -1000).astype(np.int16)
+    env = {**os.environ, "MRVIEWER_CACHE": str(tmp_path / "cache")}
+    base, _ = _peak_mb("baseline", path, env=env)
+    bound = base + budget + 512 + 500 * (n // 16) ** 3 / 2 ** 20
+    run = ["preprocess", path, "--spacing", "1,1,1", "--budget", str(budget), "--lod", "tf"]
+    (miss, out_miss), (hit, out_hit) = _peak_mb(*run, env=env), _peak_mb(*run, env=env)
+    assert "cache    miss, written" in out_miss and "cache    hit" in out_hit, (out_miss, out_hit)
+    assert miss < bound and hit < bound, (miss, hit, base, bound)
+    print(f"1024^3: baseline {base:.0f} MB, miss {miss:.0f} MB, hit {hit:.0f} MB, bound {bound:.0f} MB")

@@ -29,7 +29,7 @@ fit in memory: a ``numpy.memmap``, a ``zarr.Array`` or any [z, y, x] array-like.
 Schedulers and progress: :mod:`mrviewer.preprocess.dask_runner` (threaded by default, dask.distributed
 on request; the same graph on both).
 
-Memory: a few chunks per worker (a 128^3 int16 task is 4 MiB, its blocks as much again, its statistics' temporaries a few
+Memory: a few chunks per worker (a 64^3 int16 chunk is 512 KiB, its statistics' temporaries a few
 tens of MB: :data:`STATS_BLOCKS`), plus the outputs, plus one band's statistics while it is appended
 and up to a quarter of the statistics as the appended arrays' spare capacity.
 """
@@ -50,11 +50,13 @@ from .dask_runner import SCHEDULER_ENV, as_dask, chunk_tasks, dask_scheduler, ru
 __all__ = ["build_pyramid_chunked", "process_chunk", "ChunkSpec", "ChunkResult", "ChunkCollector", "SCHEDULER_ENV",
            "append_band", "block_rows", "TASK_EDGE"]
 
-#: Default task edge in voxels (a multiple of the block size up to 128). 512^3 phantom from OME-Zarr (64^3 chunks),
-#: threaded on the 2-core VM, warm: 64^3 tasks 2.95 s, 128^3 2.04 s, 256^3 2.14 s (a read pass 0.41 s; dask's
-#: read alone of 64^3 tasks 1.23 s, of 128^3 0.52 s: per-task overhead and one zarr call per task).
-TASK_EDGE = 128
-#: Blocks per statistics call inside a chunk (any grouping gives the same rows): 64 blocks per call (a 128^3 task: 8 calls).
+#: Default task edge in voxels (a multiple of the block size). 128^3 tasks read a store of 64^3 chunks faster
+#: (512^3 phantom from OME-Zarr, threaded, 2-core VM, warm: 64^3 tasks 2.95 s, 128^3 2.04 s; dask's read alone
+#: 1.23 s against 0.52 s), but a band of pending statistics is then twice as wide: the out-of-core preprocess of
+#: a 512^3 array peaked at 317-324 MB instead of under 306 (tests/test_out_of_core.py), and at 2048^3 a band is
+#: 1/16 of the statistics instead of 1/32. The memory bound wins; ``chunk_blocks`` chooses otherwise.
+TASK_EDGE = 64
+#: Blocks per statistics call inside a chunk (any grouping gives the same rows): a 64^3 chunk's 64 blocks in one call.
 #: On the 256^3 CT phantom (sync scheduler, tracemalloc peak incl. 23 MiB of outputs, VM) 16 blocks: 2.28 s,
 #: 33 MiB; 64: 2.02 s, 46 MiB; threaded on the 512^3 phantom from OME-Zarr, 16: 12.6 s, 64: 9.7 s (fewer,
 #: larger numpy calls hold the GIL less).
@@ -350,7 +352,7 @@ def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, s
         The volume's exact minimum and maximum when known (e.g. ``Volume.value_range``): saves the
         range pass. A wrong range gives a wrong pyramid.
     chunk_blocks : int, optional
-        Chunk edge in blocks (default :data:`TASK_EDGE` voxels: 8 blocks of 16).
+        Chunk edge in blocks (default :data:`TASK_EDGE` voxels: 4 blocks of 16).
     collector : callable, optional
         ``collector(spec, dtype, chunk_grid)`` -> the object that stores the chunks' results (``add``) and
         gives the return value (``result()``); default :class:`ChunkCollector` (in memory). E.g.
