@@ -157,7 +157,8 @@ def run(n: int = 256, repeats: int = 3, threads: int | None = None, quick: bool 
 def report(res: dict) -> str:
     lines = [f"{'stage':10s} {'volume':16s} {'impl':13s} {'thr':>3s} {'seconds':>8s} {'Mvox/s':>8s} {'x numpy-1':>9s}"]
     for r in res["rows"]:
-        lines.append(f"{r['stage']:10s} {r['volume']:16s} {r['impl']:13s} {r['threads']:3d} {r['seconds']:8.3f} {r['mvox_s']:8.1f} "
+        lines.append(f"{r['stage']:10s} {r['volume']:16s} {r['impl']:13s} {r['threads']:3d} {r['seconds']:8.3f} "
+                     f"{r['mvox_s']:8.1f} "
                      f"{r['speedup_vs_numpy_1']:9.1f}")
     fc = res["first_call"]
     if fc:

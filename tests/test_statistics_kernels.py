@@ -18,7 +18,6 @@ import pytest
 from benchmarks.phantom import phantom_volume
 from mrviewer.preprocess.blocking import build_pyramid, gather_level0
 from mrviewer.preprocess.chunked import build_pyramid_chunked
-from mrviewer.preprocess.lod import statistics as st
 from mrviewer.preprocess.kernels import KERNELS_ENV, kernel_impl, numba_available
 from mrviewer.preprocess.lod.statistics import (block_stats_rows, default_value_range, distortion_stats,
                                                 kernel_bin_params, reconstruct_level, upsample_matrix, value_bins)

@@ -89,8 +89,8 @@ class LodState:
     def __init__(self, volume, tf, budget_mb: float = 32.0, request: PreprocessRequest | None = None, *,
                  value_range=None, preview=None):
         self.volume = volume
-        #: The first change's blocks from a store's coarse level (:class:`mrviewer.preprocess.store_preview.StorePreview`),
-        #: until the next change builds the volume's own pyramid.
+        #: The first change's blocks from a store's coarse level
+        #: (:class:`mrviewer.preprocess.store_preview.StorePreview`), until the next change builds the volume's own.
         self.preview = preview
         vmin, vmax = volume.value_range
         if value_range is not None:

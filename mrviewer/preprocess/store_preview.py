@@ -8,8 +8,9 @@ An OME-Zarr image already holds a resolution pyramid: the store that ``mrviewer 
 block's region. The preview reads that level whole (``2048^3`` int16 at level 3: 32 MiB, against 16 GiB of
 level 0) and the coarser ones (an eighth each), cuts them into the blocks' samples, and computes the block
 meta-data (minimum, maximum, mean, binary histogram, thesis section 3.2) from level ``k``'s, as
-:func:`.blocking.process_blocks` does from level 0 (coarser levels the store lacks: from level ``k``'s). Every block then stands at level ``k``, none lower than the store holds, visible by what
-level ``k`` shows under the TF. The viewer draws it at once and builds the volume's own pyramid, the LOD
+:func:`.blocking.process_blocks` does from level 0 (coarser levels the store lacks: from level ``k``'s).
+Every block then stands at level ``k``, none lower than the store holds, visible by what level ``k`` shows
+under the TF. The viewer draws it at once and builds the volume's own pyramid, the LOD
 statistics and the final LOD in the background (:class:`mrviewer.preprocess.lod_state.LodState`).
 
 What is approximate until then: a block's range and histogram are those of its level-``k`` means (a thin bright

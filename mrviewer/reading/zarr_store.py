@@ -50,8 +50,8 @@ from .zarr_metadata import (V2_FILES, V3_FILE, ZarrNode, bad_metadata, check_spa
                             compose_transforms, finite_numbers, first_multiscale, is_ngff_image, is_zarr_store,
                             mm_factors, mrviewer_attrs, ngff_affine, read_node)
 
-__all__ = ["read_zarr", "read_level", "is_zarr_store", "read_block", "store_disk_usage", "StoreArray", "StoreView", "StoreInfo",
-           "V2_FILES", "V3_FILE"]
+__all__ = ["read_zarr", "read_level", "is_zarr_store", "read_block", "store_disk_usage", "StoreArray", "StoreView",
+           "StoreInfo", "V2_FILES", "V3_FILE"]
 
 #: A read error of these types is the caller's (a bad index), not the store's: it stays as it is.
 _CALLER_ERRORS = (IndexError, TypeError, InputError)

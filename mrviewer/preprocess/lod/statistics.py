@@ -29,7 +29,8 @@ Reconstructions (what ``v_l`` is):
   within one level; DESIGN.md, NB/II): sample coordinate ``u = (k + 0.5) / 2^l - 0.5`` clamped
   to ``[0, s - 1]`` along each axis, ``s = block_size >> l``.
 
-Implementations (:data:`mrviewer.preprocess.kernels.KERNELS`, :func:`~mrviewer.preprocess.kernels.kernel_impl`): the compiled kernels of :mod:`.statistics_kernels`
+Implementations (:data:`mrviewer.preprocess.kernels.KERNELS`, :func:`~mrviewer.preprocess.kernels.kernel_impl`):
+the compiled kernels of :mod:`.statistics_kernels`
 (numba; the default where it imports) and this module's numpy code, the reference they are tested against:
 the same arrays bit for bit (exact counts of bins that both compute by the same float operations in the same
 order, :func:`reconstruct_level`). ``$MRVIEWER_KERNELS`` or ``impl=`` chooses.
