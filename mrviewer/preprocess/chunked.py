@@ -26,8 +26,10 @@ fit in memory: a ``numpy.memmap``, a ``zarr.Array`` or any [z, y, x] array-like.
    :class:`mrviewer.preprocess.brick_store.BrickCollector` (``collector=``) writes them into a Zarr brick
    store on disk instead, band by band, for results larger than memory.
 
-Schedulers and progress: :mod:`mrviewer.preprocess.dask_runner` (threaded by default, dask.distributed
-on request; the same graph on both).
+Schedulers and progress: :mod:`mrviewer.preprocess.dask_runner`. By default each chunk is read and computed
+on a local thread pool without Dask's graph (:func:`~mrviewer.preprocess.dask_runner.run_boxes`: 1024^3 OME-Zarr
+on 2 cores, 31.5 -> 20.4 s with the statistics, 17.0 -> 7.6 s without); the "sync" scheduler, a Dask array
+source and dask.distributed run the same per-chunk function through Dask's graph.
 
 Memory: a few chunks per worker (a 64^3 int16 chunk is 512 KiB, its statistics' temporaries a few
 tens of MB: :data:`STATS_BLOCKS`), plus the outputs, plus one band's statistics while it is appended
@@ -45,7 +47,7 @@ from .blocking import (BlockPyramid, block_grid, block_outputs, check_block_size
                        process_blocks, region_blocks)
 from .lod.statistics import (DEFAULT_BINS, DistortionStats, block_stats_rows, cell_level_for, count_dtype,
                              stats_bins, window_range)
-from .dask_runner import SCHEDULER_ENV, as_dask, chunk_tasks, dask_scheduler, run_chunks
+from .dask_runner import SCHEDULER_ENV, as_dask, chunk_boxes, chunk_tasks, dask_scheduler, run_boxes, run_chunks
 
 __all__ = ["build_pyramid_chunked", "process_chunk", "ChunkSpec", "ChunkResult", "ChunkCollector", "SCHEDULER_ENV",
            "append_band", "block_rows", "TASK_EDGE"]
@@ -375,14 +377,24 @@ def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, s
     shape = tuple(int(n) for n in voxels.shape)
     dtype = np.dtype(voxels.dtype)
     grid = block_grid(shape, bs)
-    x = as_dask(voxels, cb * bs)
-    chunk_grid = tuple(len(c) for c in x.chunks)
+    edge = cb * bs
+    chunk_grid = tuple(-(-n // edge) for n in shape)
+    index = list(itertools.product(*(range(n) for n in chunk_grid)))
     with dask_scheduler(scheduler) as (client, local):
-        regions = x.to_delayed().ravel().tolist()
-        index = list(itertools.product(*(range(n) for n in chunk_grid)))
+        if client is None and local == "threads" and not _is_dask(voxels):
+            # no Dask graph: each chunk read and computed on a thread (dask_runner.run_boxes)
+            boxes = chunk_boxes(shape, edge)
+
+            def run(fn, consume, desc, *extra):          # fn(region, index, *extra) per chunk
+                run_boxes(voxels, boxes, lambda region, i: fn(region, i, *extra), index, consume, desc, progress)
+        else:
+            regions = as_dask(voxels, edge).to_delayed().ravel().tolist()
+
+            def run(fn, consume, desc, *extra):
+                run_chunks(chunk_tasks(fn, regions, index, *extra), consume, client, local, desc, progress)
         if value_range is None:
             ranges = []
-            run_chunks(chunk_tasks(chunk_range, regions), ranges.append, client, local, "value range", progress)
+            run(_chunk_range, ranges.append, "value range")
             vmin, vmax = float(min(r[0] for r in ranges)), float(max(r[1] for r in ranges))
         else:
             vmin, vmax = float(value_range[0]), float(value_range[1])
@@ -393,6 +405,15 @@ def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, s
         spec = ChunkSpec(block_size=bs, grid=grid, shape=shape, chunk_blocks=cb, vmin=vmin, vmax=vmax,
                          pad_value=pad_value_for(dtype, vmin), stats=st)
         sink = (ChunkCollector if collector is None else collector)(spec, dtype, chunk_grid)
-        tasks = chunk_tasks(process_chunk, regions, index, spec)
-        run_chunks(tasks, sink.add, client, local, "blocks + statistics" if stats else "blocks", progress)
+        run(process_chunk, sink.add, "blocks + statistics" if stats else "blocks", spec)
     return sink.result()
+
+
+def _is_dask(voxels) -> bool:
+    import dask.array as da
+    return isinstance(voxels, da.Array)
+
+
+def _chunk_range(region, index):
+    return chunk_range(region)
+

@@ -16,7 +16,11 @@ blocks.
   lost scheduler, dead workers (``KilledWorker``) or a failing read on a worker are an
   :class:`~mrviewer.errors.InputError` naming the scheduler (the CLI's one line, exit status 2).
 
-No scheduling of our own: dask orders and runs the tasks in both cases.
+* :func:`run_boxes`: the default local case without Dask's graph, for a source that slices (numpy, memmap,
+  Zarr): each chunk's box read and computed on a thread pool of Dask's ``num_workers`` (default: the CPUs), a
+  few chunks ahead, the results consumed here in chunk order. Dask's threaded scheduler costs about 1.4 ms a
+  chunk in its graph (from_zarr, rechunk, a Delayed and a sink per chunk, the culling): 0.7 s of the 3 s
+  build of a 512^3 store on 2 cores, 40 s at 2048^3.
 """
 from __future__ import annotations
 
@@ -179,6 +183,44 @@ def chunk_tasks(fn, regions: list, *args) -> list:
     return [dask.delayed(fn, pure=False)(r, *(a[i] for a in per),
                                          dask_key_name=f"mrviewer-{fn.__name__}-{token}-{n - 1 - i:09d}")
             for i, r in enumerate(regions)]
+
+
+#: Chunks computed ahead of the one consumed, per worker thread (they and their results are what is held).
+AHEAD_PER_WORKER = 2
+
+
+def chunk_boxes(shape, edge: int) -> list[tuple[slice, slice, slice]]:
+    """The chunks of edge ``edge`` of a [z, y, x] ``shape`` (edge chunks shorter), in C order of the chunk grid."""
+    import itertools
+    axes = [[slice(a, min(a + edge, int(n))) for a in range(0, int(n), edge)] for n in shape]
+    return list(itertools.product(*axes))
+
+
+def run_boxes(voxels, boxes: list, fn, args: list, consume, desc: str, progress: bool = True) -> None:
+    """``consume(fn(voxels[box], args[i]))`` for every box, computed on a thread pool (Dask's ``num_workers``,
+    default the CPUs), at most :data:`AHEAD_PER_WORKER` chunks a worker ahead, consumed here in box order."""
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+    import dask
+    from tqdm import tqdm
+    workers = int(dask.config.get("num_workers", None) or os.cpu_count() or 1)
+
+    def task(i):
+        return fn(np.asarray(voxels[boxes[i]]), args[i])
+
+    with tqdm(total=len(boxes), desc=desc, unit="chunk", file=sys.stderr, disable=None if progress else True,
+              leave=False) as bar, ThreadPoolExecutor(workers, thread_name_prefix="mrviewer-chunk") as pool:
+        pending, nxt = deque(), 0
+        try:
+            while pending or nxt < len(boxes):
+                while nxt < len(boxes) and len(pending) < workers * AHEAD_PER_WORKER:
+                    pending.append(pool.submit(task, nxt))
+                    nxt += 1
+                consume(pending.popleft().result())
+                bar.update(1)
+        finally:
+            for f in pending:
+                f.cancel()
 
 
 def run_chunks(tasks: list, consume, client, local: str | None, desc: str, progress: bool = True) -> None:
