@@ -134,8 +134,8 @@ def block_rows(ids: np.ndarray, per_block: int) -> np.ndarray:
 
 def _row_counts(entry_rows: np.ndarray, ids: np.ndarray, per_block: int) -> np.ndarray:
     """Entries per row of blocks ``ids``, from the sorted rows of the entries."""
-    rows = block_rows(ids, per_block)
-    return np.bincount(np.searchsorted(rows, entry_rows), minlength=rows.size).astype(np.int32)
+    rows = block_rows(ids, per_block)        # every entry's row is one of these (both ascending): search the few
+    return (np.searchsorted(entry_rows, rows, "right") - np.searchsorted(entry_rows, rows, "left")).astype(np.int32)
 
 
 def process_chunk(region, index, spec: ChunkSpec) -> ChunkResult:
