@@ -404,7 +404,7 @@ class Viewer(InputHandlers):
             "lod_shown": str(r.strategy), "lossless": bool(r.lossless), "first_lod_s": self.first_lod_s,
             "store_level": self.obj.change.info.get("preview_level"),
             "lod_refining": self.lod_worker.busy, "lod_refine_s": self.lod_worker.last_seconds,
-            "frame_ms": self.frame_ms,
+            "frame_ms": self.frame_ms, "frames": self.frames, "clock_s": time.perf_counter(),
             "lo": self.refiner.lo_info, "refined": self.refiner.refined_info, "fps": self.fps,
             "window": list(self.wnd.size), "buffer": list(self.wnd.buffer_size), "area_px": list(self.area_px()),
             "panel_px": int(round(self.panel_width() * self.wnd.pixel_ratio)),
