@@ -46,11 +46,15 @@ def phase(states: dict, name: str) -> dict:
 
 
 def run(volume: str, budget: str, size: str, mode: str, rotations: int) -> dict:
+    volume = str(Path(volume).resolve())              # the viewer runs in a temporary folder
     server, display = xvfb()
     try:
         with tempfile.TemporaryDirectory() as work:
             Path(work, "s.json").write_text(json.dumps(script(rotations)))
             env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+            # a fresh pre-processing cache, but the compiled kernels of the user's (no JIT in the figures)
+            from mrviewer.preprocess.cache_folder import cache_dir
+            env.setdefault("NUMBA_CACHE_DIR", str(cache_dir() / "numba"))
             env.update(DISPLAY=display, MRVIEWER_CACHE=str(Path(work, "cache")),
                        PYTHONPATH=str(REPO) + os.pathsep + env.get("PYTHONPATH", ""))
             out = subprocess.run([sys.executable, "-m", "mrviewer", "view", volume, "--script", "s.json", "--size",
