@@ -14,6 +14,8 @@ from here, and each type answers what the code keeps asking about it:
 * :class:`Backend` -- ``auto``, the GLSL 3.3 ``fragment`` pass or the GLSL 4.3 ``compute``
   shader: the GL version a backend needs and its label;
 * :class:`IICorners` -- the II shader's corner evaluation, sparse (CPUs) or dense (GPUs);
+* :class:`Kernels` -- the pre-processing's hot loops: the ``numpy`` reference, the ``numba`` kernels on
+  Python threads, or (the LOD statistics) on numba's own threads (``numba-prange``);
 * :class:`LodStrategy` -- ``thesis``, ``tf`` and ``view`` (:mod:`mrviewer.preprocess.lod.strategy`):
   whether a strategy needs the LOD statistics or a camera, and :meth:`LodStrategy.default`, the one
   place the default strategy is decided.
@@ -207,3 +209,20 @@ class IICorners(StringEnum):
         if self is IICorners.AUTO:
             raise ValueError("'auto' stands for sparse or dense: choose it first (render.raycast.RayCaster)")
         return ("II_DENSE",) if self is IICorners.DENSE else ()
+
+
+class Kernels(StringEnum):
+    """Which implementation of the pre-processing's hot loops runs (:mod:`mrviewer.preprocess.kernels`)."""
+
+    NUMPY = "numpy"
+    NUMBA = "numba"
+    NUMBA_PRANGE = "numba-prange"
+
+    @classmethod
+    def noun(cls) -> str:
+        return "kernels"
+
+    @property
+    def compiled(self) -> bool:
+        """True for the numba kernels (the numpy code is their reference)."""
+        return self is not Kernels.NUMPY

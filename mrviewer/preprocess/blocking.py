@@ -199,7 +199,7 @@ def process_blocks(blocks: np.ndarray, vmin: float, vmax: float, n_levels: int, 
     nrow, bs = blocks.shape[0], blocks.shape[1]
     b0 = start
     flat = blocks.reshape(nrow, -1)
-    if nrow and blocks.dtype.kind in "iuf" and blocks.dtype.isnative and kernel_impl(impl) != "numpy":
+    if nrow and blocks.dtype.kind in "iuf" and blocks.dtype.isnative and kernel_impl(impl).compiled:
         from .pyramid_kernels import pyramid_blocks      # numba's import (~0.3 s) only where a pyramid is built
         fused = blocks.dtype.kind in "iu" and blocks.dtype.itemsize <= 2 and vmax > vmin
         pyramid_blocks(blocks, vmin, vmax, N_BINS, _accum_dtype(blocks.dtype), out, start,

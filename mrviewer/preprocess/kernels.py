@@ -16,13 +16,15 @@ from __future__ import annotations
 import functools
 import os
 
+from ..modes import Kernels
 from .cache_folder import cache_dir
 
 __all__ = ["KERNELS", "KERNELS_ENV", "kernel_impl", "numba_available"]
 
-#: The implementations: the numpy reference, the compiled kernels on Python threads, or (the LOD statistics only)
-#: on numba's own threads (``parallel=True``: compiled once more; the comparison in :mod:`.lod.statistics_kernels`).
-KERNELS = ("numpy", "numba", "numba-prange")
+#: The implementations (:class:`mrviewer.modes.Kernels`): the numpy reference, the compiled kernels on Python
+#: threads, or (the LOD statistics only) on numba's own threads (``parallel=True``: compiled once more; the
+#: comparison in :mod:`.lod.statistics_kernels`).
+KERNELS = Kernels.choices()
 #: Environment variable choosing the implementation when ``impl`` is not given (default numba where it imports).
 KERNELS_ENV = "MRVIEWER_KERNELS"
 
@@ -45,13 +47,14 @@ def numba_available() -> bool:
     return True
 
 
-def kernel_impl(impl: str | None = None) -> str:
-    """The implementation to run: ``impl``, else ``$MRVIEWER_KERNELS``, else "numba" where it imports, else "numpy"."""
+def kernel_impl(impl: str | None = None) -> Kernels:
+    """The implementation to run: ``impl``, else ``$MRVIEWER_KERNELS``, else numba where it imports, else numpy."""
     name = (impl or os.environ.get(KERNELS_ENV, "")).strip().lower()
     if not name:
-        return "numba" if numba_available() else "numpy"
+        return Kernels.NUMBA if numba_available() else Kernels.NUMPY
     if name not in KERNELS:
         raise ValueError(f"kernels must be one of {KERNELS}, got {name!r} (impl or ${KERNELS_ENV})")
-    if name != "numpy" and not numba_available():
+    kernels = Kernels(name)
+    if kernels.compiled and not numba_available():
         raise RuntimeError(f"the numba kernels were asked for (impl or ${KERNELS_ENV}) but numba does not import")
-    return name
+    return kernels

@@ -50,6 +50,7 @@ import os
 import numpy as np
 
 from ..blocking import BlockPyramid, block_coords, block_grid, gather_level0
+from ...modes import Kernels
 from ..kernels import kernel_impl
 from ..row_reads import csr_row_sums
 
@@ -296,7 +297,7 @@ def block_stats_rows(v0: np.ndarray, levels: dict, ids: np.ndarray, shape, block
     Each block's entries depend on that block's samples only, so any grouping of blocks gives the
     same rows.
     """
-    if kernel_impl(impl) != "numpy":
+    if kernel_impl(impl).compiled:
         return _block_stats_rows_numba(v0, levels, ids, shape, block_size, (vmin, vmax, k), reconstruction)
     bs = block_size
     nl = int(np.log2(bs)) + 1
@@ -597,10 +598,10 @@ def distortion_stats(voxels: np.ndarray, pyramid: BlockPyramid, n_bins: int = DE
     k, (vmin, vmax), data_range = stats_bins(n_bins, reconstruction, pyramid.value_range, value_range)
     nb, nl, bs = pyramid.n_blocks, pyramid.n_levels, pyramid.block_size
     impl = kernel_impl(impl)
-    if impl != "numpy":
+    if impl.compiled:
         row_nnz, pair, count, cell_nnz, cell_bin, cell_count = _stats_numba(voxels, pyramid, (vmin, vmax, k),
                                                                             reconstruction, workers,
-                                                                            impl == "numba-prange")
+                                                                            impl is Kernels.NUMBA_PRANGE)
     else:
         row_nnz, pair, count, cell_nnz, cell_bin, cell_count = _stats_numpy(voxels, pyramid, (vmin, vmax, k),
                                                                             reconstruction, workers)
