@@ -271,7 +271,7 @@ def build_pyramid(voxels: np.ndarray, block_size: int = 16, *, workers: int | No
     ldt = level_dtype(voxels.dtype)
     out = block_outputs(nb, voxels.dtype, bs)
     workers = workers or min(os.cpu_count() or 1, 8)
-    kernel_impl(impl)                                     # a bad choice fails here, once
+    impl = kernel_impl(impl)                              # resolved once (a bad choice fails here), not per row
 
     def run(bz):
         _process_slab(voxels, bz, bs, grid, pad_value, (vmin, vmax), n_levels, out, impl)

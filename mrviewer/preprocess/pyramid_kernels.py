@@ -18,8 +18,9 @@ One pass per block instead of numpy's dozen over the whole chunk:
   stored in the level's dtype; the block mean the top level's sum over ``8^(levels - 1)``, as float32.
 
 ``cache=True`` and ``nogil=True``: it runs on the callers' threads (:func:`~.blocking.build_pyramid`'s pool,
-Dask's workers in :mod:`.chunked`); a kernel is compiled once per (volume dtype, accumulator) on first use and
-then loaded from the disk cache (:mod:`.kernels`).
+the chunk threads of :func:`mrviewer.preprocess.dask_runner.run_boxes` or Dask's workers in :mod:`.chunked`); a
+kernel is compiled once per (volume dtype, accumulator) on first use and then loaded from the disk cache
+(:mod:`.kernels`).
 """
 from __future__ import annotations
 

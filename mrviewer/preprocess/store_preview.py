@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
+import time
 
 import numpy as np
 
@@ -78,7 +79,6 @@ def preview_level(volume, budget_mb: float, block_size: int = 16) -> int | None:
 
 def store_preview(volume, level: int, block_size: int = 16) -> StorePreview:
     """Read the store's ``level`` and make the blocks' pyramid from it (levels ``level`` .. ``log2(block_size)``)."""
-    import time
     from ..reading.zarr_store import read_level
     t0 = time.perf_counter()
     info = _store_info(volume)
