@@ -28,8 +28,9 @@ fit in memory: a ``numpy.memmap``, a ``zarr.Array`` or any [z, y, x] array-like.
 
 Schedulers and progress: :mod:`mrviewer.preprocess.dask_runner`. By default each chunk is read and computed
 on a local thread pool without Dask's graph (:func:`~mrviewer.preprocess.dask_runner.run_boxes`: 1024^3 OME-Zarr
-on 2 cores, 31.5 -> 20.4 s with the statistics, 17.0 -> 7.6 s without; a row of chunks read in one call, :func:`~mrviewer.preprocess.dask_runner.row_groups`,
-then 23.6 -> 19.9 s and 9.1 -> 7.5 s, one run); the "sync" scheduler, a Dask array
+on 2 cores, 31.5 -> 20.4 s with the statistics, 17.0 -> 7.6 s without; reading a row of chunks in one call,
+:func:`~mrviewer.preprocess.dask_runner.row_groups`, then 23.6 -> 19.9 s and 9.1 -> 7.5 s in one run); the "sync"
+scheduler, a Dask array
 source and dask.distributed run the same per-chunk function through Dask's graph.
 
 Memory: a few chunks per worker (a 64^3 int16 chunk is 512 KiB, its statistics' temporaries a few
