@@ -422,3 +422,29 @@ def test_first_free_is_argwhere_of_the_free_cells():
                 assert got is None
             else:
                 assert got.shape == (n, 3) and np.array_equal(got, ref[:n]), (shape, n)
+
+
+def test_brick_order_is_a_permutation_brick_by_brick():
+    from mrviewer.preprocess.packing import brick_order
+    grid = (5, 9, 17)                                   # (nbz, nby, nbx): bricks cut at the grid's edges too
+    ids = np.random.default_rng(3).permutation(int(np.prod(grid)))[:300]
+    got = brick_order(ids, grid, edge=4)
+    assert sorted(got.tolist()) == sorted(ids.tolist())
+    bx, by, bz = (got % 17) // 4, (got // 17 % 9) // 4, got // (17 * 9) // 4
+    key = (bz * 3 + by) * 5 + bx
+    assert np.all(np.diff(key) >= 0)                    # each brick's blocks together, bricks in C order
+    same = np.diff(key) == 0
+    assert np.all(np.diff(got)[same] > 0)               # ascending inside a brick
+
+
+def test_a_store_gathers_the_same_blocks_whatever_the_box():
+    import zarr
+    from mrviewer.preprocess.blocking import gather_from_store, gather_level0
+    rng = np.random.default_rng(5)
+    vox = rng.integers(-1000, 2000, (37, 45, 70)).astype(np.int16)
+    store = zarr.create_array(store=zarr.storage.MemoryStore(), shape=vox.shape, chunks=(16, 16, 16), dtype=vox.dtype)
+    store[...] = vox
+    ids = rng.permutation(3 * 3 * 5)[:20]
+    want = gather_level0(vox, ids, 16, -1024)
+    for box in (1, 2, 8):
+        assert np.array_equal(gather_from_store(store, ids, 16, -1024, box), want), box

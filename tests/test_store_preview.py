@@ -12,10 +12,10 @@ import pytest
 from benchmarks.phantom import phantom_volume
 from mrviewer.convert import convert
 from mrviewer.modes import LodStrategy
-from mrviewer.preprocess.blocking import block_coords, build_pyramid
+from mrviewer.preprocess.blocking import block_coords, build_pyramid, gather_level0
 from mrviewer.preprocess.lod_state import LodState
 from mrviewer.preprocess.request import PreprocessRequest
-from mrviewer.preprocess.store_preview import preview_level, store_preview
+from mrviewer.preprocess.store_preview import StoreLevelBlocks, preview_level, store_preview
 from mrviewer.reading import read_volume
 from mrviewer.transfer import load_preset
 
@@ -45,12 +45,15 @@ def test_store_levels_are_the_block_pyramid_inside_the_volume(stored, level):
     vol, lazy = stored
     ref = build_pyramid(vol.voxels, 16)
     pv = store_preview(lazy, level)
-    assert pv.level == level and min(pv.pyramid.levels) == level
+    assert pv.level == level and pv.complete
+    assert min(k for k, a in pv.pyramid.levels.items() if isinstance(a, np.ndarray)) == level
     inside = interior(ref)
     assert inside.sum() >= 8
     assert lazy.voxels.store_info.levels == 3
-    for lv in range(level, 5):
-        got, want = pv.pyramid.levels[lv][inside], ref.levels[lv][inside]
+    for lv in range(1, 5):
+        got, want = pv.pyramid.levels[lv][np.flatnonzero(inside)], ref.levels[lv][inside]
+        if lv < level:                                       # read from the store's level on demand
+            assert isinstance(pv.pyramid.levels[lv], StoreLevelBlocks)
         if lv <= 2:                                          # the store's own level: exact
             assert np.array_equal(got, want), lv
         else:                                                # from level 2's rounded means: within +-1 of exact
@@ -83,8 +86,24 @@ def test_the_next_change_builds_the_volumes_own_lod(stored):
     assert first.info["preview_level"] == 2 and st.preview is not None
     levels = first.pre.atlas.levels
     assert (levels >= 0).any() and np.all(levels[levels >= 0] == 2)
+    store = st.set_strategy(LodStrategy.TF)       # the thesis's LOD from the preview, blocks from the store's levels
+    assert store.info["store_lod"] == "thesis" and st.preview is not None and store.version == first.version + 1
+    kept = store.pre.atlas.levels
+    assert (kept[kept >= 0] < 2).any(), "the budget lets some blocks go finer than the preview's level"
+    assert store.pre.report.atlas_mb <= budget
+    ref = build_pyramid(vol.voxels, 16)
+    inside = interior(ref)
+    index = store.pre.atlas.index.reshape(-1, 4).astype(np.int64)
+    data = store.pre.atlas.data
+    for lv in np.unique(kept[kept >= 0]):         # what it packed is the block pyramid's level inside the volume
+        ids = np.flatnonzero((kept == lv) & inside)
+        want = gather_level0(vol.voxels, ids, 16, ref.pad_value) if lv == 0 else ref.levels[lv][ids]
+        r = np.arange(16 >> int(lv))
+        got = data[(index[ids, 2, None] + r)[:, :, None, None], (index[ids, 1, None] + r)[:, None, :, None],
+                   (index[ids, 0, None] + r)[:, None, None, :]]
+        assert ids.size and np.array_equal(got, want), lv
     final = st.set_strategy(LodStrategy.TF)                  # the strategy it had: still a change, the real one
-    assert st.preview is None and final.version == first.version + 1 and "preview_level" not in final.info
+    assert st.preview is None and final.version == store.version + 1 and "preview_level" not in final.info
     plain = LodState(lazy, tf, budget, request).current
     assert np.array_equal(final.index, plain.index)
     assert np.array_equal(final.pre.atlas.levels, plain.pre.atlas.levels) and np.array_equal(final.pre.atlas.data,

@@ -296,8 +296,10 @@ def block_coords(block_ids: np.ndarray, grid) -> np.ndarray:
     return np.stack([b % nbx, (b // nbx) % nby, b // (nbx * nby)], axis=1)
 
 
-#: Chunk edge, in blocks, of the reads of :func:`gather_level0` from a chunked store.
-GATHER_CHUNK_BLOCKS = 4
+#: Chunk edge, in blocks, of the reads of :func:`gather_level0` from a chunked store (one read per box holding
+#: wanted blocks; the boxes read on threads). 8 against 4: the 1024^3 store's level-0 blocks of a 256 MB thesis LOD
+#: (23,733 blocks, 64^3 chunks) gathered in 2.2 s instead of 3.3 s (2-core VM): fewer, larger reads.
+GATHER_CHUNK_BLOCKS = 8
 
 
 def gather_level0(voxels, block_ids: np.ndarray, block_size: int, pad_value) -> np.ndarray:
@@ -307,7 +309,7 @@ def gather_level0(voxels, block_ids: np.ndarray, block_size: int, pad_value) -> 
     ``zarr.Array`` (:func:`_gather_from_store`: only the regions holding the blocks are read).
     """
     if not isinstance(voxels, np.ndarray):
-        return _gather_from_store(voxels, np.asarray(block_ids), block_size, pad_value)
+        return gather_from_store(voxels, np.asarray(block_ids), block_size, pad_value)
     bs = block_size
     grid = block_grid(voxels.shape, bs)
     c = block_coords(block_ids, grid)
@@ -325,9 +327,10 @@ def gather_level0(voxels, block_ids: np.ndarray, block_size: int, pad_value) -> 
     return out
 
 
-def _gather_from_store(voxels, block_ids: np.ndarray, block_size: int, pad_value) -> np.ndarray:
+def gather_from_store(voxels, block_ids: np.ndarray, block_size: int, pad_value,
+                      box_blocks: int = GATHER_CHUNK_BLOCKS) -> np.ndarray:
     """:func:`gather_level0` from a store read by slicing: the blocks grouped by the box of
-    ``GATHER_CHUNK_BLOCKS``^3 blocks they lie in, each box's bounding region of wanted blocks read once
+    ``box_blocks``^3 blocks they lie in, each box's bounding region of wanted blocks read once
     (one slicing read), the blocks cut from it by one fancy index."""
     bs = block_size
     grid = block_grid(voxels.shape, bs)
@@ -335,13 +338,14 @@ def _gather_from_store(voxels, block_ids: np.ndarray, block_size: int, pad_value
     if block_ids.size == 0:
         return out
     c = block_coords(block_ids, grid)[:, ::-1]                    # (bz, by, bx)
-    box = c // GATHER_CHUNK_BLOCKS
+    box = c // int(box_blocks)
     keys = (box[:, 0] * (grid[1] + 1) + box[:, 1]) * (grid[2] + 1) + box[:, 2]
     order = np.argsort(keys, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(keys[order]) != 0])
     shape = np.array(voxels.shape)
     r = np.arange(bs)
-    for s0, s1 in zip(starts, np.r_[starts[1:], order.size]):
+
+    def read_box(s0: int, s1: int) -> None:
         sel = order[s0:s1]
         lo, hi = c[sel].min(axis=0), c[sel].max(axis=0) + 1       # the wanted blocks' bounding box
         v0, v1 = lo * bs, np.minimum(hi * bs, shape)
@@ -351,6 +355,13 @@ def _gather_from_store(voxels, block_ids: np.ndarray, block_size: int, pad_value
         rel = (c[sel] - lo) * bs
         out[sel] = region[(rel[:, 0, None] + r)[:, :, None, None], (rel[:, 1, None] + r)[:, None, :, None],
                           (rel[:, 2, None] + r)[:, None, None, :]]
+
+    spans = list(zip(starts.tolist(), np.r_[starts[1:], order.size].tolist()))
+    if len(spans) == 1:
+        read_box(*spans[0])
+    else:                                  # boxes read at once (each store read waits on decompression and I/O)
+        with ThreadPoolExecutor(min(len(spans), os.cpu_count() or 1)) as pool:
+            list(pool.map(lambda span: read_box(*span), spans))
     return out
 
 

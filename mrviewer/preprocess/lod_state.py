@@ -89,9 +89,12 @@ class LodState:
     def __init__(self, volume, tf, budget_mb: float = 32.0, request: PreprocessRequest | None = None, *,
                  value_range=None, preview=None):
         self.volume = volume
-        #: The first change's blocks from a store's coarse level
-        #: (:class:`mrviewer.preprocess.store_preview.StorePreview`), until the next change builds the volume's own.
+        #: The blocks from a store's own levels (:class:`mrviewer.preprocess.store_preview.StorePreview`): the first
+        #: change has every block at the preview's level; the next (when the preview is ``complete``) the thesis's LOD
+        #: from the preview's meta-data, its blocks read from the store's levels; the one after builds the volume's
+        #: own pyramid and drops the preview.
         self.preview = preview
+        self._store_lod_next = preview is not None and preview.complete
         vmin, vmax = volume.value_range
         if value_range is not None:
             if value_range[0] > vmin or value_range[1] < vmax:
@@ -124,6 +127,11 @@ class LodState:
     @property
     def projection(self) -> Projection:
         return self.request.projection
+
+    @property
+    def store_lod_next(self) -> bool:
+        """True when the next change is the thesis's LOD from the preview, its blocks read from the store's levels."""
+        return self._store_lod_next
 
     @property
     def busy(self) -> bool:
@@ -241,6 +249,15 @@ class LodState:
             first = replace(request, levels=LevelChoice(force=self.preview.level))
             self._pre = preprocess(self.volume, cls, self.budget_mb, first, pyramid=self.preview.pyramid)
             info = {"preview_level": self.preview.level, "preview_s": self.preview.seconds}
+            index, means = self._pre.atlas.index, self._pre.atlas.means
+        elif self._store_lod_next:
+            # the thesis's LOD (or the request's, when it needs no statistics) from the preview's meta-data; only the
+            # blocks it keeps are read, from the store's level of each
+            self._store_lod_next = False
+            strategy = LodStrategy.THESIS if request.strategy.needs_statistics else request.strategy
+            store_request = replace(request, strategy=strategy, incremental=False)
+            self._pre = preprocess(self.volume, cls, self.budget_mb, store_request, pyramid=self.preview.pyramid)
+            info = {"preview_level": self.preview.level, "store_lod": str(strategy)}
             index, means = self._pre.atlas.index, self._pre.atlas.means
         else:
             if self.preview is not None:          # the volume's own pyramid replaces the preview's

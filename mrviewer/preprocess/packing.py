@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .atlas_format import INDEX_INVISIBLE, atlas_dims, index_levels, index_reach  # noqa: F401 (re-exported)
-from .blocking import BlockPyramid, gather_level0
+from .blocking import BlockPyramid, block_coords, gather_level0
 from .lod.report import LodReport
 from .row_reads import take_rows
 from .skipping import neighbourhood_reduce
@@ -106,12 +106,24 @@ CHUNK_BLOCKS = 2048
 
 
 def block_samples(voxels, pyramid: BlockPyramid, level: int, ids: np.ndarray) -> np.ndarray:
-    """The samples (k, s, s, s) of blocks ``ids`` (ascending) at ``level``: level 0 gathered from the
+    """The samples (k, s, s, s) of blocks ``ids`` at ``level``: level 0 gathered from the
     volume (:func:`~mrviewer.preprocess.blocking.gather_level0`), the others from the pyramid's level
     arrays, numpy or on disk (:func:`~mrviewer.preprocess.row_reads.take_rows`: bounded reads)."""
     if level == 0:
         return gather_level0(voxels, ids, pyramid.block_size, pyramid.pad_value)
     return take_rows(pyramid.levels[int(level)], ids)
+
+
+#: Edge, in blocks, of the bricks whose blocks a store read takes together (:func:`brick_order`): a multiple of the
+#: boxes :func:`~mrviewer.preprocess.blocking.gather_from_store` and the store preview read by.
+BRICK_BLOCKS = 8
+
+
+def brick_order(ids: np.ndarray, grid, edge: int = BRICK_BLOCKS) -> np.ndarray:
+    """``ids`` ordered brick by brick (bricks of ``edge``^3 blocks in C order, ids ascending within each): the
+    windows of a gather from a chunked store then read each of its boxes once, not once per window that cuts it."""
+    c = block_coords(ids, grid)[:, ::-1] // int(edge)                # (bz, by, bx) of each block's brick
+    return ids[np.lexsort((ids, c[:, 2], c[:, 1], c[:, 0]))]
 
 
 def pack(voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray, report: LodReport,
@@ -130,6 +142,8 @@ def pack(voxels: np.ndarray, pyramid: BlockPyramid, levels: np.ndarray, report: 
         ids = np.flatnonzero(lv == level)
         if ids.size == 0:
             continue
+        if not isinstance(voxels if level == 0 else pyramid.levels[level], np.ndarray):
+            ids = brick_order(ids, pyramid.grid)                     # read from a store: each box once
         s = bs >> level
         Z, Y, X = data.shape
         a6 = data.reshape(Z // s, s, Y // s, s, X // s, s)

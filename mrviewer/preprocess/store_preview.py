@@ -10,8 +10,14 @@ level 0) and the coarser ones (an eighth each), cuts them into the blocks' sampl
 meta-data (minimum, maximum, mean, binary histogram, thesis section 3.2) from level ``k``'s, as
 :func:`.blocking.process_blocks` does from level 0 (coarser levels the store lacks: from level ``k``'s).
 Every block then stands at level ``k``, none lower than the store holds, visible by what level ``k`` shows
-under the TF. The viewer draws it at once and builds the volume's own pyramid, the LOD
-statistics and the final LOD in the background (:class:`mrviewer.preprocess.lod_state.LodState`).
+under the TF. The viewer draws it at once.
+
+The finer levels stay in the store: :class:`StoreLevelBlocks` gives level ``j < k`` of the blocks (level 0 is
+the volume itself) by reading the store's level ``j`` only where blocks are asked for. So the next change can
+choose the thesis's LOD under the budget from the preview's meta-data and read only the blocks it keeps,
+at the level it keeps them (the visible ones; no invisible block is read): the budget's worth of data instead of
+the whole volume. The volume's own pyramid, the LOD statistics and the final LOD come after that, in the
+background (:class:`mrviewer.preprocess.lod_state.LodState`).
 
 What is approximate until then: a block's range and histogram are those of its level-``k`` means (a thin bright
 structure averaged below the TF's threshold leaves its block invisible, as level ``k`` would draw it anyway);
@@ -30,11 +36,15 @@ import time
 
 import numpy as np
 
-from .blocking import (BlockPyramid, block_grid, block_outputs, level_dtype, pad_value_for, process_blocks,
-                       region_blocks)
+from .blocking import (BlockPyramid, block_grid, block_outputs, gather_from_store, level_dtype, pad_value_for,
+                       process_blocks, region_blocks)
 from .pipeline import bytes_per_voxel
 
-__all__ = ["StorePreview", "preview_level", "store_preview"]
+__all__ = ["StorePreview", "StoreLevelBlocks", "preview_level", "store_preview", "STORE_READ_BLOCKS"]
+
+#: Edge, in blocks, of the boxes a :class:`StoreLevelBlocks` read groups its blocks by (one read per box): a
+#: 64^3 chunk of ``mrviewer convert``'s store holds 4^3 blocks at level 0, 8^3 at level 1.
+STORE_READ_BLOCKS = 8
 
 
 @dataclass(frozen=True)
@@ -45,6 +55,33 @@ class StorePreview:
     pyramid: BlockPyramid
     #: seconds to read the level and cut it into blocks
     seconds: float = 0.0
+    #: whether the pyramid has every level (those finer than ``level`` read from the store on demand), so that a
+    #: LOD of any levels can be packed from it
+    complete: bool = False
+
+
+class StoreLevelBlocks:
+    """Level ``j`` of every block, (n_blocks, s, s, s) with ``s = block_size >> j``, read from the store's level ``j``
+    only for the blocks asked for (``get_orthogonal_selection((ids, ...))`` or ``[ids]``, as
+    :func:`~mrviewer.preprocess.row_reads.take_rows` reads any per-block array): each box of
+    :data:`STORE_READ_BLOCKS`^3 blocks that holds some is read once (:func:`~.blocking.gather_from_store`), beyond
+    the level's edge padded with ``pad``."""
+
+    def __init__(self, voxels, block_size: int, n_blocks: int, dtype, pad: float):
+        self.voxels, self.pad, self.dtype = voxels, pad, np.dtype(dtype)
+        self.shape = (int(n_blocks),) + (int(block_size),) * 3
+        self.ndim = 4
+
+    def get_orthogonal_selection(self, selection) -> np.ndarray:
+        ids, rest = selection[0], selection[1:]
+        if any(r != slice(None) for r in rest):
+            raise IndexError("StoreLevelBlocks selects whole blocks only")
+        ids = np.arange(self.shape[0])[ids] if isinstance(ids, slice) else np.asarray(ids, np.int64).ravel()
+        out = gather_from_store(self.voxels, ids, self.shape[1], self.pad, STORE_READ_BLOCKS)
+        return out.astype(self.dtype, copy=False)
+
+    def __getitem__(self, key) -> np.ndarray:
+        return self.get_orthogonal_selection(key if isinstance(key, tuple) else (key,))
 
 
 def _store_info(volume):
@@ -79,7 +116,7 @@ def preview_level(volume, budget_mb: float, block_size: int = 16) -> int | None:
 
 def store_preview(volume, level: int, block_size: int = 16) -> StorePreview:
     """Read the store's ``level`` and make the blocks' pyramid from it (levels ``level`` .. ``log2(block_size)``)."""
-    from ..reading.zarr_store import read_level
+    from ..reading.zarr_store import open_level, read_level
     t0 = time.perf_counter()
     info = _store_info(volume)
     if info is None:
@@ -107,7 +144,12 @@ def store_preview(volume, level: int, block_size: int = 16) -> StorePreview:
         finer = read_level(info, k) if held else None
         ok = finer is not None and finer.shape == tuple(-(-n // 2 ** k) for n in shape)
         levels[k] = region_blocks(finer.astype(ldt, copy=False), bs >> k, pad) if ok else derived
+    for j in [j for j in range(1, level) if _is_mean_level(info, j)]:   # read on demand: the blocks a LOD keeps
+        lazy = open_level(info, j)
+        if tuple(lazy.shape) == tuple(-(-n // 2 ** j) for n in shape):
+            levels[j] = StoreLevelBlocks(lazy, bs >> j, blocks.shape[0], ldt, pad)
     pyr = BlockPyramid(block_size=bs, grid=grid, shape=shape, dtype=ldt, pad_value=float(pad),
                        value_range=(vmin, vmax), levels=levels, bmin=out["bmin"], bmax=out["bmax"],
                        bmean=out["bmean"], hist=out["hist"])
-    return StorePreview(level=level, pyramid=pyr, seconds=time.perf_counter() - t0)
+    return StorePreview(level=level, pyramid=pyr, seconds=time.perf_counter() - t0,
+                        complete=all(j in levels for j in range(1, int(math.log2(bs)) + 1)))

@@ -50,8 +50,8 @@ from .zarr_metadata import (V2_FILES, V3_FILE, ZarrNode, bad_metadata, check_spa
                             compose_transforms, finite_numbers, first_multiscale, is_ngff_image, is_zarr_store,
                             mm_factors, mrviewer_attrs, ngff_affine, read_node)
 
-__all__ = ["read_zarr", "read_level", "is_zarr_store", "read_block", "store_disk_usage", "StoreArray", "StoreView",
-           "StoreInfo", "V2_FILES", "V3_FILE"]
+__all__ = ["read_zarr", "read_level", "open_level", "is_zarr_store", "read_block", "store_disk_usage", "StoreArray",
+           "StoreView", "StoreInfo", "V2_FILES", "V3_FILE"]
 
 #: A read error of these types is the caller's (a bad index), not the store's: it stays as it is.
 _CALLER_ERRORS = (IndexError, TypeError, InputError)
@@ -355,9 +355,10 @@ def _levels(datasets, ndim: int, where, s0, t0, s2, t2):
     return tuple(paths), tuple(factors), tuple(offsets)
 
 
-def read_level(info: StoreInfo, k: int) -> np.ndarray:
-    """Multiscale level ``k`` of the store (:attr:`StoreInfo.level_paths`) read whole, [z, y, x], in the dtype
-    the volume's voxels have; a damaged level is one InputError naming it."""
+def open_level(info: StoreInfo, k: int):
+    """Multiscale level ``k`` of the store (:attr:`StoreInfo.level_paths`) opened lazily, [z, y, x], read in the
+    dtype the volume's voxels have (a :class:`StoreArray` or :class:`StoreView`); a damaged level is one
+    InputError naming it."""
     src = info.path
     arr = _open_array(Path(info.path) / info.level_paths[k], src, info.zarr_format)
     if arr.ndim < 3:
@@ -365,9 +366,15 @@ def read_level(info: StoreInfo, k: int) -> np.ndarray:
     lead = arr.ndim - 3
     if any(int(n) != 1 for n in arr.shape[:lead]):
         raise InputError(f"{src}: level {k} ('{info.level_paths[k]}') has shape {tuple(arr.shape)}, unlike level 0")
-    limits.check_memory(src, math.prod(int(n) for n in arr.shape) * np.dtype(arr.dtype).itemsize,
+    return _voxels(arr, lead, src, info, [])
+
+
+def read_level(info: StoreInfo, k: int) -> np.ndarray:
+    """Multiscale level ``k`` of the store read whole (:func:`open_level`), after a check that it fits memory."""
+    level = open_level(info, k)
+    limits.check_memory(info.path, math.prod(level.shape) * np.dtype(level.dtype).itemsize,
                         f"level {k} of the store", copies=2, fix="give a smaller --budget")
-    return read_block(_voxels(arr, lead, src, info, []), Ellipsis, src)
+    return read_block(level, Ellipsis, info.path)
 
 
 def _plain_array(path: Path, src: str, node: ZarrNode, spacing, notes: list[str]) -> Volume:
