@@ -699,7 +699,7 @@ def test_first_picture_at_once_then_the_view_lod_from_the_background(tmp_path, x
     assert first["lod_shown"] == "thesis" and first["lod_refining"], first
     assert not first["lossless"]                             # the budget bites: 8 MB for a 67 MB CT
     assert refined["lod_shown"] == "view" and not refined["lod_refining"], refined
-    assert refined["lod_refine_s"] > 0 and refined["first_lod_s"] < refined["lod_refine_s"], refined
+    assert refined["lod_refine_s"] > 0, refined   # started once the first picture was on screen, so not compared
     area_w = first["area_px"][0]
     a, b = shots["first"][:, :area_w], shots["refined"][:, :area_w]
     assert np.abs(a.astype(int) - BG8).max(axis=-1).mean() > 5      # the first picture shows the CT
@@ -716,13 +716,17 @@ def test_a_large_store_opens_on_its_own_coarse_level_then_refines(tmp_path, xvfb
     from mrviewer.convert import convert
     from mrviewer.reading import read_volume
     store = convert(read_volume(shared_data / "lidc-idri-0001_chest_ct"), tmp_path / "chest.zarr", progress=False)
-    script = [{"pause": "first"}, {"refined": 240}, {"settle": True}, {"pause": "refined"}, {"quit": True}]
+    script = [{"pause": "first"}, {"refined": 240}, {"pause": "store"}, {"refined": 240}, {"settle": True},
+              {"pause": "refined"}, {"quit": True}]
     shots, states, _ = _run_script([str(store), "--size", "480x360", "--mode", "ii", "--budget", "8", "--no-cache",
                                     "--background", ",".join(map(str, BACKGROUND))], script, xvfb, tmp_path)
-    first, refined = states["first"], states["refined"]
+    first, middle, refined = states["first"], states["store"], states["refined"]
     # 9,216 blocks: 72 MB at level 0, 9 MB at level 1, 1.1 MB at level 2 (int16)
     assert first["store_level"] == 2 and first["lod_refining"], first
     assert set(i for i, n in enumerate(first["blocks_per_level"]) if n) == {2}, first["blocks_per_level"]
+    # then the thesis's LOD of the preview's meta-data, its finer blocks read from the store's levels 0 and 1
+    assert middle["store_lod"] == "thesis" and middle["store_level"] == 2 and middle["lod_refining"], middle
+    assert sum(middle["blocks_per_level"][:2]) > 0 and middle["atlas_mb"] > 4 * first["atlas_mb"], middle
     assert refined["store_level"] is None and refined["lod_shown"] == "view" and not refined["lod_refining"]
     assert refined["blocks_per_level"][0] > 0                        # the final LOD has full-resolution blocks
     area_w = first["area_px"][0]
@@ -731,5 +735,8 @@ def test_a_large_store_opens_on_its_own_coarse_level_then_refines(tmp_path, xvfb
     fb = np.abs(b.astype(int) - BG8).max(axis=-1) > 12
     assert fa.mean() > 0.05 and _diff(a, b) > 0.05                  # the coarse picture shows, then is replaced
     assert (fa & fb).sum() / (fa | fb).sum() > 0.7                  # by the same anatomy (footprint IoU)
-    print(f"first picture (store level 2) {first['first_lod_s']:.2f} s, final in the background "
+    m = shots["store"][:, :area_w]
+    assert _diff(m, b) < _diff(a, b)                                 # the middle stage is nearer the final picture
+    print(f"first picture (store level 2) {first['first_lod_s']:.2f} s, blocks from the store "
+          f"{middle['lod_refine_s']:.2f} s, final in the background "
           f"{refined['lod_refine_s']:.1f} s")

@@ -2,7 +2,8 @@
 
 The :class:`Viewer` owns what the user changes while it runs -- the sampling mode, step, shading,
 budget, camera and TF -- and the actions that keys, panel and script call to change them, the frame
-loop and the screenshots (the window's input handlers are :mod:`.input`'s mixin). It starts from a
+loop and the screenshots (the window's input handlers are :mod:`.input`'s mixin, the screenshots
+:mod:`.screenshots`'). It starts from a
 :class:`~mrviewer.viewer.options.ViewerOptions` and is composed of pieces that own the rest: the
 :class:`~mrviewer.render.volume_object.MultiResolutionObject` (the LOD state and its textures), the
 :class:`~mrviewer.viewer.refinement.Repacker` (re-packs, re-LOD and the versions the cached images are
@@ -27,15 +28,15 @@ from .input import InputHandlers
 from .mpr_panes import MprPanes
 from .orientation_overlay import OrientationOverlay
 from .panel import Panel, editor_range
-from .background import BackgroundLod
+from .background import BackgroundLod, next_refinement
 from .refinement import Refiner, Repacker, render_settings
 from .scene import SceneControls
 from .options import ViewerOptions
-from .screenshots import screenshot_path, texture_image, window_image, write_screenshot
+from .screenshots import Screenshots
 from .window import Blit, gui_renderer, open_window, sync_display, window_gl_versions, window_id
 
 
-class Viewer(InputHandlers):
+class Viewer(InputHandlers, Screenshots):
     """State, input handlers, actions and the frame loop of ``mrviewer view``.
 
     ``options`` (:class:`~mrviewer.viewer.options.ViewerOptions`) are the start; from then on the
@@ -110,9 +111,9 @@ class Viewer(InputHandlers):
         #: seconds from the voxels in memory to the first picture's textures (its LOD and upload)
         self.first_lod_s = time.perf_counter() - t_first
         self.lod_worker = BackgroundLod()
-        if final is not first or preview is not None:
-            state = self.obj.state
-            self.lod_worker.start(f"{final} LOD", lambda: state.set_strategy(final))
+        self._final_lod = final
+        if final is not first or preview is not None:     # started once the first picture is on screen
+            self.lod_worker.defer(*next_refinement(self.obj.state, final))
         # re-packing and re-LOD; the levels were chosen for this view
         self.repacker = Repacker(self.obj, tf, self.budget, self._view_key())
         self.rc = RayCaster(self.ctx, backend=self.backend)
@@ -280,20 +281,30 @@ class Viewer(InputHandlers):
             self.repacker.schedule("transfer function")
             return
         self.touch()
-        if self.lod_worker.busy:              # the state is the worker's: the TF table alone meanwhile
+        if self.lod_worker.holds_state:   # the state is the worker's: the TF table alone meanwhile
             self.obj.preview_transfer_function(tf)
             self.repacker.previewed()
             return
         self.repacker.drag(tf, self.budget)
 
+    def _refine_when_shown(self) -> None:
+        """Start the deferred background change once this state's picture is on screen, or at once when a re-pack
+        or the user's input wants the state (at the end of a frame: a script step at the next one sees it under
+        way). Meanwhile nothing else changes the state: the change would run here, on the GL thread."""
+        if self.lod_worker.pending and (self.shown() or self.repacker.job is not None or self.interacting()):
+            self.lod_worker.start_deferred()
+
     def apply_background(self, change) -> None:
-        """Upload a change the background worker finished (None: nothing yet); the picture refines."""
+        """Upload a change the background worker finished (None: nothing yet); the picture refines. While the
+        state still stands on a store's preview, the next refinement starts at once."""
         if change is None:
             return
         self.obj.apply(change)
         what, seconds = self.lod_worker.what, self.lod_worker.last_seconds
         self.repacker.applied(f"{what} (background)", seconds)
         self.status(f"refined: {what} in {seconds:.1f} s")
+        if self.obj.state.preview is not None:
+            self.lod_worker.defer(*next_refinement(self.obj.state, self._final_lod))
 
     def _run_job(self) -> None:
         what = self.repacker.run_job(self.tf, self.budget)
@@ -337,14 +348,14 @@ class Viewer(InputHandlers):
 
     def settled(self) -> bool:
         """The refined image of the final state is on screen: nothing is pending, in the background neither."""
-        return not self.lod_worker.busy and self.shown()
+        return not self.lod_worker.holds_state and self.shown()
 
     def _view_key(self):
         c = self.camera
         return (c.azimuth, c.elevation, c.zoom, tuple(c.pan), tuple(self.area_px()))
 
     def _update_volume(self) -> None:
-        waiting = self.interacting() or self.lod_worker.busy
+        waiting = self.interacting() or self.lod_worker.holds_state
         if self.repacker.relod_if_view_moved(self.camera, self.area_px(), self._view_key(), waiting):
             self.status(f"LOD chosen for this view in {self.repacker.last_relod * 1000:.0f} ms")
         self.refiner.update(self.camera, self.area_px(), self._keys(), self._settings, self.interaction_lod,
@@ -353,36 +364,6 @@ class Viewer(InputHandlers):
     def _blit(self) -> None:
         if self.refiner.shown is not None:
             self._blitter.draw(self.wnd, self.refiner.shown.tex, self.area_px())
-
-    # -- screenshots -------------------------------------------------------------------------
-    def screenshot_path(self, path=None, what: str = "volume") -> Path:
-        """Where a screenshot goes: a relative ``path`` inside ``--screenshot-dir`` (its sub-folders
-        made), an absolute one as it is, none a timestamped name in ``--screenshot-dir``."""
-        return screenshot_path(self.screenshot_dir, self.volume.source, path, what)
-
-    def save_screenshot(self, path=None) -> Path:
-        """The volume at refined quality (the cached image when current, else rendered now) as PNG
-        (``path``: see :meth:`screenshot_path`)."""
-        path = self.screenshot_path(path, "volume")
-        hi_key = self._keys()[1]
-        aw, ah = self.area_px()
-        if self.refiner.shown_key == hi_key:
-            img = texture_image(self.refiner.shown.tex, (aw, ah))
-        else:
-            img = self.rc.render(self.obj, self.camera, (aw, ah), self._settings(lo=False))
-        write_screenshot(path, img)
-        self.status(f"wrote {path}")
-        return path
-
-    def request_window_screenshot(self, path=None) -> None:
-        """The whole window (volume and panel) from the GL back buffer, at the end of this frame
-        (``path``: see :meth:`screenshot_path`)."""
-        self._window_shot = self.screenshot_path(path, "window")
-
-    def _take_window_screenshot(self) -> None:
-        path, self._window_shot = self._window_shot, None
-        write_screenshot(path, window_image(self.wnd))
-        self.status(f"wrote {path}")
 
     def sync_display(self) -> None:
         """glFinish and XSync: what was swapped is on the X server."""
@@ -403,6 +384,7 @@ class Viewer(InputHandlers):
             "last_repack": dict(self.obj.last_repack), "lod": self.obj.lod, "last_relod_s": self.repacker.last_relod,
             "lod_shown": str(r.strategy), "lossless": bool(r.lossless), "first_lod_s": self.first_lod_s,
             "store_level": self.obj.change.info.get("preview_level"),
+            "store_lod": self.obj.change.info.get("store_lod"),
             "lod_refining": self.lod_worker.busy, "lod_refine_s": self.lod_worker.last_seconds,
             "frame_ms": self.frame_ms, "frames": self.frames, "clock_s": time.perf_counter(),
             "lo": self.refiner.lo_info, "refined": self.refiner.refined_info, "fps": self.fps,
@@ -446,7 +428,7 @@ class Viewer(InputHandlers):
         if self.quit_requested:
             return
         self.apply_background(self.lod_worker.poll())
-        if not self.lod_worker.busy:          # the state is the worker's until its change is in
+        if not self.lod_worker.holds_state:   # the state is the worker's until its change is in
             self._run_job()
         self._update_volume()
         self.wnd.use()
@@ -466,6 +448,7 @@ class Viewer(InputHandlers):
         self.wnd.swap_buffers()          # also dispatches the window's events to the handlers
         self.refiner.swapped()
         self.frames += 1
+        self._refine_when_shown()
 
     def run(self) -> None:
         self.attach()

@@ -5,7 +5,8 @@
 :class:`~mrviewer.preprocess.lod_state.LodChange` to the frame loop, which uploads it
 (:meth:`mrviewer.render.volume_object.VolumeRenderObject.apply`). The viewer opens on what is cheap,
 the thesis's LOD (block histograms only, no LOD statistics), and the view LOD's statistics and
-levels are built here meanwhile; the picture refines in place when they are ready. While a change
+levels are built here meanwhile; the picture refines in place when they are ready. A large store opens on its
+own coarse level, then refines twice (:func:`next_refinement`). While a change
 is under way the viewer holds back its own re-packs (they would wait for the state's lock on the
 GL thread) and previews TF edits through the TF table alone.
 """
@@ -13,6 +14,14 @@ from __future__ import annotations
 
 from concurrent.futures import Future, ThreadPoolExecutor
 import time
+
+
+def next_refinement(state, final):
+    """(what, compute) of the next background change of ``state`` towards the ``final`` strategy's LOD: from a store's
+    preview, first the blocks the thesis's LOD keeps, read from the store's levels; then the volume's own pyramid
+    and ``final``'s LOD (which drops the preview)."""
+    what = "blocks from the store" if state.store_lod_next else f"{final} LOD"
+    return what, lambda: state.set_strategy(final)
 
 
 class BackgroundLod:
@@ -24,10 +33,31 @@ class BackgroundLod:
         self.what = ""                 # what is being computed, for the HUD
         self.started = 0.0
         self.last_seconds = None       # how long the last background change took
+        self._deferred = None          # (what, compute) to start later (start_deferred)
 
     @property
     def busy(self) -> bool:
         return self._future is not None
+
+    @property
+    def pending(self) -> bool:
+        """A change is deferred, not yet started."""
+        return self._deferred is not None
+
+    @property
+    def holds_state(self) -> bool:
+        """The LOD state is the worker's: a change under way or deferred (any other change would wait for it)."""
+        return self.busy or self.pending
+
+    def defer(self, what: str, compute) -> None:
+        """Keep ``compute`` to start with :meth:`start_deferred` (the viewer: once the picture is on screen)."""
+        self._deferred = (what, compute)
+
+    def start_deferred(self) -> None:
+        """Start the deferred change, if any and none is under way."""
+        if self._deferred is not None and not self.busy:
+            (what, compute), self._deferred = self._deferred, None
+            self.start(what, compute)
 
     def start(self, what: str, compute) -> None:
         """Run ``compute()`` (returning a LodChange) on the worker thread."""

@@ -1,6 +1,7 @@
 """The viewer's screenshots: where they are written (``--screenshot-dir``), the pixels read back
-from a colour texture or the window's back buffer, and the PNG written. Functions only: no state
-(the :class:`~mrviewer.viewer.app.Viewer` owns the screenshot folder and the pending window shot)."""
+from a colour texture or the window's back buffer, and the PNG written; :class:`Screenshots`, the
+:class:`~mrviewer.viewer.app.Viewer`'s actions that take them (a mixin, as :mod:`.input`'s handlers: the
+viewer owns the screenshot folder and the pending window shot)."""
 from __future__ import annotations
 
 import time
@@ -45,3 +46,36 @@ def write_screenshot(path: Path, img) -> None:
     from ..images import write_image
     write_image(path, img)
     print(f"mrviewer: wrote {path}", flush=True)
+
+
+class Screenshots:
+    """The viewer's screenshot actions (keys, panel and script call them)."""
+
+    def screenshot_path(self, path=None, what: str = "volume") -> Path:
+        """Where a screenshot goes: a relative ``path`` inside ``--screenshot-dir`` (its sub-folders
+        made), an absolute one as it is, none a timestamped name in ``--screenshot-dir``."""
+        return screenshot_path(self.screenshot_dir, self.volume.source, path, what)
+
+    def save_screenshot(self, path=None) -> Path:
+        """The volume at refined quality (the cached image when current, else rendered now) as PNG
+        (``path``: see :meth:`screenshot_path`)."""
+        path = self.screenshot_path(path, "volume")
+        hi_key = self._keys()[1]
+        aw, ah = self.area_px()
+        if self.refiner.shown_key == hi_key:
+            img = texture_image(self.refiner.shown.tex, (aw, ah))
+        else:
+            img = self.rc.render(self.obj, self.camera, (aw, ah), self._settings(lo=False))
+        write_screenshot(path, img)
+        self.status(f"wrote {path}")
+        return path
+
+    def request_window_screenshot(self, path=None) -> None:
+        """The whole window (volume and panel) from the GL back buffer, at the end of this frame
+        (``path``: see :meth:`screenshot_path`)."""
+        self._window_shot = self.screenshot_path(path, "window")
+
+    def _take_window_screenshot(self) -> None:
+        path, self._window_shot = self._window_shot, None
+        write_screenshot(path, window_image(self.wnd))
+        self.status(f"wrote {path}")
