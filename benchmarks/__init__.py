@@ -18,6 +18,9 @@
   against the numpy reference;
 * ``scale_bench``, ``scale_render`` -- volumes larger than memory: the phantom from OME-Zarr against in
   memory (times, peak RSS, a read pass), and its brick store built, opened and rendered at a budget;
+* ``kernel_bench`` -- the compiled pre-processing kernels against their numpy reference, and their first call;
+* ``view_lod_bench`` -- the view LOD from voxels in memory, several times in one process (first call, then warm);
+* ``refine_frames`` -- the viewer's frame time while its LOD refines in the background, against settled;
 * ``phantom`` -- the synthetic upper-body CT at any n^3;
 * ``transport`` -- pack real volumes for a machine without ../shared;
 * ``data`` -- the volumes by name (``chest``, ``head``, ``phantomN``, ``sample``), no main.

@@ -15,6 +15,10 @@ its own process so that its peak resident memory (``VmHWM`` of ``/proc/self/stat
 * ``first-picture``: the viewer's first LOD state of the store from its own coarse level
   (:mod:`mrviewer.preprocess.store_preview`; ``--budget`` MB, default 256): the level read, its blocks'
   meta-data, the LOD and the atlas packed (the CPU side of the first picture; the upload is the atlas's size);
+* ``store-lod``: after ``first-picture``, the next change: the thesis's LOD from the coarse level's meta-data,
+  the blocks it keeps read from the store's finer levels (:class:`~mrviewer.preprocess.store_preview.StoreLevelBlocks`);
+* ``npy-read``, ``npy-pyramid``, ``npy``: the read pass, the pyramid alone and the build with the LOD statistics
+  from the ``.npy`` memory-mapped (no decompression: the page cache's floor; the build makes its own range pass);
 * ``zarr-cluster``: the same on a ``dask.distributed.LocalCluster`` of 2 workers x 1 thread (with
   ``--cluster``).
 
@@ -98,6 +102,47 @@ state = LodState(vol, load_preset("CT-Bone"), BUDGET_MB, PreprocessRequest(strat
 RESULT = {"seconds": time.perf_counter() - t, "level": level, "budget_mb": BUDGET_MB,
           "atlas_mb": state.current.pre.report.atlas_mb}
 """,
+    "store-lod": """
+import time
+from mrviewer.reading import read_volume
+from mrviewer.modes import LodStrategy
+from mrviewer.preprocess.lod_state import LodState
+from mrviewer.preprocess.request import PreprocessRequest
+from mrviewer.preprocess.store_preview import preview_level, store_preview
+from mrviewer.transfer import load_preset
+BUDGET_MB = float(sys.argv[3] or 256)
+vol = read_volume(STORE)
+level = preview_level(vol, BUDGET_MB)
+state = LodState(vol, load_preset("CT-Bone"), BUDGET_MB, PreprocessRequest(strategy=LodStrategy.THESIS, progress=False),
+                 preview=store_preview(vol, level))
+t = time.perf_counter()
+change = state.set_strategy(LodStrategy.TF)
+r = change.pre.report
+RESULT = {"seconds": time.perf_counter() - t, "level": level, "budget_mb": BUDGET_MB, "atlas_mb": r.atlas_mb,
+          "blocks_per_level": [int(n) for n in r.counts], "store_lod": change.info.get("store_lod")}
+""",
+    "npy-read": """
+import numpy as np, time
+v = np.load(NPY, mmap_mode="r")
+t = time.perf_counter()
+for z in range(0, v.shape[0], 64):
+    np.asarray(v[z:z + 64]).sum(dtype=np.int64)
+RESULT = {"seconds": time.perf_counter() - t}
+""",
+    "npy-pyramid": """
+import numpy as np, time
+from mrviewer.preprocess.chunked import build_pyramid_chunked
+t = time.perf_counter()
+pyr = build_pyramid_chunked(np.load(NPY, mmap_mode="r"), 16, stats=False, progress=False)
+RESULT = {"seconds": time.perf_counter() - t, "blocks": int(pyr.n_blocks)}
+""",
+    "npy": """
+import numpy as np, time
+from mrviewer.preprocess.chunked import build_pyramid_chunked
+t = time.perf_counter()
+pyr = build_pyramid_chunked(np.load(NPY, mmap_mode="r"), 16, stats=True, modality="CT", progress=False)
+RESULT = {"seconds": time.perf_counter() - t, "blocks": int(pyr.n_blocks)}
+""",
     "zarr-cluster": """
 import time
 from distributed import Client, LocalCluster
@@ -154,11 +199,11 @@ def finish(result: dict, out) -> int:
 
 def print_ratios(steps: dict) -> None:
     """Each step's time against the read pass's (when there is one)."""
-    base = steps.get("read", {}).get("seconds")
-    if base:
-        for name, r in steps.items():
-            if name not in ("baseline", "read", "render"):
-                print(f"    {name:13s} {r['seconds'] / base:6.1f} x the read pass")
+    for name, r in steps.items():
+        read = "npy-read" if name.startswith("npy") else "read"
+        base = steps.get(read, {}).get("seconds")
+        if base and name not in ("baseline", "render", read):
+            print(f"    {name:13s} {r['seconds'] / base:6.1f} x the {read} pass")
 
 
 def prepare(n: int, work: Path, *, make_store: bool = True) -> tuple[Path, Path, dict]:
@@ -193,7 +238,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--budget", type=float, default=256.0, help="MB, for first-picture (default 256)")
     a = ap.parse_args(argv)
-    npy, store, prep = prepare(a.n, a.work)
+    npy, store, prep = prepare(a.n, a.work, make_store=any(not s.startswith("npy") for s in a.steps))
     result = {"n": a.n, "prepare": prep, "steps": {}}
     for name in a.steps:
         r = run_step(name, store, npy, str(a.budget))

@@ -182,3 +182,11 @@ def test_ii_paths_on_a_small_volume(tmp_path, monkeypatch):
     assert r["lane_share"]["fast"] > 0.3 and r["lane_share"]["face"] > 0.05
     # a warp pays for a path whenever one lane takes it: more warp-steps than lanes see the face path
     assert r["warp_step_share"]["face"] > r["lane_share"]["face"]
+
+
+def test_view_lod_bench_times_each_call_and_splits_it():
+    from benchmarks import view_lod_bench
+    rows = view_lod_bench.run(view_lod_bench.volume(64, 40, None, 0.7), 0.02, 2)
+    assert [r["call"] for r in rows] == [1, 2]
+    for r in rows:
+        assert r["seconds"] >= r["metadata_s"] + r["lod_pack_s"] > 0 and r["reduction"] > 1
