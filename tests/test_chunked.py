@@ -216,6 +216,10 @@ def record_progress(monkeypatch) -> list[dict]:
 def test_progress_counts_every_chunk_on_stderr_bars(odd, monkeypatch):
     bars = record_progress(monkeypatch)
     build_pyramid_chunked(odd.voxels, progress=True, chunk_blocks=2)          # 3 x 3 x 4 chunks of 32^3
+    # one task per row of chunks along x (3 x 3 rows), the Dask graph one per chunk
+    assert [(b["desc"], b["total"], b["n"]) for b in bars] == [("value range", 9, 9), ("blocks + statistics", 9, 9)]
+    bars.clear()
+    build_pyramid_chunked(odd.voxels, progress=True, chunk_blocks=2, scheduler="sync")
     assert [(b["desc"], b["total"], b["n"]) for b in bars] == [("value range", 36, 36),
                                                                 ("blocks + statistics", 36, 36)]
     assert all(b["disable"] is None for b in bars)                            # tqdm's own TTY test decides

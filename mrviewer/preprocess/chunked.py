@@ -60,6 +60,10 @@ __all__ = ["build_pyramid_chunked", "process_chunk", "ChunkSpec", "ChunkResult",
 #: a 512^3 array peaked at 317-324 MB instead of under 306 (tests/test_out_of_core.py), and at 2048^3 a band is
 #: 1/16 of the statistics instead of 1/32. The memory bound wins; ``chunk_blocks`` chooses otherwise.
 TASK_EDGE = 64
+#: Most bytes of level-0 data in one local task (:func:`build_pyramid_chunked` without Dask's graph): the chunks of a
+#: row along x, up to this, are one task and one result, so that the Python around each kernel call, and the
+#: collector's work per result (~0.45 ms), is paid per row rather than per chunk.
+ROW_TASK_BYTES = 16 << 20
 #: Blocks per statistics call inside a chunk (any grouping gives the same rows): a 64^3 chunk's 64 blocks in one call.
 #: On the 256^3 CT phantom (sync scheduler, tracemalloc peak incl. 23 MiB of outputs, VM) 16 blocks: 2.28 s,
 #: 33 MiB; 64: 2.02 s, 46 MiB; threaded on the 512^3 phantom from OME-Zarr, 16: 12.6 s, 64: 9.7 s (fewer,
@@ -384,8 +388,12 @@ def build_pyramid_chunked(voxels, block_size: int = 16, *, stats: bool = True, s
     index = list(itertools.product(*(range(n) for n in chunk_grid)))
     with dask_scheduler(scheduler) as (client, local):
         if client is None and local == "threads" and not _is_dask(voxels):
-            # no Dask graph: each chunk read and computed on a thread (dask_runner.run_boxes)
-            boxes = chunk_boxes(shape, edge)
+            # no Dask graph: each row of chunks (up to ROW_TASK_BYTES) read and computed on a thread as one task
+            # (dask_runner.run_boxes); a task's index is its first chunk's
+            m = max(1, min(chunk_grid[2], ROW_TASK_BYTES // (edge ** 3 * dtype.itemsize)))
+            boxes = chunk_boxes(shape, (edge, edge, edge * m))
+            chunk_grid = (chunk_grid[0], chunk_grid[1], -(-chunk_grid[2] // m))
+            index = [(z, y, x * m) for z, y, x in itertools.product(*(range(n) for n in chunk_grid))]
 
             def run(fn, consume, desc, *extra):          # fn(region, index, *extra) per chunk
                 run_boxes(voxels, boxes, lambda region, i: fn(region, i, *extra), index, consume, desc, progress)

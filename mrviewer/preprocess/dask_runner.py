@@ -191,10 +191,12 @@ AHEAD_PER_WORKER = 2
 ROW_READ_BYTES = 16 << 20
 
 
-def chunk_boxes(shape, edge: int) -> list[tuple[slice, slice, slice]]:
-    """The chunks of edge ``edge`` of a [z, y, x] ``shape`` (edge chunks shorter), in C order of the chunk grid."""
+def chunk_boxes(shape, edge) -> list[tuple[slice, slice, slice]]:
+    """The chunks of edge ``edge`` (one int, or (z, y, x)) of a [z, y, x] ``shape`` (edge chunks shorter), in C order
+    of the chunk grid."""
     import itertools
-    axes = [[slice(a, min(a + edge, int(n))) for a in range(0, int(n), edge)] for n in shape]
+    edges = (int(edge),) * 3 if np.ndim(edge) == 0 else tuple(int(e) for e in edge)
+    axes = [[slice(a, min(a + e, int(n))) for a in range(0, int(n), e)] for n, e in zip(shape, edges)]
     return list(itertools.product(*axes))
 
 
@@ -237,7 +239,7 @@ def run_boxes(voxels, boxes: list, fn, args: list, consume, desc: str, progress:
         region = np.asarray(voxels[first[0], first[1], slice(x0, last[2].stop)])
         return [fn(region[:, :, boxes[i][2].start - x0:boxes[i][2].stop - x0], args[i]) for i in g]
 
-    with tqdm(total=len(boxes), desc=desc, unit="chunk", file=sys.stderr, disable=None if progress else True,
+    with tqdm(total=len(boxes), desc=desc, unit="box", file=sys.stderr, disable=None if progress else True,
               leave=False) as bar, ThreadPoolExecutor(workers, thread_name_prefix="mrviewer-chunk") as pool:
         pending, nxt = deque(), 0
         try:
