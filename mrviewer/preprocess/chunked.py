@@ -64,11 +64,12 @@ TASK_EDGE = 64
 #: row along x, up to this, are one task and one result, so that the Python around each kernel call, and the
 #: collector's work per result (~0.45 ms), is paid per row rather than per chunk.
 ROW_TASK_BYTES = 16 << 20
-#: Blocks per statistics call inside a chunk (any grouping gives the same rows): a 64^3 chunk's 64 blocks in one call.
-#: On the 256^3 CT phantom (sync scheduler, tracemalloc peak incl. 23 MiB of outputs, VM) 16 blocks: 2.28 s,
-#: 33 MiB; 64: 2.02 s, 46 MiB; threaded on the 512^3 phantom from OME-Zarr, 16: 12.6 s, 64: 9.7 s (fewer,
-#: larger numpy calls hold the GIL less).
-STATS_BLOCKS = 64
+#: Blocks per statistics call inside a task (any grouping gives the same rows). On the 256^3 CT phantom (sync
+#: scheduler, tracemalloc peak incl. 23 MiB of outputs, VM) 16 blocks: 2.28 s, 33 MiB; 64: 2.02 s, 46 MiB; threaded
+#: on the 512^3 phantom from OME-Zarr, 16: 12.6 s, 64: 9.7 s (fewer, larger numpy calls hold the GIL less). With a
+#: row of chunks a task (the compiled kernels), the 1024^3 store's statistics build in memory: 64: 14.1-15.5 s,
+#: 512: 12.4 s (2-core VM).
+STATS_BLOCKS = 512
 
 
 @dataclass(frozen=True)
