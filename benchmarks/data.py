@@ -35,6 +35,17 @@ def label(name: str) -> str:
     return LABELS.get(name, name)
 
 
+def header_label(name: str, vol) -> str:
+    """The long name of a read volume, from its own header: the series of :data:`LABELS` whose folder the volume
+    came from (``Volume.source``, kept by :mod:`benchmarks.transport` too), else its modality and source's name.
+    A ``chest.vol`` packed from another CT is then named after that CT, not after ``chest``."""
+    src = Path(str(vol.source)).name
+    for short, folder in SERIES.items():
+        if src == folder:
+            return LABELS[short]
+    return f"{vol.modality} {src or name}"
+
+
 def series_path(name: str, data_dir: Path | str | None = None) -> Path:
     """The DICOM folder of ``name`` (short or series name): in ``data_dir`` when there, else in SHARED_DATA."""
     folder = SERIES.get(name, name)
@@ -71,14 +82,14 @@ def load_with_info(name: str, data_dir: Path | str | None = None):
         t = time.perf_counter()
         vol = unpack_volume(Path(data_dir) / f"{name}.vol")
         return vol, {"source": str(Path(data_dir) / f"{name}.vol"), "how": "unpacked (transport.py, LZMA)",
-                     "read_s": time.perf_counter() - t, "label": label(name)}
+                     "read_s": time.perf_counter() - t, "label": header_label(name, vol)}
     path = series_path(name, data_dir)
     if not path.exists():
         raise FileNotFoundError(f"{name}: neither {data_dir}/{name}.vol nor {path}")
     t = time.perf_counter()
     vol = read_volume(path)
     return vol, {"source": str(path), "how": "DICOM (mrviewer.reading.read_volume)",
-                 "read_s": time.perf_counter() - t, "label": label(name)}
+                 "read_s": time.perf_counter() - t, "label": header_label(name, vol)}
 
 
 def load_volume(name: str, data_dir: Path | str | None = None):

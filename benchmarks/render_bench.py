@@ -3,6 +3,10 @@
 Thesis Table 5.2 conditions: shading on, the volume filling the viewport (zoom 1.3), a rotating
 camera (azimuth steps over the frames), first frame (program compile + texture upload) timed
 separately. Both backends: the GLSL 3.3 fragment pass and the same GLSL as a 4.3 compute shader.
+Each case is timed in the steady state (:func:`time_case`): rendered continuously for ``--warmup-s``
+(default 1 s) first, then each frame's GPU time (a GL time query) and wall time to ``glFinish``, with
+the SM clock (``nvidia-smi``) before and after. Volumes are named from their own header
+(:func:`benchmarks.data.header_label`).
 
     python -m benchmarks.render_bench                       # the two real CTs, 512 and 1024
     python -m benchmarks.render_bench --quick               # tiny synthetic volume (CI smoke test)
@@ -23,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.data import load_volume, write_json
+from benchmarks.data import load_with_info, write_json
 from mrviewer.camera import Camera
 from mrviewer.render.context import create_context, gl_info
 from mrviewer.render.volume_object import MultiResolutionObject
@@ -56,10 +60,68 @@ def synthetic(n: int = 48) -> Volume:
     return Volume(vox.astype(np.int16), (1.0, 1.0, 1.0), np.eye(4), "CT", "HU", "synthetic sphere")
 
 
+#: Seconds each case renders continuously before its frames are timed: an idle GPU's clock (an H100 idles at
+#: 345 MHz) rises only under load, and short cases timed cold gave figures 2-3x off.
+WARMUP_S = 1.0
+
+
+def sm_clock_mhz() -> int | None:
+    """The GPU's SM clock now (``nvidia-smi``), or None where there is none to ask (software GL, other vendors)."""
+    import subprocess
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=clocks.sm", "--format=csv,noheader,nounits"],
+                             capture_output=True, text=True, timeout=10)
+        return int(out.stdout.split()[0]) if out.returncode == 0 and out.stdout.split() else None
+    except (OSError, ValueError, subprocess.SubprocessError):
+        return None
+
+
+def time_case(ctx, rc, obj, size: int, opts: dict, frames: int, warmup_s: float = WARMUP_S,
+              max_case_s: float | None = None) -> dict:
+    """One case in the steady state: the first frame (the program's compile and first use) timed alone; then
+    frames of a camera turning about the volume rendered continuously for at least ``warmup_s``; then ``frames``
+    frames timed, each by a GL time query (the GPU's time) and by the wall clock to ``glFinish`` (what a viewer
+    waits), the SM clock read before and after (:func:`sm_clock_mhz`). ``max_case_s`` stops the timed frames once
+    they took that long (after at least 2)."""
+    def cam(i: int) -> Camera:
+        return Camera(azimuth=i * 360.0 / max(frames, 1), elevation=10, zoom=1.3)
+
+    t1 = time.perf_counter()
+    rc.render(obj, cam(0), (size, size), readback=False, **opts)
+    first = time.perf_counter() - t1
+    t_end, warm = time.perf_counter() + float(warmup_s), 0
+    while time.perf_counter() < t_end:
+        warm += 1
+        rc.render(obj, cam(warm), (size, size), readback=False, **opts)
+    clock = sm_clock_mhz()
+    query = ctx.query(time=True)
+    wall, gpu = [], []
+    for i in range(frames):
+        if max_case_s is not None and i >= 2 and sum(wall) > max_case_s:
+            break
+        t = time.perf_counter()
+        with query:
+            rc.render(obj, cam(i + 1), (size, size), readback=False, **opts)
+        wall.append(time.perf_counter() - t)
+        gpu.append(query.elapsed * 1e-9)
+    clock_after = sm_clock_mhz()
+    # a query that does not see the work (llvmpipe's, of compute dispatches: 1 ns) is not a GPU time
+    measured = float(np.median(gpu)) > 0.01 * float(np.median(wall))
+    return {"frames": len(wall), "fps": len(wall) / sum(wall), "median_ms": 1000 * float(np.median(wall)),
+            "gpu_median_ms": 1000 * float(np.median(gpu)) if measured else None,
+            "fps_gpu": len(gpu) / sum(gpu) if measured else None,
+            "first_frame_s": first, "warmup_s": float(warmup_s), "warmup_frames": warm,
+            "sm_clock_mhz": clock, "sm_clock_after_mhz": clock_after}
+
+
+def _ms(v) -> str:
+    return "     n/a" if v is None else f"{v:8.2f} ms"
+
+
 def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset, shading=True, *,
                  deadline: float | None = None, skip: dict | None = None, ii_corners: str = "auto",
-                 max_case_s: float | None = None) -> list[dict]:
-    """Rows of fps per backend, size and mode for one volume.
+                 max_case_s: float | None = None, warmup_s: float = WARMUP_S) -> list[dict]:
+    """Rows of fps per backend, size and mode for one volume (each case timed in the steady state: :func:`time_case`).
 
     ``max_case_s``: stop a case's frames once they took this long (after at least 2 frames); the
     row's ``frames`` says how many were timed.
@@ -96,27 +158,17 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset,
                             continue
                         # "full-noskip": the traditional pipeline, full without the index's empty-space skipping
                         opts = {"mode": mode.split("-")[0], "shading": shading, "skip_empty": mode != "full-noskip"}
-                        t1 = time.perf_counter()
-                        rc.render(obj, Camera(azimuth=0, elevation=10, zoom=1.3), (size, size), readback=False,
-                                  **opts)
-                        first = time.perf_counter() - t1
-                        times = []
-                        for i in range(frames):
-                            if max_case_s is not None and i >= 2 and sum(times) > max_case_s:
-                                break
-                            cam = Camera(azimuth=(i + 1) * 360.0 / frames, elevation=10, zoom=1.3)
-                            rc.render(obj, cam, (size, size), readback=False, **opts)
-                            times.append(rc.last_seconds)
+                        case = time_case(ctx, rc, obj, size, opts, frames, warmup_s, max_case_s)
                         row = {"volume": name, "dims": list(vol.shape_xyz), "backend": backend, "size": size,
-                               "shading": shading, "ii_corners": rc.ii_corners,
-                               "mode": mode, "frames": len(times), "fps": len(times) / sum(times),
-                               "median_ms": 1000 * float(np.median(times)), "first_frame_s": first,
+                               "shading": shading, "ii_corners": rc.ii_corners, "mode": mode, **case,
                                "budget_mb": budget, "preset": preset, "B": r.counts, "invisible": r.invisible,
                                "reduction": r.reduction, "atlas_mb": r.atlas_mb, "preprocess_upload_s": t_pre}
                         rows.append(row)
+                        clock = "" if case["sm_clock_mhz"] is None else f", SM {case['sm_clock_mhz']} MHz"
                         print(f"{name:6s} {backend:8s} {size:5d}^2 {mode:4s} {'shaded' if shading else 'unshaded'} "
-                              f"{row['fps']:8.2f} fps "
-                              f"(median {row['median_ms']:8.2f} ms, first frame {first:6.2f} s)", flush=True)
+                              f"{row['fps']:8.2f} fps (median {row['median_ms']:8.2f} ms wall, "
+                              f"{_ms(row['gpu_median_ms'])} GPU; first frame {row['first_frame_s']:6.2f} s{clock})",
+                              flush=True)
             finally:
                 rc.release()
     finally:
@@ -127,7 +179,7 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset,
 def run(quick: bool = False, volumes=("chest", "head"), sizes=(512, 1024), modes=("nb", "ii", "full"),
         backends=("fragment", "compute"), frames: int = 12, budget: float = 32.0, preset: str = "CT-Bone",
         data_dir: Path | None = None, out: Path | None = None, ctx=None, shading=(True,),
-        ii_corners="auto") -> dict:
+        ii_corners="auto", warmup_s: float = WARMUP_S) -> dict:
     own_ctx = ctx is None
     if ctx is None:
         try:
@@ -140,13 +192,15 @@ def run(quick: bool = False, volumes=("chest", "head"), sizes=(512, 1024), modes
               "step_voxels": 0.5, "rows": []}
     print(f"GL: {result['gl']['GL_RENDERER']} ({result['gl']['GL_VERSION']})", flush=True)
     if quick:
-        result["rows"] += bench_volume(ctx, synthetic(), "synthetic48", (64,), modes, backends, 3, 1.0, preset)
+        result["rows"] += bench_volume(ctx, synthetic(), "synthetic48", (64,), modes, backends, 3, 1.0, preset,
+                                       warmup_s=min(warmup_s, 0.05))
     else:
         for name in volumes:
-            vol = load_volume(name, data_dir)
+            vol, info = load_with_info(name, data_dir)
             for sh in shading:
-                result["rows"] += bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset, sh,
-                                               ii_corners=ii_corners)
+                rows = bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset, sh,
+                                    ii_corners=ii_corners, warmup_s=warmup_s)
+                result["rows"] += [{**row, "label": info["label"]} for row in rows]
     if own_ctx:
         ctx.release()
     if out is not None:
@@ -168,12 +222,14 @@ def main(argv=None) -> int:
     p.add_argument("--data-dir", type=Path, default=None)
     p.add_argument("--shading", nargs="+", default=["on"], choices=["on", "off"])
     p.add_argument("--ii-corners", default="auto", choices=["auto", "sparse", "dense"])
+    p.add_argument("--warmup-s", type=float, default=WARMUP_S,
+                   help="seconds each case renders before it is timed (default %(default)s)")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
     out = a.out or ROOT / "benchmarks" / "results" / (
         f"render-{socket.gethostname()}-{_dt.date.today().isoformat()}{'-quick' if a.quick else ''}.json")
     run(a.quick, a.volumes, a.sizes, a.modes, a.backends, a.frames, a.budget, a.preset, a.data_dir, out,
-        shading=tuple(v == "on" for v in a.shading), ii_corners=a.ii_corners)
+        shading=tuple(v == "on" for v in a.shading), ii_corners=a.ii_corners, warmup_s=a.warmup_s)
     return 0
 
 

@@ -37,6 +37,20 @@ def test_transport_round_trip(tmp_path):
     assert back.spacing == vol.spacing
 
 
+
+def test_a_packed_volume_is_named_from_its_own_header(tmp_path):
+    """``chest.vol`` packed from another CT is labelled after that CT (its source), not after "chest"."""
+    from benchmarks.data import LABELS, load_with_info
+    from mrviewer.reading import read_volume, sample_path
+    vol = read_volume(sample_path())
+    transport.pack_volume(vol, tmp_path / "chest.vol")
+    _, info = load_with_info("chest", tmp_path)
+    assert info["label"] != LABELS["chest"] and sample_path().name in info["label"], info["label"]
+    vol.source = "/somewhere/lidc-idri-0001_chest_ct"
+    transport.pack_volume(vol, tmp_path / "head.vol")
+    assert load_with_info("head", tmp_path)[1]["label"] == LABELS["chest"]
+
+
 # --- issue 5: phantom, quality against budget, the VTK peer, the one-run entry point -----------
 import numpy as np  # noqa: E402
 
