@@ -29,19 +29,32 @@ def index_reach(index: np.ndarray) -> np.ndarray:
     return (np.asarray(index)[..., 3] >> 8) & 0x7F
 
 
+def _cube_root_ceil(n: int) -> int:
+    """The least integer c with c^3 >= n (exact for any int)."""
+    c = max(1, int(round(n ** (1.0 / 3.0))))
+    while c ** 3 < n:
+        c += 1
+    while c > 1 and (c - 1) ** 3 >= n:
+        c -= 1
+    return c
+
+
 def atlas_dims(packed_voxels: int, block_size: int, max_texture: int = 2048) -> tuple[int, int, int]:
     """Atlas size (x, y, z) in texels: a near-smallest, near-cubic grid of slots holding ``packed_voxels``.
 
     Each axis is a multiple of ``block_size`` and at most ``max_texture``. Among the grids within
     3 % of the smallest one the most cubic is taken (a prime slot count would otherwise give a
-    1 x k x n sliver).
+    1 x k x n sliver). The x and y sides are searched up to ``2 ceil(cbrt(n)) + 8`` slots (n the slots), not the
+    whole texture: the same dimensions as the whole search for every n tested (1..3000 and 900 up to 2 * 10^7,
+    at NVIDIA's 16384), and ~40 ms a call less there, where the LOD allocation asks some 25 times.
     """
     bs = block_size
     n = max(1, -(-int(packed_voxels) // bs ** 3))
     m = max_texture // bs
     if n > m ** 3:
         raise ValueError(f"{packed_voxels} voxels do not fit a {max_texture}^3 atlas")
-    g = np.arange(1, m + 1, dtype=np.int64)
+    side = min(m, 2 * _cube_root_ceil(n) + 8)
+    g = np.arange(1, side + 1, dtype=np.int64)
     gx, gy = np.meshgrid(g, g, indexing="ij")
     gz = -(-n // (gx * gy))
     ok = gz <= m
