@@ -21,6 +21,7 @@ import numpy as np
 
 from benchmarks.data import load_volume, write_json
 from benchmarks.render_bench import machine
+from benchmarks.steady import WARMUP_S, warm_up
 from mrviewer.camera import Camera
 from mrviewer.render.context import create_context, gl_info
 from mrviewer.render.volume_object import MultiResolutionObject
@@ -29,7 +30,8 @@ from mrviewer.transfer import load_preset
 from mrviewer.preprocess.request import PreprocessRequest
 
 
-def measure(ctx, vol, name: str, sizes, modes, shadings, pairs: int, budget: float, preset: str) -> list[dict]:
+def measure(ctx, vol, name: str, sizes, modes, shadings, pairs: int, budget: float, preset: str,
+            warmup_s: float = WARMUP_S) -> list[dict]:
     rows = []
     tf = load_preset(preset)
     with MultiResolutionObject.of(ctx, vol, tf, PreprocessRequest(strategy="thesis", progress=False),
@@ -40,6 +42,9 @@ def measure(ctx, vol, name: str, sizes, modes, shadings, pairs: int, budget: flo
                 for mode in modes:
                     for shading in shadings:
                         times = {b: [] for b in casters}
+                        warm_up(lambda i: [rc.render(obj, Camera(azimuth=15.0 * i, elevation=10.0, zoom=1.3),
+                                                     (size, size), mode=mode, shading=shading, readback=False)
+                                           for rc in casters.values()], warmup_s)    # the steady state
                         for i in range(pairs + 1):              # pair 0 compiles and warms up
                             cam = Camera(azimuth=15.0 * i, elevation=10.0, zoom=1.3)
                             for b, rc in casters.items():

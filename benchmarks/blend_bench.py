@@ -25,6 +25,7 @@ import numpy as np
 
 from benchmarks.data import load_volume, write_json
 from benchmarks.render_bench import machine, synthetic
+from benchmarks.steady import WARMUP_S, sm_clock_mhz, warm_up
 from mrviewer.camera import Camera
 from mrviewer.modes import Blend
 from mrviewer.projection import Projection
@@ -70,7 +71,7 @@ def check(ctx, backends) -> list[dict]:
     return rows
 
 
-def bench(ctx, vol, name, size, modes, backends, frames, budget, window) -> list[dict]:
+def bench(ctx, vol, name, size, modes, backends, frames, budget, window, warmup_s: float = WARMUP_S) -> list[dict]:
     tf = load_preset("CT-Bone")
     rows = []
     for blend in Blend.choices():
@@ -86,6 +87,9 @@ def bench(ctx, vol, name, size, modes, backends, frames, budget, window) -> list
                 for jitter in ((True, False) if blend == "composite" else (True,)):
                     settings = RenderSettings(mode=mode, jitter=jitter)
                     rc.render(obj, Camera(elevation=10, zoom=1.3), (size, size), settings, readback=False)
+                    warm_up(lambda i: rc.render(obj, Camera(azimuth=i * 15.0, elevation=10, zoom=1.3), (size, size),
+                                                settings, readback=False), warmup_s)      # the steady state
+                    clock = sm_clock_mhz()
                     times = []
                     for i in range(frames):
                         cam = Camera(azimuth=(i + 1) * 360.0 / frames, elevation=10, zoom=1.3)
@@ -94,7 +98,8 @@ def bench(ctx, vol, name, size, modes, backends, frames, budget, window) -> list
                     row = {"volume": name, "dims": list(vol.shape_xyz), "blend": blend, "backend": backend,
                            "mode": mode, "jitter": jitter, "size": size, "fps": len(times) / sum(times),
                            "median_ms": 1000 * float(np.median(times)), "budget_mb": budget, "B": r.counts,
-                           "invisible": r.invisible, "strategy": r.strategy, "lod_pack_s": t_pre}
+                           "invisible": r.invisible, "strategy": r.strategy, "lod_pack_s": t_pre,
+                           "sm_clock_mhz": clock, "warmup_s": warmup_s}
                     rows.append(row)
                     print(f"{name:6s} {blend:9s} {backend:8s} {mode:4s} jitter {'on ' if jitter else 'off'} "
                           f"{row['fps']:8.1f} fps (median {row['median_ms']:7.2f} ms; invisible {r.invisible}, "
@@ -129,7 +134,7 @@ def main(argv=None) -> int:
     window = Window.from_range(*a.window)
     rows = []
     if a.quick:
-        rows += bench(ctx, synthetic(), "synthetic48", 64, a.modes, backends, 3, 1.0, window)
+        rows += bench(ctx, synthetic(), "synthetic48", 64, a.modes, backends, 3, 1.0, window, warmup_s=0.05)
     else:
         for name in a.volumes:
             rows += bench(ctx, load_volume(name, a.data_dir), name, a.size, a.modes, backends, a.frames, a.budget,

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.vtk_scene import _gl_strings, _readback, _set_vtk_camera, camera_params, vtk_image, vtk_property
+from benchmarks.steady import WARMUP_S, sm_clock_mhz, warm_up
 from mrviewer.preprocess.request import PreprocessRequest
 
 
@@ -179,18 +180,25 @@ def child_vtk(spec: dict) -> dict:
         pic = _readback(rw, size)
         pic_path = Path(spec["out_dir"]) / f"vtk-{api}-{size[0]}x{size[1]}.npy"
         np.save(pic_path, pic)
-        times = []
-        cap = spec.get("max_case_s")
-        for cam in spec["cameras"]:
-            if time.monotonic() > deadline or (cap is not None and len(times) >= 2 and sum(times) > cap):
-                break
-            _set_vtk_camera(ren.GetActiveCamera(), camera_params(cam, dims, affine, size))
-            t = time.perf_counter()
+        vtk_cams = [camera_params(cam, dims, affine, size) for cam in spec["cameras"]]
+
+        def frame(i):
+            _set_vtk_camera(ren.GetActiveCamera(), vtk_cams[i % len(vtk_cams)])
             rw.Render()
             rw.WaitForCompletion()
+
+        warm = warm_up(frame, float(spec.get("warmup_s", WARMUP_S)))     # the steady state (benchmarks/steady.py)
+        clock = sm_clock_mhz()
+        times = []
+        cap = spec.get("max_case_s")
+        for i in range(len(vtk_cams)):
+            if time.monotonic() > deadline or (cap is not None and len(times) >= 2 and sum(times) > cap):
+                break
+            t = time.perf_counter()
+            frame(i)
             times.append(time.perf_counter() - t)
         row = {"size": list(size), "frames": len(times), "frame_s": times, "picture": str(pic_path),
-               "camera": pcam}
+               "camera": pcam, "warmup_frames": warm, "sm_clock_mhz": clock, "sm_clock_after_mhz": sm_clock_mhz()}
         if times:
             row["fps"] = len(times) / sum(times)
             row["median_ms"] = 1000.0 * float(np.median(times))
@@ -273,6 +281,10 @@ def child_mrviewer(spec: dict) -> dict:
                         key = f"mrviewer-{mode}-{backend}-{size[0]}x{size[1]}.npy"
                         np.save(Path(spec["out_dir"]) / key, np.ascontiguousarray(img[..., :3]))
                         row["picture"] = str(Path(spec["out_dir"]) / key)
+                        warm = warm_up(lambda i: rc.render(obj, cam_of(cams[i % len(cams)]), size, mode=mode,
+                                                           shading=shading, step=step, readback=False),
+                                       float(spec.get("warmup_s", WARMUP_S)))
+                        row.update(warmup_frames=warm, sm_clock_mhz=sm_clock_mhz())
                         times, gpu_times = [], []
                         cap = spec.get("max_case_s")
                         for c in cams:
@@ -283,7 +295,8 @@ def child_mrviewer(spec: dict) -> dict:
                             rc.render(obj, cam_of(c), size, mode=mode, shading=shading, step=step, readback=False)
                             times.append(time.perf_counter() - t)
                             gpu_times.append(rc.last_seconds)
-                        row.update(frames=len(times), frame_s=times, draw_s=gpu_times)
+                        row.update(frames=len(times), frame_s=times, draw_s=gpu_times,
+                                   sm_clock_after_mhz=sm_clock_mhz())
                         if times:
                             row["fps"] = len(times) / sum(times)
                             row["median_ms"] = 1000.0 * float(np.median(times))

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.data import load_with_info, write_json
+from benchmarks.steady import WARMUP_S, sm_clock_mhz, warm_up
 from mrviewer.camera import Camera
 from mrviewer.render.context import create_context, gl_info
 from mrviewer.render.volume_object import MultiResolutionObject
@@ -60,22 +61,6 @@ def synthetic(n: int = 48) -> Volume:
     return Volume(vox.astype(np.int16), (1.0, 1.0, 1.0), np.eye(4), "CT", "HU", "synthetic sphere")
 
 
-#: Seconds each case renders continuously before its frames are timed: an idle GPU's clock (an H100 idles at
-#: 345 MHz) rises only under load, and short cases timed cold gave figures 2-3x off.
-WARMUP_S = 1.0
-
-
-def sm_clock_mhz() -> int | None:
-    """The GPU's SM clock now (``nvidia-smi``), or None where there is none to ask (software GL, other vendors)."""
-    import subprocess
-    try:
-        out = subprocess.run(["nvidia-smi", "--query-gpu=clocks.sm", "--format=csv,noheader,nounits"],
-                             capture_output=True, text=True, timeout=10)
-        return int(out.stdout.split()[0]) if out.returncode == 0 and out.stdout.split() else None
-    except (OSError, ValueError, subprocess.SubprocessError):
-        return None
-
-
 def time_case(ctx, rc, obj, size: int, opts: dict, frames: int, warmup_s: float = WARMUP_S,
               max_case_s: float | None = None) -> dict:
     """One case in the steady state: the first frame (the program's compile and first use) timed alone; then
@@ -89,10 +74,7 @@ def time_case(ctx, rc, obj, size: int, opts: dict, frames: int, warmup_s: float 
     t1 = time.perf_counter()
     rc.render(obj, cam(0), (size, size), readback=False, **opts)
     first = time.perf_counter() - t1
-    t_end, warm = time.perf_counter() + float(warmup_s), 0
-    while time.perf_counter() < t_end:
-        warm += 1
-        rc.render(obj, cam(warm), (size, size), readback=False, **opts)
+    warm = warm_up(lambda i: rc.render(obj, cam(i), (size, size), readback=False, **opts), warmup_s)
     clock = sm_clock_mhz()
     query = ctx.query(time=True)
     wall, gpu = [], []

@@ -59,6 +59,7 @@ import numpy as np
 
 from benchmarks import preprocess_bench, quality_bench, render_bench, vtk_peer
 from benchmarks.data import load_with_info
+from benchmarks.steady import WARMUP_S
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -69,19 +70,19 @@ PROFILES = {
                 quality_presets=["CT-Bone", "skin"], budgets=[100, 50, 25, 12, 6, 3, 1.5, 1],
                 peer_volumes=["phantom512"], peer_sizes=[192], peer_frames=4, peer_api=["vtk"],
                 peer_backends=["fragment"], full_max_voxels=512 ** 3, peer_max_voxels=512 ** 3,
-                budget_seconds=1500.0, max_case_s=None, modes=["nb", "ii", "full"]),
+                budget_seconds=1500.0, max_case_s=None, modes=["nb", "ii", "full"], warmup_s=WARMUP_S),
     "gpu": dict(volumes=["chest", "head", "phantom512", "phantom1024"], sizes=[512, 1024], frames=24,
                 backends=["fragment", "compute"], repeats=3, rss=True, quality_size=512,
                 quality_volumes=["chest", "head"], quality_presets=["CT-Bone", "skin"],
                 budgets=[100, 50, 25, 12, 6, 3, 1.5, 1], peer_volumes=["phantom512"], peer_sizes=[512, 1024],
                 peer_frames=24, peer_api=["vtk"], peer_backends=["fragment", "compute"],
                 full_max_voxels=2048 ** 3, peer_max_voxels=2048 ** 3, budget_seconds=480.0,
-                max_case_s=6.0, modes=["nb", "ii", "full", "full-noskip"]),
+                max_case_s=6.0, modes=["nb", "ii", "full", "full-noskip"], warmup_s=WARMUP_S),
     "quick": dict(volumes=["phantom32"], sizes=[32], frames=2, backends=["fragment"], repeats=1, rss=False,
                   quality_size=32, quality_volumes=["phantom32"], quality_presets=["CT-Bone"], budgets=[100, 10],
                   peer_volumes=["phantom32"], peer_sizes=[32], peer_frames=2, peer_api=["vtk"],
                   peer_backends=["fragment"], full_max_voxels=512 ** 3, peer_max_voxels=512 ** 3,
-                  budget_seconds=300.0, max_case_s=None, modes=["nb", "ii", "full"]),
+                  budget_seconds=300.0, max_case_s=None, modes=["nb", "ii", "full"], warmup_s=0.05),
 }
 BASE_BUDGET_MB = 32.0          # Table 5.2 budget for volumes up to 512^3 (the thesis's 256^3 16-bit texture)
 
@@ -344,6 +345,8 @@ def parse(argv=None):
     ap.add_argument("--peer-max-voxels", type=float, help="largest volume given to the peer (default: CPU 512^3)")
     ap.add_argument("--max-case-s", type=float, help="stop timing a case's frames after this many seconds "
                     "(at least 2 frames; GPU profile 6 s, CPU none)")
+    ap.add_argument("--warmup-s", type=float, help="seconds each frame case renders before it is timed "
+                    "(the steady state; default 1 s, quick 0.05)")
     a = ap.parse_args(argv)
     a.profile = "gpu" if a.gpu else "quick" if a.quick else "cpu"
     prof = PROFILES[a.profile]
@@ -447,7 +450,7 @@ def run(argv=None, ctx=None) -> dict:
                     results["skipped"].append(f"compute backend: GL {ctx.version_code} < 4.3")
                 rows = render_bench.bench_volume(ctx, vol, label, a.sizes, a.modes, backends, a.frames, budget,
                                                  a.preset, True, deadline=deadline, skip=skip,
-                                                 max_case_s=a.max_case_s)
+                                                 max_case_s=a.max_case_s, warmup_s=a.warmup_s)
                 results["table_5_2"] += rows
                 save()
                 gc.collect()
@@ -469,7 +472,7 @@ def run(argv=None, ctx=None) -> dict:
                     p = vtk_peer.run_peer(vol, label, preset=a.preset, sizes=[(s, s) for s in a.peer_sizes],
                                           frames=a.peer_frames, apis=a.peer_api, backends=a.peer_backends,
                                           budget_mb=budget, time_s=deadline - time.monotonic(),
-                                          max_case_s=a.max_case_s,
+                                          max_case_s=a.max_case_s, warmup_s=a.warmup_s,
                                           image_path=img_dir / f"peer_side_by_side_{a.profile}"
                                                                 f"{'_' + name if len(a.peer_volumes) > 1 else ''}"
                                                                 f"{('_' + a.tag) if a.tag else ''}.png"

@@ -47,6 +47,7 @@ import numpy as np
 from benchmarks.peer_children import child_mrviewer, child_vtk
 from benchmarks.peer_compare import _compare, _figure
 from benchmarks.phantom import phantom_volume
+from benchmarks.steady import WARMUP_S
 from benchmarks.vtk_scene import vtk_status
 
 ROOT = Path(__file__).resolve().parents[1]      # the children run here: this checkout's mrviewer and benchmarks
@@ -88,8 +89,11 @@ def run_peer(vol, name: str, *, preset: str = "CT-Bone", sizes=((192, 192),), fr
              apis=("vtk",), modes=("full", "nb", "ii"), backends=("fragment", "compute"),
              budget_mb: float = 32.0, step: float = 0.5, shading: bool = True,
              image_path: Path | None = None, time_s: float = 600.0, keep_dir: Path | None = None,
-             max_case_s: float | None = None, verbose: bool = True) -> dict:
+             max_case_s: float | None = None, verbose: bool = True, warmup_s: float = WARMUP_S) -> dict:
     """mrviewer and VTK on ``vol`` in two child processes; the comparison and the figures to quote.
+
+    Each case of both renderers is rendered continuously for ``warmup_s`` before its frames are timed, the SM
+    clock read beside it (:mod:`benchmarks.steady`).
 
     Returns a dict: ``mrviewer`` and ``vtk[api]`` (each child's result or its status), ``compare``
     per size (image metrics, alignment), ``ratios`` (mrviewer fps / VTK fps per mode, backend,
@@ -109,7 +113,7 @@ def run_peer(vol, name: str, *, preset: str = "CT-Bone", sizes=((192, 192),), fr
         base = {"npy": str(npy), "spacing": list(vol.spacing), "affine": np.asarray(vol.affine).tolist(),
                 "name": name, "preset": preset, "sizes": [list(s) for s in sizes], "step": step,
                 "shading": shading, "picture_camera": PICTURE, "cameras": rotating_cameras(frames),
-                "out_dir": str(work), "max_case_s": max_case_s}
+                "out_dir": str(work), "max_case_s": max_case_s, "warmup_s": float(warmup_s)}
         n_children = 1 + (len(apis) if st["vtk"] else 0)
 
         def share():
@@ -177,6 +181,7 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="CT-Bone")
     ap.add_argument("--image", type=Path, default=None, help="write the side-by-side PNG here")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--warmup-s", type=float, default=WARMUP_S, help="seconds each case renders before it is timed")
     a = ap.parse_args(argv)
     if a.child:
         spec = json.loads(Path(a.spec).read_text())
@@ -185,7 +190,7 @@ def main(argv=None) -> int:
         return 0
     vol = phantom_volume(a.phantom)
     out = run_peer(vol, f"phantom {a.phantom}^3", preset=a.preset, sizes=[(s, s) for s in a.size],
-                   frames=a.frames, apis=a.api, image_path=a.image)
+                   frames=a.frames, apis=a.api, image_path=a.image, warmup_s=a.warmup_s)
     print_peer(out, sys.stdout)
     if a.json:
         a.json.write_text(json.dumps(out, indent=1))

@@ -92,8 +92,9 @@ def test_quality_bench_tiny(gl_ctx, tmp_path):
 def test_vtk_peer_tiny(tmp_path):
     vol = phantom.phantom_volume(32)
     out = vtk_peer.run_peer(vol, "p32", sizes=[(40, 40)], frames=2, backends=["fragment"],
-                            image_path=tmp_path / "peer.png", time_s=120, verbose=False)
+                            image_path=tmp_path / "peer.png", time_s=120, verbose=False, warmup_s=0.05)
     assert out["mrviewer"]["status"] == "ok", out["mrviewer"]
+    assert all(r["warmup_frames"] >= 1 for r in out["mrviewer"]["rows"])    # each case rendered before it was timed
     st = vtk_peer.vtk_status()
     if st["vtk"] is None:
         assert out["vtk"]["vtk"]["status"].startswith("vtk not available")
@@ -111,7 +112,7 @@ def test_vtk_peer_tiny(tmp_path):
 def test_vtk_peer_without_vtk(monkeypatch):
     monkeypatch.setattr(vtk_peer, "vtk_status", lambda: {"vtk": None, "pyvista": None, "reason": "vtk not available"})
     out = vtk_peer.run_peer(phantom.phantom_volume(16), "p16", sizes=[(16, 16)], frames=1, modes=["full"],
-                            backends=["fragment"], verbose=False)
+                            backends=["fragment"], verbose=False, warmup_s=0.05)
     assert out["vtk"]["vtk"]["status"] == "vtk not available"
     assert out["ratios"] == [] and out["mrviewer"]["status"] == "ok"
 
