@@ -138,8 +138,10 @@ def bench_volume(ctx, vol, name, sizes, modes, backends, frames, budget, preset,
                                          "atlas_mb": r.atlas_mb, "preprocess_upload_s": t_pre})
                             print(f"{name:6s} {backend:8s} {size:5d}^2 {mode:4s} skipped: {why}", flush=True)
                             continue
-                        # "full-noskip": the traditional pipeline, full without the index's empty-space skipping
-                        opts = {"mode": mode.split("-")[0], "shading": shading, "skip_empty": mode != "full-noskip"}
+                        # "full-noskip": the traditional pipeline, full without the index's empty-space skipping;
+                        # "nb-adaptive", "ii-adaptive": RenderSettings.adaptive_step (a level-l sample for 2^l steps)
+                        opts = {"mode": mode.split("-")[0], "shading": shading, "skip_empty": mode != "full-noskip",
+                                "adaptive_step": mode.endswith("-adaptive")}
                         case = time_case(ctx, rc, obj, size, opts, frames, warmup_s, max_case_s)
                         row = {"volume": name, "dims": list(vol.shape_xyz), "backend": backend, "size": size,
                                "shading": shading, "ii_corners": rc.ii_corners, "mode": mode, **case,
@@ -196,7 +198,8 @@ def main(argv=None) -> int:
     p.add_argument("--volumes", nargs="+", default=["chest", "head"])
     p.add_argument("--sizes", nargs="+", type=int, default=[512, 1024])
     p.add_argument("--modes", nargs="+", default=["nb", "ii", "full"],
-                   help="nb, ii, full, full-noskip (full without empty-space skipping)")
+                   help="nb, ii, full, full-noskip (full without empty-space skipping), nb-adaptive, ii-adaptive "
+                        "(adaptive sampling per level)")
     p.add_argument("--backends", nargs="+", default=["fragment", "compute"])
     p.add_argument("--frames", type=int, default=12)
     p.add_argument("--budget", type=float, default=32.0)

@@ -20,6 +20,12 @@
 // average counts every sample and does not skip. The index entry of the current block is kept
 // while consecutive samples stay in it (one index fetch per block visited, not per sample).
 //
+// Adaptive sampling per level (u_adaptive_step, composite only; Ljung, Lundstrom, Ynnerman, "Multiresolution
+// interblock interpolation in direct volume rendering", EuroVis 2006, section 5): a sample in a block at level l
+// stands for the next 2^l lattice points, at most those still inside its block, with the opacity corrected
+// for that length, a' = 1 - (1 - a)^(m dt / unit); the lattice stays the same, so level-0 blocks are sampled as
+// without it.
+//
 // What it uses, each file included once (compose skips a repeat): block addressing and the
 // sampling interface (common.glsl; sample_block and skip_whole_block come from the sampling file
 // the entry shader includes), the TF (transfer.glsl), tap_offset and shade (shading.glsl), the
@@ -37,6 +43,7 @@ uniform bool u_skip_empty;
 uniform int u_blend;           // 0 composite, 1 MIP, 2 MinIP, 3 average (mrviewer.modes.Blend.code)
 uniform vec2 u_window;         // a projection's grey window (lo, hi) as normalized values u
 uniform bool u_projection_tf;  // a projection in the TF's colours instead of grey
+uniform bool u_adaptive_step;  // composite: a level-l block's sample stands for 2^l lattice points
 
 const int BLEND_COMPOSITE = 0;
 const int BLEND_MIP = 1;
@@ -79,6 +86,8 @@ vec4 cast_ray(Ray r, float jitter) {
     bool done = false;
     ivec3 cur = ivec3(-1);     // the block whose index entry e holds
     uvec4 e = uvec4(0u);
+    bool adaptive = u_adaptive_step && !projection;
+    float k_exit = 0.0;        // adaptive: the last lattice index inside the current block
     for (int outer = 0; outer < 255; ++outer) {
         for (int inner = 0; inner < 255; ++inner) {
             float t = tt.x + (k + jitter) * u_step;
@@ -88,7 +97,15 @@ vec4 cast_ray(Ray r, float jitter) {
             k += 1.0;
             vec3 v = voxel_coord(p);
             ivec3 b = block_of(v / u_block_size);
-            if (any(notEqual(b, cur))) { e = block_entry(b); cur = b; }
+            if (any(notEqual(b, cur))) {
+                e = block_entry(b);
+                cur = b;
+                if (adaptive) {
+                    vec2 tb = intersect_box(r.o_tex, r.d_tex, vec3(b) * u_block_size / u_dims,
+                                            vec3(b + 1) * u_block_size / u_dims);
+                    k_exit = floor((tb.y - tt.x) / u_step - jitter);
+                }
+            }
             if (skip && entry_invisible(e)) {
                 float inset = skip_whole_block(e) ? 0.0 : 0.5;
                 vec3 vlo = vec3(b) * u_block_size + inset;
@@ -114,9 +131,14 @@ vec4 cast_ray(Ray r, float jitter) {
                 }
                 continue;
             }
+            float m = 1.0;     // the lattice points this sample stands for
+            if (adaptive && !entry_invisible(e) && entry_level(e) > 0u) {
+                m = clamp(exp2(float(min(entry_level(e), 15u))), 1.0, max(k_exit - (k - 1.0), 0.0) + 1.0);
+                k += m - 1.0;
+            }
             vec4 c = transfer(u);
             if (c.a <= 0.0) continue;
-            float a = correct_opacity(c.a);
+            float a = m == 1.0 ? correct_opacity(c.a) : 1.0 - pow(max(1.0 - c.a, 0.0), u_opacity_exponent * m);
             vec3 rgb = u_shading ? shade(c.rgb, sample_differences(p, b, e) * u_value_scale, r.d_world) : c.rgb;
             acc.rgb += (1.0 - acc.a) * a * rgb;
             acc.a += (1.0 - acc.a) * a;

@@ -10,6 +10,7 @@ import pytest
 
 from mrviewer.preprocess.blocking import block_grid, downsample_volume
 from mrviewer.camera import Camera
+from mrviewer.metrics import psnr
 from mrviewer.render.volume_object import MultiResolutionObject, VolumeRenderObject
 from mrviewer.render.raycast import RayCaster
 from mrviewer.reading import read_volume, sample_path
@@ -411,3 +412,36 @@ def test_ii_sparse_and_dense_corners_agree(gl_ctx, mixed):
     finally:
         a.release()
         b.release()
+
+
+@pytest.mark.parametrize("backend", ["fragment", "compute"])
+def test_adaptive_step_changes_nothing_at_level_0_and_little_at_coarse_levels(gl_ctx, sample, backend):
+    """Adaptive sampling per level (RenderSettings.adaptive_step, glsl/composite.glsl): a level-0 block's samples
+    are the lattice's, so with every block at level 0 the image is the same bit for bit; with coarse blocks a
+    sample stands for 2^l lattice points, opacity corrected. Measured on llvmpipe (Mesa 22.3, the sample CT at
+    0.25-2 MB, NB and II): 0.06-0.10 dB lower PSNR against full than every lattice point; the bound is 0.5 dB."""
+    if backend == "compute" and gl_ctx.version_code < 430:
+        pytest.skip("the compute backend needs GL 4.3")
+    rc = RayCaster(gl_ctx, backend=backend)
+    tf = load_preset("CT-Bone")
+    full = VolumeRenderObject.of(gl_ctx, sample, tf)
+    lossless = MultiResolutionObject.of(gl_ctx, sample, tf, PreprocessRequest(levels=LevelChoice(per_block=0),
+                                                                                use_cache=False, progress=False))
+    coarse = MultiResolutionObject.of(gl_ctx, sample, tf, PreprocessRequest(strategy="thesis", use_cache=False,
+                                                                              progress=False), budget_mb=0.5)
+    try:
+        assert sum(coarse.report.counts[1:]) > 0.8 * sum(coarse.report.counts)
+        cam = CAMERAS[0]
+        for mode in ("nb", "ii"):
+            a = rc.render(lossless, cam, SIZE, mode=mode)
+            assert np.array_equal(rc.render(lossless, cam, SIZE, mode=mode, adaptive_step=True), a), mode
+        ref = rc.render(full, cam, (160, 160), mode="full")
+        for mode in ("nb", "ii"):
+            every = rc.render(coarse, cam, (160, 160), mode=mode)
+            adaptive = rc.render(coarse, cam, (160, 160), mode=mode, adaptive_step=True)
+            assert not np.array_equal(adaptive, every), "coarse blocks take fewer samples"
+            assert psnr(adaptive, ref) > psnr(every, ref) - 0.5, mode
+    finally:
+        for o in (full, lossless, coarse):
+            o.release()
+        rc.release()

@@ -76,6 +76,9 @@ class RenderSettings:
     max_alpha: float = 0.99      # early ray termination
     skip_empty: bool = True
     jitter: bool = True          # per-pixel ray-start offset (mrviewer.jitter); off: every lattice starts at t_near
+    #: composite: a sample in a level-l block stands for 2^l lattice points, opacity corrected (Ljung et al. 2006;
+    #: glsl/composite.glsl); off: every lattice point sampled
+    adaptive_step: bool = False
 
 
 def _settings(settings: RenderSettings | None, overrides: dict) -> RenderSettings:
@@ -178,6 +181,7 @@ class RayCaster:
             "u_opacity_exponent": step_mm / float(tf.unit_distance_mm),
             "u_max_alpha": float(settings.max_alpha),
             "u_skip_empty": bool(settings.skip_empty),
+            "u_adaptive_step": bool(settings.adaptive_step),
             "u_shading": bool(settings.shading and tf.shade),
             "u_material": (float(tf.ambient), float(tf.diffuse), float(tf.specular), float(tf.specular_power)),
             "u_background": tuple(float(c) for c in settings.background),
