@@ -24,7 +24,8 @@
 // interblock interpolation in direct volume rendering", EuroVis 2006, section 5): a sample in a block at level l
 // stands for the next 2^l lattice points, at most those still inside its block, with the opacity corrected
 // for that length, a' = 1 - (1 - a)^(m dt / unit); the lattice stays the same, so level-0 blocks are sampled as
-// without it.
+// without it. A long step from a clear sample that lands in opacity goes back and takes every lattice point up
+// to the first opaque one, so a surface is entered where the full lattice enters it.
 //
 // What it uses, each file included once (compose skips a repeat): block addressing and the
 // sampling interface (common.glsl; sample_block and skip_whole_block come from the sampling file
@@ -88,6 +89,9 @@ vec4 cast_ray(Ray r, float jitter) {
     uvec4 e = uvec4(0u);
     bool adaptive = u_adaptive_step && !projection;
     float k_exit = 0.0;        // adaptive: the last lattice index inside the current block
+    bool clear_run = false;    // adaptive: the last sample was clear and stood for more than one point,
+    float k_clear = 0.0;       // at this lattice index
+    bool fine = false;         // adaptive: every lattice point until the next opaque sample
     for (int outer = 0; outer < 255; ++outer) {
         for (int inner = 0; inner < 255; ++inner) {
             float t = tt.x + (k + jitter) * u_step;
@@ -131,12 +135,23 @@ vec4 cast_ray(Ray r, float jitter) {
                 }
                 continue;
             }
+            vec4 c = transfer(u);
             float m = 1.0;     // the lattice points this sample stands for
-            if (adaptive && !entry_invisible(e) && entry_level(e) > 0u) {
-                m = clamp(exp2(float(min(entry_level(e), 15u))), 1.0, max(k_exit - (k - 1.0), 0.0) + 1.0);
+            if (adaptive) {
+                float kc = k - 1.0;                       // this sample's lattice index
+                if (c.a > 0.0 && clear_run) {             // a long step from a clear sample landed in opacity:
+                    k = k_clear + 1.0;                    // back to the point after the clear sample, every
+                    clear_run = false;                    // point until the next opaque one (a surface is
+                    fine = true;                          // entered where every lattice point would enter it)
+                    continue;
+                }
+                if (!fine && !entry_invisible(e) && entry_level(e) > 0u)
+                    m = clamp(exp2(float(min(entry_level(e), 15u))), 1.0, max(k_exit - kc, 0.0) + 1.0);
+                if (c.a > 0.0) fine = false;
+                clear_run = c.a <= 0.0 && m > 1.0;
+                if (clear_run) k_clear = kc;
                 k += m - 1.0;
             }
-            vec4 c = transfer(u);
             if (c.a <= 0.0) continue;
             float a = m == 1.0 ? correct_opacity(c.a) : 1.0 - pow(max(1.0 - c.a, 0.0), u_opacity_exponent * m);
             vec3 rgb = u_shading ? shade(c.rgb, sample_differences(p, b, e) * u_value_scale, r.d_world) : c.rgb;
