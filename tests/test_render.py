@@ -419,7 +419,8 @@ def test_adaptive_step_changes_nothing_at_level_0_and_little_at_coarse_levels(gl
     """Adaptive sampling per level (RenderSettings.adaptive_step, glsl/composite.glsl): a level-0 block's samples
     are the lattice's, so with every block at level 0 the image is the same bit for bit; with coarse blocks a
     sample stands for 2^l lattice points, opacity corrected. Measured on llvmpipe (Mesa 22.3, the sample CT at
-    0.25-2 MB, NB and II): 0.06-0.10 dB lower PSNR against full than every lattice point; the bound is 0.5 dB."""
+    0.25-2 MB, 160^2, both backends): 0.02-0.05 dB (II) and 0.10-0.14 dB (NB) lower PSNR against full than every
+    lattice point; the bound is 0.5 dB."""
     if backend == "compute" and gl_ctx.version_code < 430:
         pytest.skip("the compute backend needs GL 4.3")
     rc = RayCaster(gl_ctx, backend=backend)
