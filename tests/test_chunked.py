@@ -274,16 +274,7 @@ def test_512_cubed_memmap_stays_within_outputs_plus_a_working_set(tmp_path):
     assert np.array_equal(lv[:4, :4, :4].ravel(), corner.levels[4].ravel())
 
 
-def test_row_groups_join_touching_chunks_of_one_row_up_to_the_read_size():
-    boxes = dask_runner.chunk_boxes((3, 64, 200), 64)       # z: 1 chunk, y: 1, x: 64, 64, 64, 8
-    assert [len(g) for g in dask_runner.row_groups(boxes, 2)] == [4]
-    assert dask_runner.row_groups(boxes, 2, most_bytes=3 * 64 * 128 * 2) == [[0, 1], [2, 3]]
-    two_rows = dask_runner.chunk_boxes((2, 100, 100), 64)   # rows y 0:64 and 64:100 never join
-    assert dask_runner.row_groups(two_rows, 1) == [[0, 1], [2, 3]]
-    assert dask_runner.row_groups(two_rows[::-1], 1) == [[0], [1], [2], [3]]  # x runs backwards: no join
-
-
-def test_grouped_reads_give_each_box_its_own_region():
+def test_run_boxes_gives_each_box_its_own_region_in_order():
     vox = np.arange(5 * 70 * 150, dtype=np.int16).reshape(5, 70, 150)
     boxes = dask_runner.chunk_boxes(vox.shape, 32)
     got = []

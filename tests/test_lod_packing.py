@@ -450,27 +450,12 @@ def test_a_store_gathers_the_same_blocks_whatever_the_box():
         assert np.array_equal(gather_from_store(store, ids, 16, -1024, box), want), box
 
 
-def _atlas_dims_whole_search(packed_voxels, bs, max_texture):
-    """atlas_dims as first written: every x and y side up to the texture's (the reference of the bounded search)."""
-    n = max(1, -(-int(packed_voxels) // bs ** 3))
-    m = max_texture // bs
-    g = np.arange(1, m + 1, dtype=np.int64)
-    gx, gy = np.meshgrid(g, g, indexing="ij")
-    gz = -(-n // (gx * gy))
-    ok = gz <= m
-    prod = gx * gy * np.maximum(gz, 1)
-    spread = np.maximum(np.maximum(gx, gy), gz) - np.minimum(np.minimum(gx, gy), gz)
-    best = int(prod[ok].min())
-    near = ok & (prod <= max(best, int(best * 1.03)))
-    key = np.where(near, spread * (2 ** 40) + prod, np.iinfo(np.int64).max)
-    i = np.unravel_index(int(np.argmin(key)), key.shape)
-    return int(gx[i]) * bs, int(gy[i]) * bs, int(max(gz[i], 1)) * bs
-
-
 @pytest.mark.parametrize("max_texture", [2048, 4096])
 def test_atlas_dims_bounded_search_equals_the_whole_search(max_texture):
+    from mrviewer.preprocess.atlas_format import _grid_slots
     rng = np.random.default_rng(11)
     m = max_texture // 16
     ns = list(range(1, 400)) + rng.integers(400, m ** 3, 300).tolist() + [m ** 3, m ** 3 - 1, 7919, 104729]
     for n in ns:
-        assert atlas_dims(n * 4096, 16, max_texture) == _atlas_dims_whole_search(n * 4096, 16, max_texture), n
+        whole = _grid_slots(n, m, m)                        # every x and y side up to the texture's
+        assert atlas_dims(n * 4096, 16, max_texture) == tuple(16 * g for g in whole), n

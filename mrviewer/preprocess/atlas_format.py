@@ -53,7 +53,12 @@ def atlas_dims(packed_voxels: int, block_size: int, max_texture: int = 2048) -> 
     m = max_texture // bs
     if n > m ** 3:
         raise ValueError(f"{packed_voxels} voxels do not fit a {max_texture}^3 atlas")
-    side = min(m, 2 * _cube_root_ceil(n) + 8)
+    gx, gy, gz = _grid_slots(n, m, min(m, 2 * _cube_root_ceil(n) + 8))
+    return gx * bs, gy * bs, gz * bs
+
+
+def _grid_slots(n: int, m: int, side: int) -> tuple[int, int, int]:
+    """:func:`atlas_dims`' grid in slots for ``n`` slots, at most ``m`` a side, x and y searched up to ``side``."""
     g = np.arange(1, side + 1, dtype=np.int64)
     gx, gy = np.meshgrid(g, g, indexing="ij")
     gz = -(-n // (gx * gy))
@@ -66,4 +71,4 @@ def atlas_dims(packed_voxels: int, block_size: int, max_texture: int = 2048) -> 
     near = ok & (prod <= max(best, int(best * 1.03)))
     key = np.where(near, spread * (2 ** 40) + prod, np.iinfo(np.int64).max)
     i = np.unravel_index(int(np.argmin(key)), key.shape)
-    return int(gx[i]) * bs, int(gy[i]) * bs, int(max(gz[i], 1)) * bs
+    return int(gx[i]), int(gy[i]), int(max(gz[i], 1))

@@ -306,7 +306,7 @@ def gather_level0(voxels, block_ids: np.ndarray, block_size: int, pad_value) -> 
     """Level-0 samples of the given blocks, (k, bs, bs, bs), padded beyond the volume's edge.
 
     ``voxels`` is a numpy array or memory map (one fancy-indexed gather), or a chunked store such as a
-    ``zarr.Array`` (:func:`_gather_from_store`: only the regions holding the blocks are read).
+    ``zarr.Array`` (:func:`gather_from_store`: only the regions holding the blocks are read).
     """
     if not isinstance(voxels, np.ndarray):
         return gather_from_store(voxels, np.asarray(block_ids), block_size, pad_value)

@@ -29,9 +29,10 @@ fit in memory: a ``numpy.memmap``, a ``zarr.Array`` or any [z, y, x] array-like.
 Schedulers and progress: :mod:`mrviewer.preprocess.dask_runner`. By default each row of chunks along x (up to
 :data:`ROW_TASK_BYTES`) is read and computed as one task on a local thread pool without Dask's graph
 (:func:`~mrviewer.preprocess.dask_runner.run_boxes`; 1024^3 OME-Zarr on 2 cores: 31.5 -> 20.4 s with the statistics,
-17.0 -> 7.6 s without, against Dask's graph; reading a row in one call, 23.6 -> 19.9 s and 9.1 -> 7.5 s; computing
-it as one task, the statistics in memory 15.0 -> 13.4 s, the pyramid 8.1-10.0 -> 7.0 s); the "sync" scheduler, a Dask
-array source and dask.distributed run the same per-chunk function through Dask's graph, a task per chunk.
+17.0 -> 7.6 s without, against Dask's graph; reading a row of chunks in one call, 23.6 -> 19.9 s and 9.1 -> 7.5 s;
+computing it as one task, the statistics in memory 15.0 -> 13.4 s, the pyramid 8.1-10.0 -> 7.0 s); the "sync"
+scheduler, a Dask array source and dask.distributed run the same per-chunk function through Dask's graph, a task
+per chunk.
 
 Memory: a few chunks per worker (a 64^3 int16 chunk is 512 KiB, its statistics' temporaries a few
 tens of MB: :data:`STATS_BLOCKS`), plus the outputs, plus one band's statistics while it is appended

@@ -187,8 +187,6 @@ def chunk_tasks(fn, regions: list, *args) -> list:
 
 #: Chunks computed ahead of the one consumed, per worker thread (they and their results are what is held).
 AHEAD_PER_WORKER = 2
-#: Most bytes one read of a run of chunks fetches (:func:`row_groups`).
-ROW_READ_BYTES = 16 << 20
 
 
 def chunk_boxes(shape, edge) -> list[tuple[slice, slice, slice]]:
@@ -200,56 +198,30 @@ def chunk_boxes(shape, edge) -> list[tuple[slice, slice, slice]]:
     return list(itertools.product(*axes))
 
 
-def row_groups(boxes: list, itemsize: int, most_bytes: int = ROW_READ_BYTES) -> list[list[int]]:
-    """Runs of consecutive ``boxes`` that share their z and y slices and touch along x, each at most ``most_bytes``
-    when read together: the chunks one read can fetch (a zarr read has a fixed cost of about a millisecond, and
-    in threads it serialises on zarr's event loop: 4096 reads of 64^3 chunks took 17.5 s of thread time for a
-    3.5 s read pass, 1024^3 OME-Zarr, 2-core VM)."""
-    groups: list[list[int]] = []
-    size = 0
-    for i, box in enumerate(boxes):
-        nbytes = int(np.prod([s.stop - s.start for s in box])) * itemsize
-        if groups and size + nbytes <= most_bytes:
-            prev = boxes[groups[-1][-1]]
-            if prev[:2] == box[:2] and prev[2].stop == box[2].start:
-                groups[-1].append(i)
-                size += nbytes
-                continue
-        groups.append([i])
-        size = nbytes
-    return groups
-
-
 def run_boxes(voxels, boxes: list, fn, args: list, consume, desc: str, progress: bool = True) -> None:
     """``consume(fn(voxels[box], args[i]))`` for every box, computed on a thread pool (Dask's ``num_workers``,
-    default the CPUs), consumed here in box order.
-
-    The boxes of one :func:`row_groups` run are read in one call and computed by one task; at most
-    :data:`AHEAD_PER_WORKER` runs a worker are ahead of the one consumed."""
+    default the CPUs), at most :data:`AHEAD_PER_WORKER` boxes a worker ahead, consumed here in box order. Each box
+    is one read and one task (:func:`~mrviewer.preprocess.chunked.build_pyramid_chunked` makes its boxes rows of
+    chunks: a zarr read has a fixed cost of about a millisecond)."""
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
     import dask
     from tqdm import tqdm
     workers = int(dask.config.get("num_workers", None) or os.cpu_count() or 1)
-    groups = row_groups(boxes, np.dtype(voxels.dtype).itemsize)
 
-    def task(g):
-        first, last = boxes[g[0]], boxes[g[-1]]
-        x0 = first[2].start
-        region = np.asarray(voxels[first[0], first[1], slice(x0, last[2].stop)])
-        return [fn(region[:, :, boxes[i][2].start - x0:boxes[i][2].stop - x0], args[i]) for i in g]
+    def task(i):
+        return fn(np.asarray(voxels[boxes[i]]), args[i])
 
     with tqdm(total=len(boxes), desc=desc, unit="box", file=sys.stderr, disable=None if progress else True,
               leave=False) as bar, ThreadPoolExecutor(workers, thread_name_prefix="mrviewer-chunk") as pool:
         pending, nxt = deque(), 0
         try:
-            while pending or nxt < len(groups):
-                while nxt < len(groups) and len(pending) < workers * AHEAD_PER_WORKER:
-                    pending.append(pool.submit(task, groups[nxt]))
+            while pending or nxt < len(boxes):
+                while nxt < len(boxes) and len(pending) < workers * AHEAD_PER_WORKER:
+                    pending.append(pool.submit(task, nxt))
                     nxt += 1
-                for result in pending.popleft().result():
-                    consume(result)
-                    bar.update(1)
+                consume(pending.popleft().result())
+                bar.update(1)
         finally:
             for f in pending:
                 f.cancel()

@@ -296,7 +296,7 @@ class Viewer(InputHandlers, Screenshots):
 
     def apply_background(self, change) -> None:
         """Upload a change the background worker finished (None: nothing yet); the picture refines. While the
-        state still stands on a store's preview, the next refinement starts at once."""
+        state still stands on a store's preview, the next refinement is deferred until this picture is shown."""
         if change is None:
             return
         self.obj.apply(change)
